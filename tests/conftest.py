@@ -1,0 +1,22 @@
+import jax
+import pytest
+
+from jaxface._shared import shared_dir, shared_path
+
+jax.config.update("jax_default_matmul_precision", "highest")
+
+
+def require_shared(*parts: str):
+    """Return a path inside ../shared (or $JAXFACE_SHARED), skipping the test with a reason if absent."""
+    root = shared_dir()
+    if root is None:
+        pytest.skip("shared data folder not found (set JAXFACE_SHARED or place it at ../shared)")
+    path = shared_path(*parts)
+    if path is None:
+        pytest.skip(f"{'/'.join(parts)} not found in {root}")
+    return path
+
+
+@pytest.fixture
+def shared():
+    return require_shared
