@@ -1,0 +1,1 @@
+"""Flax model definitions (apply functions take explicit params)."""

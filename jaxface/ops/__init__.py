@@ -1,0 +1,1 @@
+"""Pure, jittable array functions (no Flax, no I/O)."""

@@ -1,0 +1,110 @@
+"""Shared conversion rules: layout transposes, BatchNorm folding, and the one error that lists every mismatch."""
+
+import hashlib
+from pathlib import Path
+
+import jax
+import numpy as np
+
+from jaxface.weights import flatten_params
+
+BN_EPS = 1e-5  # torch nn.BatchNorm default
+
+
+class ConversionError(ValueError):
+    """A checkpoint does not fit the target architecture; the message lists every mismatch."""
+
+
+class StateDictReader:
+    """Hands out checkpoint tensors by name and remembers which ones were used, so leftovers can be reported."""
+
+    def __init__(self, state: dict[str, np.ndarray], source: str, ignore_suffixes: tuple[str, ...] = ("num_batches_tracked",)):
+        self.state = state
+        self.source = source
+        self.used: set[str] = set()
+        self.missing: list[str] = []
+        self.ignore_suffixes = ignore_suffixes
+
+    def get(self, key: str, shape: tuple[int, ...] | None = None) -> np.ndarray | None:
+        if key not in self.state:
+            self.missing.append(key)
+            return None
+        self.used.add(key)
+        value = np.asarray(self.state[key], dtype=np.float64)
+        if shape is not None and tuple(value.shape) != tuple(shape):
+            self.missing.append(f"{key} (shape {tuple(value.shape)}, expected {tuple(shape)})")
+            return None
+        return value
+
+    def has(self, key: str) -> bool:
+        return key in self.state
+
+    def leftovers(self) -> list[str]:
+        return sorted(k for k in self.state if k not in self.used and not k.endswith(self.ignore_suffixes))
+
+
+def conv_kernel(w_oihw: np.ndarray) -> np.ndarray:
+    """torch conv (O, I, kh, kw) -> HWIO; a depthwise (C, 1, kh, kw) becomes (kh, kw, 1, C)."""
+    return np.transpose(w_oihw, (2, 3, 1, 0))
+
+
+def fold_bn(reader: StateDictReader, conv_key: str | None, bn_prefix: str, out_channels: int, eps: float = BN_EPS,
+            conv_bias_key: str | None = None):
+    """Fold ``bn_prefix`` (weight, bias, running_mean, running_var) into the conv ``conv_key`` (OIHW).
+
+    Returns (kernel HWIO, bias) as float64 numpy, or (None, None) when a key was missing (recorded in the reader).
+    With ``conv_key`` None only the BN affine is returned, as (scale, shift).
+    """
+    gamma = reader.get(f"{bn_prefix}.weight", (out_channels,))
+    beta = reader.get(f"{bn_prefix}.bias", (out_channels,))
+    mean = reader.get(f"{bn_prefix}.running_mean", (out_channels,))
+    var = reader.get(f"{bn_prefix}.running_var", (out_channels,))
+    w = reader.get(conv_key) if conv_key else None
+    b = reader.get(conv_bias_key, (out_channels,)) if conv_bias_key else None
+    if any(v is None for v in (gamma, beta, mean, var)) or (conv_key and w is None):
+        return None, None
+    scale = gamma / np.sqrt(var + eps)
+    shift = beta - mean * scale
+    if b is not None:
+        shift = shift + b * scale
+    if conv_key is None:
+        return scale, shift
+    if w.shape[0] != out_channels:
+        reader.missing.append(f"{conv_key} (out channels {w.shape[0]}, expected {out_channels})")
+        return None, None
+    return conv_kernel(w * scale[:, None, None, None]), shift
+
+
+def check_tree(source: str, arch: str, params: dict, reader: StateDictReader, expected_shapes: dict) -> None:
+    """Raise one ConversionError listing missing keys, unused keys and shape mismatches against ``eval_shape``."""
+    problems = [f"  - missing or wrong in checkpoint: {m}" for m in reader.missing]
+    problems += [f"  + unused checkpoint key: {k}" for k in reader.leftovers()]
+    got = {k: v.shape for k, v in flatten_params(params).items()} if not reader.missing else {}
+    want = {
+        "/".join(str(getattr(k, "key", k)) for k in path): tuple(leaf.shape)
+        for path, leaf in jax.tree_util.tree_flatten_with_path(expected_shapes)[0]
+    }
+    if got:
+        for k in sorted(set(want) - set(got)):
+            problems.append(f"  - model parameter not filled: {k} {want[k]}")
+        for k in sorted(set(got) - set(want)):
+            problems.append(f"  + produced parameter unknown to the model: {k} {got[k]}")
+        for k in sorted(set(got) & set(want)):
+            if tuple(got[k]) != tuple(want[k]):
+                problems.append(f"  ! shape of {k}: converted {tuple(got[k])}, model expects {want[k]}")
+    if problems:
+        raise ConversionError(
+            f"{source} does not match the {arch} architecture ({len(problems)} problem(s)):\n" + "\n".join(problems)
+        )
+
+
+def sha256_of(path: str | Path) -> str:
+    digest = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            digest.update(chunk)
+    return digest.hexdigest()
+
+
+def to_float32(tree):
+    return jax.tree_util.tree_map(lambda a: np.asarray(a, np.float32), tree)
