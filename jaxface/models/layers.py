@@ -24,9 +24,9 @@ class Conv(nn.Module):
     @nn.compact
     def __call__(self, x):
         kernel = self.param(
-            "kernel", nn.initializers.lecun_normal(), (*self.kernel_size, x.shape[-1], self.features), jnp.float32
+            "kernel", nn.initializers.lecun_normal(), (*self.kernel_size, x.shape[-1], self.features), x.dtype
         )
-        bias = self.param("bias", nn.initializers.zeros, (self.features,), jnp.float32) if self.use_bias else None
+        bias = self.param("bias", nn.initializers.zeros, (self.features,), x.dtype) if self.use_bias else None
         return conv2d(x, kernel, bias, stride=self.stride, padding=_pad(self.padding))
 
 
@@ -41,8 +41,8 @@ class DepthwiseConv(nn.Module):
     @nn.compact
     def __call__(self, x):
         c = x.shape[-1]
-        kernel = self.param("kernel", nn.initializers.lecun_normal(), (*self.kernel_size, 1, c), jnp.float32)
-        bias = self.param("bias", nn.initializers.zeros, (c,), jnp.float32) if self.use_bias else None
+        kernel = self.param("kernel", nn.initializers.lecun_normal(), (*self.kernel_size, 1, c), x.dtype)
+        bias = self.param("bias", nn.initializers.zeros, (c,), x.dtype) if self.use_bias else None
         return depthwise_conv2d(x, kernel, bias, stride=self.stride, padding=_pad(self.padding))
 
 
@@ -51,7 +51,7 @@ class PReLU(nn.Module):
 
     @nn.compact
     def __call__(self, x):
-        alpha = self.param("alpha", nn.initializers.constant(0.25), (x.shape[-1],), jnp.float32)
+        alpha = self.param("alpha", nn.initializers.constant(0.25), (x.shape[-1],), x.dtype)
         return jnp.where(x >= 0, x, alpha * x)
 
 

@@ -56,7 +56,7 @@ def depthwise_conv2d_shift(x, kernel, *, stride=1, padding: Padding = ((1, 1), (
     ho = (hp - kh) // sh + 1
     wo = (wp - kw) // sw + 1
     taps = kernel[:, :, 0, :]
-    out = None
+    terms = []
     for i in range(kh):
         for j in range(kw):
             patch = lax.slice(
@@ -65,9 +65,11 @@ def depthwise_conv2d_shift(x, kernel, *, stride=1, padding: Padding = ((1, 1), (
                 (xp.shape[0], i + sh * (ho - 1) + 1, j + sw * (wo - 1) + 1, xp.shape[3]),
                 (1, sh, sw, 1),
             )
-            term = patch * taps[i, j]
-            out = term if out is None else out + term
-    return out
+            terms.append(patch * taps[i, j])
+    # pairwise summation: a shallower rounding tree than a running sum (closer to a library convolution)
+    while len(terms) > 1:
+        terms = [terms[k] + terms[k + 1] if k + 1 < len(terms) else terms[k] for k in range(0, len(terms), 2)]
+    return terms[0]
 
 
 def depthwise_conv2d(x, kernel, bias=None, *, stride=1, padding: Padding = ((1, 1), (1, 1)), impl: str | None = None):
