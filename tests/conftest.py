@@ -20,3 +20,17 @@ def require_shared(*parts: str):
 @pytest.fixture
 def shared():
     return require_shared
+
+
+@pytest.fixture(scope="session")
+def weights_dir(tmp_path_factory):
+    """Every checkpoint in ../shared/weights converted once per test session into a temporary weights directory."""
+    import io
+
+    from weights_convert.__main__ import convert_folder
+
+    source = require_shared("weights")
+    target = tmp_path_factory.mktemp("weights")
+    log = io.StringIO()
+    convert_folder(source, target, out=log)
+    return target

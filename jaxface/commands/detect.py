@@ -1,0 +1,98 @@
+"""``jaxface detect IMAGE_OR_DIR...``: faces with box, score and five landmarks per image."""
+
+import json
+import sys
+from pathlib import Path
+
+from jaxface.commands.common import add_weights_argument, weights_dir
+
+IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".bmp", ".webp", ".tif", ".tiff", ".pgm", ".ppm")
+
+
+def add_parser(sub) -> None:
+    p = sub.add_parser("detect", help="detect faces in images (box, score, five landmarks)")
+    p.add_argument("inputs", nargs="+", type=Path, metavar="IMAGE_OR_DIR", help="image files or folders of images")
+    add_weights_argument(p)
+    p.add_argument("--detector", default="retinaface", help="name of the converted detector (default: retinaface)")
+    p.add_argument("--json", type=Path, default=None, metavar="OUT", help="write the results as JSON to OUT")
+    p.add_argument("--min-score", type=float, default=0.5, help="minimum face score, 0-1 (default: 0.5)")
+    p.add_argument("--draw", type=Path, default=None, metavar="OUTDIR", help="save annotated copies of the images")
+    p.add_argument("--batch-size", type=int, default=4, help="images per compiled batch (default: 4)")
+    p.set_defaults(run=run)
+
+
+def expand_inputs(inputs: list[Path], suffixes=IMAGE_SUFFIXES) -> tuple[list[Path], list[tuple[str, str]]]:
+    """Files as given, folders expanded to their images in name order; missing paths and empty folders are errors."""
+    files, errors = [], []
+    for path in inputs:
+        if path.is_dir():
+            found = sorted(p for p in path.iterdir() if p.is_file() and p.suffix.lower() in suffixes)
+            if not found:
+                errors.append((str(path), f"{path}: folder holds no images ({', '.join(suffixes)})"))
+            files.extend(found)
+        else:
+            files.append(path)  # missing or unreadable files are reported when read
+    return files, errors
+
+
+def draw_detections(image, det, min_score: float = 0.0):
+    import cv2
+
+    out = image.copy()
+    for box, score, lmk in zip(det.boxes, det.scores, det.landmarks):
+        x1, y1, x2, y2 = (int(round(v)) for v in box)
+        cv2.rectangle(out, (x1, y1), (x2, y2), (0, 255, 0), 2)
+        cv2.putText(out, f"{score:.2f}", (x1, max(0, y1 - 4)), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (0, 255, 0), 1)
+        for (x, y), colour in zip(lmk, [(255, 0, 0), (0, 0, 255), (0, 255, 255), (255, 0, 255), (0, 255, 0)]):
+            cv2.circle(out, (int(round(x)), int(round(y))), 2, colour, -1)
+    return out
+
+
+def run(args) -> int:
+    from jaxface.detector import DetectorConfig, FaceDetector, read_image
+    from jaxface.weights import WeightsError
+
+    try:
+        config = DetectorConfig(min_score=args.min_score)
+        detector = FaceDetector(weights_dir(args), args.detector, config, batch_size=args.batch_size)
+    except (WeightsError, ValueError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    files, errors = expand_inputs(args.inputs)
+    results, read_errors = detector.detect_files(files)
+    errors += read_errors
+    for det in results:
+        print(f"{det.source}: {len(det)} face(s)" + (f" ({det.note})" if det.note else ""))
+        for box, score in zip(det.boxes, det.scores):
+            print(f"  box {box[0]:.1f} {box[1]:.1f} {box[2]:.1f} {box[3]:.1f}  score {score:.3f}")
+        if det.truncated:
+            print(f"  warning: more faces than the capacity of {config.max_faces}; the lowest scores were dropped")
+    for source, message in errors:
+        print(f"error: {message}", file=sys.stderr)
+    failed_writes = 0
+    if args.json is not None:
+        payload = {"detector": args.detector, "min_score": args.min_score,
+                   "images": [d.to_json() for d in results],
+                   "errors": [{"source": s, "error": m} for s, m in errors]}
+        try:
+            tmp = args.json.with_name(args.json.name + ".partial")
+            tmp.write_text(json.dumps(payload, indent=2))
+            tmp.replace(args.json)
+        except OSError as exc:
+            print(f"error: could not write {args.json}: {exc}", file=sys.stderr)
+            failed_writes += 1
+    if args.draw is not None:
+        import cv2
+
+        try:
+            args.draw.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            print(f"error: cannot create {args.draw}: {exc}", file=sys.stderr)
+            return 1
+        for det in results:
+            image, _ = read_image(det.source)
+            target = args.draw / (Path(det.source).stem + ".jpg")
+            if not cv2.imwrite(str(target), draw_detections(image, det)):
+                print(f"error: could not write {target}", file=sys.stderr)
+                failed_writes += 1
+    return 1 if errors or failed_writes else 0
