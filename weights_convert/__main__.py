@@ -80,14 +80,17 @@ def main(argv: list[str] | None = None) -> int:
         p.add_argument("weights_dir", type=Path, help="weights directory; the model goes to WEIGHTS_DIR/NAME/")
         p.add_argument("--name", default=None, help=f"sub-directory name (default: {kind}, or the variant's name)")
     p = sub.add_parser("all", help="convert every recognised checkpoint found in a folder")
-    p.add_argument("folder", type=Path)
-    p.add_argument("weights_dir", type=Path)
+    p.add_argument("folder", type=Path, help="folder of checkpoints, e.g. ../shared/weights")
+    p.add_argument("weights_dir", type=Path, nargs="?", default=None,
+                   help="weights directory (default: $JAXFACE_WEIGHTS, else the per-user cache)")
     args = parser.parse_args(argv)
     if args.kind == "all":
         if not args.folder.is_dir():
             print(f"error: {args.folder} is not a folder", file=sys.stderr)
             return 2
-        return convert_folder(args.folder, args.weights_dir)
+        from jaxface.weights import default_weights_dir
+
+        return convert_folder(args.folder, args.weights_dir or default_weights_dir())
     try:
         target = convert_file(args.kind, args.checkpoint, args.weights_dir, args.name)
     except FileNotFoundError as exc:

@@ -1,0 +1,55 @@
+"""Helpers shared by the benchmarks: medians, peak memory, machine description, JSON output."""
+
+import json
+import os
+import platform
+import resource
+import statistics
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+# glibc malloc returns multi-MB buffers to the OS and faults them in again on every call on these VMs
+# (../shared/docs/ENGINEERING.md section 1); every contender in every benchmark runs with the same setting.
+MALLOC_ENV = {"MALLOC_MMAP_THRESHOLD_": "33554432", "MALLOC_TRIM_THRESHOLD_": "4294967296"}
+RESULTS = Path(__file__).resolve().parent / "results"
+
+
+def peak_rss_mb() -> float:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
+def median(xs):
+    return float(statistics.median(xs))
+
+
+def machine() -> dict:
+    import jax
+
+    return {
+        "cpu": platform.processor() or platform.machine(),
+        "cores": os.cpu_count(),
+        "load_avg_1m": os.getloadavg()[0],
+        "python": platform.python_version(),
+        "jax": jax.__version__,
+        "backend": jax.default_backend(),
+        "device": str(jax.devices()[0]),
+        "date": time.strftime("%Y-%m-%d %H:%M"),
+    }
+
+
+def run_worker(script: str, args: list[str]) -> dict:
+    """Run ``script --worker ARGS`` in a fresh process (own compile cache, own peak memory); returns its JSON."""
+    env = {**os.environ, **MALLOC_ENV}
+    out = subprocess.run([sys.executable, script, "--worker", *args], env=env, capture_output=True, text=True)
+    if out.returncode != 0:
+        raise RuntimeError(f"worker {args} failed:\n{out.stderr[-3000:]}")
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def write_results(name: str, payload: dict) -> Path:
+    RESULTS.mkdir(exist_ok=True)
+    path = RESULTS / f"{name}.json"
+    path.write_text(json.dumps(payload, indent=2))
+    return path
