@@ -182,6 +182,21 @@ def _act(kind: str, x, name: str):
     return jnp.maximum(x, 0.0)
 
 
+class PointwiseConv(nn.Module):
+    """1x1 convolution as a channel matmul (``einsum``), same params as :class:`Conv` (kernel (1, 1, in, out), bias).
+
+    On XLA:CPU a 1x1 ``lax.conv`` ran at about half the speed of the equivalent matmul inside this network.
+    """
+
+    features: int
+
+    @nn.compact
+    def __call__(self, x):
+        kernel = self.param("kernel", nn.initializers.lecun_normal(), (1, 1, x.shape[-1], self.features), x.dtype)
+        bias = self.param("bias", nn.initializers.zeros, (self.features,), x.dtype)
+        return jnp.einsum("nhwc,cd->nhwd", x, kernel[0, 0]) + bias
+
+
 class ConvBlock(nn.Module):
     """Conv (BN folded) followed by an optional activation; params ``conv/{kernel,bias}`` and ``prelu/alpha``.
 
@@ -200,6 +215,8 @@ class ConvBlock(nn.Module):
     def __call__(self, x):
         if self.depthwise:
             x = DepthwiseConv(self.kernel_size, self.stride, self.padding, name="conv")(x)
+        elif tuple(self.kernel_size) == (1, 1) and self.stride == 1 and self.padding == 0:
+            x = PointwiseConv(self.features, name="conv")(x)
         else:
             x = Conv(self.features, self.kernel_size, self.stride, self.padding, name="conv")(x)
         if self.activation is not None:

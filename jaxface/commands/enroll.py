@@ -1,0 +1,258 @@
+"""``jaxface enroll PEOPLE_DIR --gallery FILE``: enrol one sub-folder per person into a gallery file.
+
+Every photo must show exactly one face (``--multi-face largest`` takes the largest instead). What cannot be used is
+skipped and reported, and the rest is enrolled:
+
+* files directly in PEOPLE_DIR (not in a person's sub-folder), unreadable or non-image files, empty sub-folders;
+* photos with no face (at ``--min-score``) or with several faces;
+* a sub-folder whose name equals an earlier one ignoring case and surrounding spaces ('Obama' and 'obama '): the later
+  one is skipped (names compare case-insensitively in the gallery);
+* a photo whose content (sha256) is already enrolled for someone else; one already enrolled for the same person is
+  left as it is and counted, not reported as an error (re-running enrol on a folder only adds the new photos).
+
+An existing gallery is updated: new photos are added to the people it already has. A gallery made by another
+recogniser (variant, embedding size or weights) is refused with a message naming both.
+
+Exit status: 0 when at least one photo was enrolled (skips are reported as warnings on stderr) or when every photo
+was already enrolled; 1 when nothing could be enrolled; 2 for unusable arguments (missing folder, unusable or
+incompatible gallery, missing weights).
+"""
+
+import hashlib
+import json
+import sys
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from jaxface.commands.common import add_weights_argument, weights_dir
+
+IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".bmp", ".webp", ".tif", ".tiff", ".pgm", ".ppm")
+
+
+def add_parser(sub) -> None:
+    p = sub.add_parser("enroll", help="enrol people (one sub-folder of photos each) into a gallery file",
+                       description=__doc__.split("\n\n")[0])
+    p.add_argument("people_dir", type=Path, nargs="?", metavar="PEOPLE_DIR",
+                   help="folder with one sub-folder per person, named after the person, holding their photos")
+    p.add_argument("--gallery", type=Path, required=True, metavar="FILE",
+                   help="gallery file (SQLite); created if missing, updated otherwise")
+    add_weights_argument(p)
+    p.add_argument("--recognizer", default=None, metavar="NAME",
+                   help="converted recogniser in the weights directory (default: the gallery's own, else "
+                        "mobilefacenet)")
+    p.add_argument("--detector", default="retinaface", metavar="NAME", help="converted detector (default: retinaface)")
+    p.add_argument("--min-score", type=float, default=0.5, help="minimum face detection score, 0-1 (default: 0.5)")
+    p.add_argument("--multi-face", choices=("skip", "largest"), default="skip",
+                   help="photos with several faces: skip them (default) or enrol the largest face")
+    p.add_argument("--threshold", type=float, default=None,
+                   help="store this matching threshold (cosine) in the gallery (default: the variant's documented "
+                        "default, see docs)")
+    p.add_argument("--list", action="store_true", help="print the gallery's contents and exit (no PEOPLE_DIR)")
+    p.add_argument("--remove", metavar="NAME", action="append", default=[],
+                   help="remove a person and their photos from the gallery (repeatable; no PEOPLE_DIR needed)")
+    p.add_argument("--report", type=Path, default=None, metavar="OUT.json",
+                   help="also write what was enrolled and skipped as JSON")
+    p.set_defaults(run=run)
+
+
+@dataclass
+class EnrollReport:
+    enrolled: dict[str, list[str]] = field(default_factory=dict)  # name -> photo paths
+    skipped: list[tuple[str, str]] = field(default_factory=list)  # (path, reason)
+    already: list[tuple[str, str]] = field(default_factory=list)  # (path, person) enrolled by an earlier run
+    new_people: list[str] = field(default_factory=list)
+
+    def skip(self, path, reason: str) -> None:
+        self.skipped.append((str(path), reason))
+
+    @property
+    def num_enrolled(self) -> int:
+        return sum(len(v) for v in self.enrolled.values())
+
+    def to_json(self) -> dict:
+        return {"enrolled": self.enrolled, "new_people": self.new_people,
+                "skipped": [{"path": p, "reason": r} for p, r in self.skipped],
+                "already_enrolled": [{"path": p, "name": n} for p, n in self.already],
+                "num_enrolled": self.num_enrolled, "num_skipped": len(self.skipped)}
+
+
+def file_sha256(path: Path) -> str:
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+def person_folders(people_dir: Path, report: EnrollReport) -> list[tuple[str, Path, list[Path]]]:
+    """(name, folder, photo files) per usable person folder; everything else is reported as skipped."""
+    people = []
+    seen: dict[str, Path] = {}
+    for entry in sorted(people_dir.iterdir(), key=lambda p: p.name):
+        if entry.name.startswith("."):
+            continue
+        if not entry.is_dir():
+            report.skip(entry, "not inside a person's sub-folder (PEOPLE_DIR must hold one folder per person)")
+            continue
+        name = " ".join(entry.name.split())
+        key = name.casefold()
+        if not name:
+            report.skip(entry, "folder name is empty after trimming spaces")
+            continue
+        if key == "unknown":
+            report.skip(entry, "'unknown' is reserved for unmatched faces; rename the folder")
+            continue
+        if key in seen:
+            report.skip(entry, f"duplicate name: '{name}' is the same person as folder {seen[key]} (names compare "
+                               "case-insensitively); merge or rename the folders")
+            continue
+        seen[key] = entry
+        files = sorted(p for p in entry.rglob("*") if p.is_file() and not p.name.startswith("."))
+        if not files:
+            report.skip(entry, "empty folder: no photos")
+            continue
+        people.append((name, entry, files))
+    return people
+
+
+def _largest(boxes) -> int:
+    areas = (boxes[:, 2] - boxes[:, 0]) * (boxes[:, 3] - boxes[:, 1])
+    return int(areas.argmax())
+
+
+def enroll_folder(people_dir: Path, gallery, detector, recognizer, *, min_score: float = 0.5,
+                  multi_face: str = "skip", out=sys.stdout) -> EnrollReport:
+    """Enrol every usable photo of ``people_dir`` into ``gallery``; returns what was enrolled and skipped."""
+    import numpy as np
+
+    from jaxface.detector import ImageError, read_image
+
+    report = EnrollReport()
+    for name, folder, files in person_folders(people_dir, report):
+        stored = gallery.person_name(name)
+        images, sources, hashes = [], [], []
+        for path in files:
+            if path.suffix.lower() not in IMAGE_SUFFIXES:
+                report.skip(path, f"not an image file (expected one of {', '.join(IMAGE_SUFFIXES)})")
+                continue
+            try:
+                image, _ = read_image(path)
+            except (ImageError, OSError) as exc:
+                report.skip(path, f"unreadable: {exc}")
+                continue
+            digest = file_sha256(path)
+            owners = gallery.find_photo(digest)
+            if digest in hashes:
+                report.skip(path, f"same photo as {sources[hashes.index(digest)]} (identical content)")
+                continue
+            if owners:
+                who, src = owners[0]
+                if who.casefold() == name.casefold():
+                    report.already.append((str(path), who))
+                else:
+                    report.skip(path, f"the same photo is already enrolled as {who!r} (from {src})")
+                continue
+            images.append(image)
+            sources.append(path)
+            hashes.append(digest)
+        if not images:
+            if not any(p == str(f) for f in files for p, _ in report.already):
+                report.skip(folder, f"no usable photo for '{name}'")
+            continue
+        detections = detector.detect(images, [str(s) for s in sources], min_score=min_score)
+        crops, chosen = [], []
+        for image, path, digest, det in zip(images, sources, hashes, detections):
+            n = len(det)
+            if n == 0:
+                report.skip(path, f"no face found (detection score >= {min_score})")
+                continue
+            if n > 1 and multi_face == "skip":
+                report.skip(path, f"{n} faces found; a photo must show one face (or use --multi-face largest)")
+                continue
+            i = _largest(det.boxes) if n > 1 else 0
+            crops.append(recognizer.align_image(image, det.landmarks[i:i + 1])[0])
+            chosen.append((path, digest, det.boxes[i], float(det.scores[i])))
+        if not crops:
+            continue
+        embeddings = recognizer.embed_aligned(np.stack(crops))
+        added = []
+        for emb, (path, digest, box, score) in zip(embeddings, chosen):
+            if gallery.add_photo(name, emb, str(path), digest, box, score):
+                added.append(str(path))
+        if added:
+            report.enrolled.setdefault(stored or name, []).extend(added)
+            if stored is None:
+                report.new_people.append(name)
+    return report
+
+
+def print_gallery(gallery, out=sys.stdout) -> None:
+    info = gallery.summary()
+    print(f"gallery {info['path']}: {info['num_people']} people, {info['num_photos']} photos", file=out)
+    print(f"  recognizer {info.get('recognizer')} ({info.get('variant')}, {info.get('embedding_size')}-d), "
+          f"threshold {info['threshold_in_use']:.3f}, created {info.get('created_at')}", file=out)
+    for person in info["people"]:
+        print(f"  {person['name']}: {person['photos']} photo(s)", file=out)
+
+
+def run(args) -> int:
+    from jaxface.gallery import Gallery, GalleryError
+    from jaxface.recognizer import DEFAULT_RECOGNIZER, Recognizer
+    from jaxface.weights import WeightsError
+
+    if args.list or args.remove:
+        try:
+            gallery = Gallery.open(args.gallery)
+        except GalleryError as exc:
+            print(f"error: {exc}", file=sys.stderr)
+            return 2
+        with gallery:
+            for name in args.remove:
+                if gallery.person_name(name) is None:
+                    print(f"warning: no person named {name!r} in {args.gallery}", file=sys.stderr)
+                    continue
+                print(f"removed {name}: {gallery.remove_person(name)} photo(s)")
+            if args.list:
+                print_gallery(gallery)
+        if args.people_dir is None:
+            return 0
+    if args.people_dir is None:
+        print("error: PEOPLE_DIR is required (or use --list / --remove)", file=sys.stderr)
+        return 2
+    if not args.people_dir.is_dir():
+        print(f"error: {args.people_dir} is not a folder (expected one sub-folder of photos per person)",
+              file=sys.stderr)
+        return 2
+    if not 0.0 <= args.min_score <= 1.0:
+        print(f"error: --min-score must be in [0, 1], got {args.min_score}", file=sys.stderr)
+        return 2
+    try:
+        name = args.recognizer
+        if name is None and args.gallery.exists():
+            with Gallery.open(args.gallery) as existing:
+                name = existing.identity["recognizer"]
+        recognizer = Recognizer(weights_dir(args), name or DEFAULT_RECOGNIZER)
+        gallery = Gallery.open_or_create(args.gallery, recognizer.identity, args.threshold)
+        if args.threshold is not None:
+            gallery.set_threshold(args.threshold)
+        from jaxface.detector import DetectorConfig, FaceDetector
+
+        detector = FaceDetector(weights_dir(args), args.detector, DetectorConfig(min_score=args.min_score))
+    except (GalleryError, WeightsError, ValueError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    with gallery:
+        report = enroll_folder(args.people_dir, gallery, detector, recognizer, min_score=args.min_score,
+                               multi_face=args.multi_face)
+        for person, photos in report.enrolled.items():
+            tag = " (new)" if person in report.new_people else " (added to existing person)"
+            print(f"enrolled {person}: {len(photos)} photo(s){tag}")
+        for path, reason in report.skipped:
+            print(f"warning: skipped {path}: {reason}", file=sys.stderr)
+        if report.already:
+            print(f"{len(report.already)} photo(s) were already enrolled (unchanged)")
+        info = gallery.summary()
+        print(f"gallery {args.gallery}: {info['num_people']} people, {info['num_photos']} photos "
+              f"({report.num_enrolled} enrolled now, {len(report.skipped)} skipped)")
+    if args.report is not None:
+        args.report.write_text(json.dumps(report.to_json(), indent=2))
+    if report.num_enrolled == 0 and (report.skipped or not report.already):
+        print("error: nothing was enrolled", file=sys.stderr)
+        return 1
+    return 0

@@ -1,0 +1,389 @@
+"""A gallery of enrolled people: one SQLite file (Python's stdlib ``sqlite3``; no server) and cosine matching.
+
+File format (``format_version`` 1), three tables:
+
+* ``meta(key TEXT PRIMARY KEY, value TEXT)``: ``format_version``, ``recognizer`` (weights sub-directory name),
+  ``variant`` (e.g. ``foamliu-112x112-128d``), ``embedding_size``, ``weights_sha256`` (of the source checkpoint),
+  ``created_at``, ``jaxface_version`` and optionally ``threshold`` (a per-gallery matching threshold);
+* ``people(id INTEGER PRIMARY KEY, name TEXT UNIQUE COLLATE NOCASE, created_at TEXT)``: names compare
+  case-insensitively, so 'Obama' and 'obama' are the same person;
+* ``photos(id, person_id -> people.id, source TEXT, sha256 TEXT, embedding BLOB, box TEXT, det_score REAL,
+  added_at TEXT, UNIQUE(person_id, sha256))``: one row per enrolled photo; ``embedding`` holds D little-endian
+  float32 values (the L2-normalised embedding), ``box`` a JSON ``[x1, y1, x2, y2]`` in source pixels.
+
+Inspect one without jaxface: ``sqlite3 gallery.db 'select name, count(*) from people join photos on
+people.id = person_id group by name'``.
+
+Matching (:func:`match_embeddings`, pure and jittable): the similarity of a query to a person is the best cosine over
+all of that person's enrolled photos; the best person is returned, and a query whose best similarity is below the
+threshold is "unknown". A gallery refuses embeddings from another recogniser variant, embedding size or weights
+(:meth:`Gallery.check_compatible`), with a message naming both.
+"""
+
+import datetime
+import json
+import sqlite3
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+FORMAT_VERSION = 1
+UNKNOWN = "unknown"
+# Default cosine thresholds per variant, chosen from experiments/eval_recognition.py on ../shared/data/identities
+# (see docs/recognition.md and experiments/results/recognition_eval.json for the data behind them).
+DEFAULT_THRESHOLDS = {
+    "foamliu": 0.35,
+    "xiaoccer": 0.35,
+    "insightface": 0.35,
+}
+FALLBACK_THRESHOLD = 0.35
+
+
+class GalleryError(ValueError):
+    """A gallery file is unusable, or belongs to another recogniser."""
+
+
+def default_threshold(variant: str) -> float:
+    """The documented default threshold of a variant ('foamliu-112x112-128d' or 'foamliu')."""
+    return DEFAULT_THRESHOLDS.get(variant.split("-")[0], FALLBACK_THRESHOLD)
+
+
+def match_embeddings(queries, gallery, owners, threshold):
+    """Best enrolled person for each query (pure, jittable; numpy or jax arrays).
+
+    Args:
+        queries: (M, D) embeddings (normalised here).
+        gallery: (N, D) enrolled embeddings (normalised here), N >= 1.
+        owners: (N,) int person index of each enrolled embedding.
+        threshold: scalar cosine threshold.
+
+    Returns:
+        person (M,) int index of the best person (-1 when below threshold), similarity (M,) best cosine, known (M,)
+        bool.
+    """
+    import jax.numpy as jnp
+
+    q = queries / jnp.maximum(jnp.linalg.norm(queries, axis=-1, keepdims=True), 1e-12)
+    g = gallery / jnp.maximum(jnp.linalg.norm(gallery, axis=-1, keepdims=True), 1e-12)
+    sims = q @ g.T  # (M, N); max over photos == max over people of each person's best photo
+    best = jnp.argmax(sims, axis=1)
+    similarity = jnp.take_along_axis(sims, best[:, None], axis=1)[:, 0]
+    known = similarity >= threshold
+    person = jnp.where(known, jnp.asarray(owners)[best], -1)
+    return person, similarity, known
+
+
+@dataclass
+class MatchResult:
+    """Matches of M query embeddings: ``names[i]`` is a person's name or ``'unknown'``."""
+
+    names: list[str]
+    person_index: np.ndarray  # (M,) int, -1 for unknown
+    similarity: np.ndarray  # (M,) best cosine similarity, also for unknowns
+    known: np.ndarray  # (M,) bool
+    best_names: list[str]  # the closest person even when below the threshold ('' for an empty gallery)
+    threshold: float
+
+
+def _now() -> str:
+    return datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")
+
+
+_SCHEMA = """
+CREATE TABLE IF NOT EXISTS meta (key TEXT PRIMARY KEY, value TEXT NOT NULL);
+CREATE TABLE IF NOT EXISTS people (
+    id INTEGER PRIMARY KEY,
+    name TEXT NOT NULL UNIQUE COLLATE NOCASE,
+    created_at TEXT NOT NULL
+);
+CREATE TABLE IF NOT EXISTS photos (
+    id INTEGER PRIMARY KEY,
+    person_id INTEGER NOT NULL REFERENCES people(id) ON DELETE CASCADE,
+    source TEXT NOT NULL,
+    sha256 TEXT NOT NULL,
+    embedding BLOB NOT NULL,
+    box TEXT,
+    det_score REAL,
+    added_at TEXT NOT NULL,
+    UNIQUE (person_id, sha256)
+);
+"""
+IDENTITY_KEYS = ("recognizer", "variant", "embedding_size", "weights_sha256")
+
+
+class Gallery:
+    """One gallery file. Open with :meth:`open` (existing), :meth:`create` (new) or :meth:`open_or_create`.
+
+    >>> g = Gallery.open_or_create("people.db", recognizer.identity)      # doctest: +SKIP
+    >>> g.add_photo("obama", embedding, "photos/obama.jpg")               # doctest: +SKIP
+    >>> g.match(query_embeddings).names                                   # doctest: +SKIP
+    ['obama', 'unknown']
+    """
+
+    def __init__(self, path: str | Path, connection: sqlite3.Connection):
+        self.path = Path(path)
+        self._db = connection
+        self._db.execute("PRAGMA foreign_keys = ON")
+        self._cache = None
+
+    # ---- opening ----------------------------------------------------------------------------------------------
+    @classmethod
+    def create(cls, path: str | Path, identity: dict, threshold: float | None = None) -> "Gallery":
+        """A new gallery for the recogniser described by ``identity`` (:attr:`Recognizer.identity`)."""
+        path = Path(path)
+        if path.exists():
+            raise GalleryError(f"{path} already exists; open it with Gallery.open")
+        missing = [k for k in IDENTITY_KEYS if k not in identity]
+        if missing:
+            raise GalleryError(f"recogniser identity lacks {missing}; expected keys {list(IDENTITY_KEYS)}")
+        if path.parent and not path.parent.exists():
+            raise GalleryError(f"folder {path.parent} does not exist")
+        from jaxface import __version__
+
+        db = sqlite3.connect(path)
+        with db:
+            db.executescript(_SCHEMA)
+            rows = {
+                "format_version": str(FORMAT_VERSION),
+                "recognizer": str(identity["recognizer"]),
+                "variant": str(identity["variant"]),
+                "embedding_size": str(int(identity["embedding_size"])),
+                "weights_sha256": str(identity.get("weights_sha256", "")),
+                "created_at": _now(),
+                "jaxface_version": __version__,
+            }
+            if threshold is not None:
+                rows["threshold"] = repr(float(threshold))
+            db.executemany("INSERT INTO meta(key, value) VALUES (?, ?)", rows.items())
+        return cls(path, db)
+
+    @classmethod
+    def open(cls, path: str | Path, identity: dict | None = None) -> "Gallery":
+        """An existing gallery; with ``identity`` it must have been made by the same recogniser (else GalleryError
+        naming both)."""
+        path = Path(path)
+        if not path.is_file():
+            raise GalleryError(f"gallery {path} does not exist (create it with `jaxface enroll PEOPLE_DIR --gallery "
+                               f"{path}`)")
+        try:
+            db = sqlite3.connect(f"file:{path}?mode=rw", uri=True)
+            tables = {r[0] for r in db.execute("SELECT name FROM sqlite_master WHERE type = 'table'")}
+        except sqlite3.DatabaseError as exc:
+            raise GalleryError(f"{path} is not a jaxface gallery (not an SQLite database: {exc})") from exc
+        if not {"meta", "people", "photos"} <= tables:
+            db.close()
+            raise GalleryError(f"{path} is not a jaxface gallery: expected tables meta, people, photos; found "
+                               f"{sorted(tables) or 'none'}")
+        gallery = cls(path, db)
+        version = gallery.meta.get("format_version")
+        if version != str(FORMAT_VERSION):
+            db.close()
+            raise GalleryError(f"{path}: gallery format version {version}, this jaxface reads {FORMAT_VERSION}")
+        if identity is not None:
+            gallery.check_compatible(identity)
+        return gallery
+
+    @classmethod
+    def open_or_create(cls, path: str | Path, identity: dict, threshold: float | None = None) -> "Gallery":
+        return cls.open(path, identity) if Path(path).exists() else cls.create(path, identity, threshold)
+
+    def close(self) -> None:
+        self._db.close()
+
+    def __enter__(self) -> "Gallery":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    # ---- metadata ---------------------------------------------------------------------------------------------
+    @property
+    def meta(self) -> dict[str, str]:
+        return dict(self._db.execute("SELECT key, value FROM meta"))
+
+    @property
+    def identity(self) -> dict:
+        meta = self.meta
+        return {
+            "recognizer": meta.get("recognizer", "?"),
+            "variant": meta.get("variant", "?"),
+            "embedding_size": int(meta.get("embedding_size", "0")),
+            "weights_sha256": meta.get("weights_sha256", ""),
+        }
+
+    @property
+    def embedding_size(self) -> int:
+        return self.identity["embedding_size"]
+
+    @property
+    def threshold(self) -> float:
+        """The gallery's own threshold if one was stored, else the variant's documented default."""
+        meta = self.meta
+        if "threshold" in meta:
+            return float(meta["threshold"])
+        return default_threshold(meta.get("variant", ""))
+
+    def set_threshold(self, threshold: float | None) -> None:
+        with self._db:
+            if threshold is None:
+                self._db.execute("DELETE FROM meta WHERE key = 'threshold'")
+            else:
+                self._db.execute("INSERT OR REPLACE INTO meta(key, value) VALUES ('threshold', ?)",
+                                 (repr(float(threshold)),))
+
+    def check_compatible(self, identity: dict) -> None:
+        """Raise GalleryError unless ``identity`` has this gallery's variant, embedding size and weights."""
+        mine = self.identity
+
+        def describe(d):
+            sha = str(d.get("weights_sha256", ""))[:12] or "?"
+            return (f"recogniser {d.get('recognizer')!r}, variant {d.get('variant')}, "
+                    f"{d.get('embedding_size')}-d embeddings, weights sha256 {sha}")
+
+        problems = []
+        if str(identity.get("variant")) != mine["variant"]:
+            problems.append("model variant")
+        if int(identity.get("embedding_size", -1)) != mine["embedding_size"]:
+            problems.append("embedding size")
+        theirs_sha = str(identity.get("weights_sha256", ""))
+        if theirs_sha and mine["weights_sha256"] and theirs_sha != mine["weights_sha256"]:
+            problems.append("weights")
+        if problems:
+            raise GalleryError(
+                f"gallery {self.path} was made with {describe(mine)}; the current recogniser is {describe(identity)}"
+                f" ({' and '.join(problems)} differ). Embeddings of different models cannot be compared: use "
+                f"--recognizer {mine['recognizer']} with this gallery, or enrol into a new gallery file."
+            )
+
+    # ---- contents ---------------------------------------------------------------------------------------------
+    def _person_id(self, name: str, create: bool) -> int | None:
+        row = self._db.execute("SELECT id FROM people WHERE name = ?", (name,)).fetchone()
+        if row is not None:
+            return int(row[0])
+        if not create:
+            return None
+        cur = self._db.execute("INSERT INTO people(name, created_at) VALUES (?, ?)", (name, _now()))
+        return int(cur.lastrowid)
+
+    def person_name(self, name: str) -> str | None:
+        """The stored spelling of ``name`` (names compare case-insensitively), or None."""
+        row = self._db.execute("SELECT name FROM people WHERE name = ?", (name,)).fetchone()
+        return None if row is None else row[0]
+
+    def find_photo(self, sha256: str) -> list[tuple[str, str]]:
+        """(person name, source) of every enrolled photo with this content hash."""
+        return list(self._db.execute(
+            "SELECT people.name, photos.source FROM photos JOIN people ON people.id = photos.person_id "
+            "WHERE photos.sha256 = ?", (sha256,)))
+
+    def add_photo(self, name: str, embedding, source: str, sha256: str = "", box=None,
+                  det_score: float | None = None) -> bool:
+        """Enrol one embedding (D,) of ``name``; False (nothing written) when that photo (same sha256) is already
+        enrolled for this person."""
+        name = name.strip()
+        if not name:
+            raise GalleryError("person name is empty")
+        if name.lower() == UNKNOWN:
+            raise GalleryError(f"{UNKNOWN!r} is reserved for faces below the threshold; rename that person")
+        emb = np.asarray(embedding, np.float32).reshape(-1)
+        if emb.shape[0] != self.embedding_size:
+            raise GalleryError(f"embedding has {emb.shape[0]} values, this gallery holds {self.embedding_size}-d "
+                               f"embeddings ({self.identity['variant']})")
+        if not np.all(np.isfinite(emb)):
+            raise GalleryError(f"embedding of {source} is not finite")
+        emb = emb / max(float(np.linalg.norm(emb)), 1e-12)
+        with self._db:
+            pid = self._person_id(name, create=True)
+            try:
+                self._db.execute(
+                    "INSERT INTO photos(person_id, source, sha256, embedding, box, det_score, added_at) "
+                    "VALUES (?, ?, ?, ?, ?, ?, ?)",
+                    (pid, str(source), sha256 or f"source:{source}", emb.astype("<f4").tobytes(),
+                     None if box is None else json.dumps([round(float(v), 2) for v in box]),
+                     None if det_score is None else float(det_score), _now()),
+                )
+            except sqlite3.IntegrityError:
+                return False
+        self._cache = None
+        return True
+
+    def remove_person(self, name: str) -> int:
+        """Delete a person and all their photos; the number of photos removed (0 if unknown name)."""
+        with self._db:
+            pid = self._person_id(name, create=False)
+            if pid is None:
+                return 0
+            n = self._db.execute("SELECT COUNT(*) FROM photos WHERE person_id = ?", (pid,)).fetchone()[0]
+            self._db.execute("DELETE FROM photos WHERE person_id = ?", (pid,))
+            self._db.execute("DELETE FROM people WHERE id = ?", (pid,))
+        self._cache = None
+        return int(n)
+
+    def people(self) -> list[tuple[str, int]]:
+        """(name, number of photos) for every person, by name."""
+        return [(r[0], int(r[1])) for r in self._db.execute(
+            "SELECT people.name, COUNT(photos.id) FROM people LEFT JOIN photos ON photos.person_id = people.id "
+            "GROUP BY people.id ORDER BY people.name COLLATE NOCASE")]
+
+    def photos(self, name: str | None = None) -> list[dict]:
+        """Every enrolled photo (optionally of one person): name, source, sha256, box, det_score, added_at."""
+        query = ("SELECT people.name, source, sha256, box, det_score, added_at FROM photos JOIN people ON "
+                 "people.id = photos.person_id")
+        args: tuple = ()
+        if name is not None:
+            query += " WHERE people.name = ?"
+            args = (name,)
+        rows = self._db.execute(query + " ORDER BY people.name COLLATE NOCASE, photos.id", args)
+        return [{"name": r[0], "source": r[1], "sha256": r[2], "box": json.loads(r[3]) if r[3] else None,
+                 "det_score": r[4], "added_at": r[5]} for r in rows]
+
+    def embeddings(self) -> tuple[np.ndarray, np.ndarray, list[str]]:
+        """All enrolled embeddings (N, D) float32, their owner index (N,) into ``names``, and the names."""
+        if self._cache is None:
+            people = list(self._db.execute("SELECT id, name FROM people ORDER BY id"))
+            index = {pid: i for i, (pid, _) in enumerate(people)}
+            rows = list(self._db.execute("SELECT person_id, embedding FROM photos ORDER BY id"))
+            d = self.embedding_size
+            emb = np.zeros((len(rows), d), np.float32)
+            owners = np.zeros((len(rows),), np.int32)
+            for i, (pid, blob) in enumerate(rows):
+                vec = np.frombuffer(blob, "<f4")
+                if vec.shape[0] != d:
+                    raise GalleryError(f"{self.path}: a stored embedding has {vec.shape[0]} values, expected {d}")
+                emb[i] = vec
+                owners[i] = index[pid]
+            self._cache = (emb, owners, [name for _, name in people])
+        return self._cache
+
+    def match(self, embeddings, threshold: float | None = None) -> MatchResult:
+        """Match (M, D) embeddings: best person by best cosine over their photos, 'unknown' below ``threshold``
+        (default: :attr:`threshold`)."""
+        threshold = self.threshold if threshold is None else float(threshold)
+        queries = np.asarray(embeddings, np.float32).reshape(-1, self.embedding_size) if np.size(embeddings) else \
+            np.zeros((0, self.embedding_size), np.float32)
+        m = queries.shape[0]
+        emb, owners, names = self.embeddings()
+        if m == 0 or emb.shape[0] == 0:
+            return MatchResult([UNKNOWN] * m, np.full((m,), -1, np.int32), np.full((m,), -1.0, np.float32),
+                               np.zeros((m,), bool), [""] * m, threshold)
+        # Host-side numpy (the same maths as the jittable match_embeddings): galleries are small.
+        q = queries / np.maximum(np.linalg.norm(queries, axis=1, keepdims=True), 1e-12)
+        sims = q @ emb.T
+        best = np.argmax(sims, axis=1)
+        similarity = sims[np.arange(m), best]
+        known = similarity >= threshold
+        owner = owners[best]
+        person = np.where(known, owner, -1).astype(np.int32)
+        return MatchResult(
+            names=[names[p] if p >= 0 else UNKNOWN for p in person],
+            person_index=person, similarity=similarity.astype(np.float32), known=known,
+            best_names=[names[o] for o in owner], threshold=threshold,
+        )
+
+    def summary(self) -> dict:
+        """Everything needed to inspect the gallery: metadata, people with photo counts, totals."""
+        people = self.people()
+        return {"path": str(self.path), **self.meta, "threshold_in_use": self.threshold,
+                "people": [{"name": n, "photos": c} for n, c in people],
+                "num_people": len(people), "num_photos": sum(c for _, c in people)}
