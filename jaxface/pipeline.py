@@ -1,0 +1,298 @@
+"""The multi-camera job: detection, tracking and identity on tracks, one frame of every camera per step.
+
+Layers:
+
+* pure, jitted: :func:`detect_track_step` (uint8 frames of all cameras -> RetinaFace -> SORT step, one compiled
+  function) and :func:`predict_track_step` (Kalman prediction only, for ``detect_every > 1``); the recogniser's
+  ``embed_faces`` aligns and embeds the faces that need recognition, gathered to a few bucket sizes;
+* host side: :class:`TrackIdentities` keeps the identity evidence per track (similarity summed per name), and
+  :class:`FacePipeline` orders the calls, feeds the frames and hands the rows to the writers in ``jaxface.outputs``.
+
+Identity on tracks, as the framework does it: a track is recognised when it is born, all live tracks are recognised
+again every ``recognize_every`` frames, and in between the identity is read from the track.
+"""
+
+import time
+from collections import defaultdict
+from dataclasses import asdict, dataclass, field
+from functools import partial
+from pathlib import Path
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import tracking
+from jaxface.detector import FaceDetections, FaceDetector, DetectorConfig, detect_faces, letterbox, round_up
+from jaxface.recognizer import Recognizer, bucket_size
+
+UNKNOWN = "unknown"
+EMBED_BUCKETS = (1, 2, 4, 8, 16, 32, 64)
+
+
+@dataclass(frozen=True)
+class PipelineConfig:
+    """Settings of the multi-camera job (validated here, never inside jit)."""
+
+    recognize_every: int = 5  # the framework's full re-recognition period, in frames
+    detect_every: int = 1  # run the detector every N frames; Kalman prediction carries tracks in between
+    min_face_score: float = 0.5
+    nms_iou: float = 0.4
+    max_faces: int = 32  # per camera and frame
+    max_tracks: int = 64  # per camera
+    max_age: int = 1  # SORT defaults (Bewley et al. 2016)
+    min_hits: int = 3
+    iou_threshold: float = 0.3
+    threshold: float | None = None  # gallery similarity threshold; None: the gallery's own
+    retry_unknown: bool = False  # also recognise, on every frame, tracks that are still unknown
+    scale: float = 1.0  # resize camera frames by this factor before processing (outputs stay in input pixels)
+
+    def __post_init__(self):
+        for name in ("recognize_every", "detect_every", "max_faces", "max_tracks", "min_hits"):
+            value = getattr(self, name)
+            if not isinstance(value, int) or value < 1:
+                raise ValueError(f"{name} must be an integer >= 1, got {value!r}")
+        if not isinstance(self.max_age, int) or self.max_age < 0:
+            raise ValueError(f"max_age must be an integer >= 0, got {self.max_age!r}")
+        if not 0.0 <= self.min_face_score <= 1.0:
+            raise ValueError(f"min_face_score must be in [0, 1], got {self.min_face_score}")
+        if not 0.0 < self.iou_threshold < 1.0:
+            raise ValueError(f"iou_threshold must be in (0, 1), got {self.iou_threshold}")
+        if self.threshold is not None and not -1.0 <= self.threshold <= 1.0:
+            raise ValueError(f"threshold must be a cosine similarity in [-1, 1], got {self.threshold}")
+        if not 0.05 <= self.scale <= 4.0:
+            raise ValueError(f"scale must be in [0.05, 4], got {self.scale}")
+
+    def sort_config(self) -> tracking.SortConfig:
+        return tracking.SortConfig(max_age=self.max_age, min_hits=self.min_hits, iou_threshold=self.iou_threshold,
+                                   max_tracks=self.max_tracks, max_detections=self.max_faces)
+
+    def detector_config(self) -> DetectorConfig:
+        return DetectorConfig(min_score=self.min_face_score, nms_iou=self.nms_iou,
+                              pre_nms_topk=max(256, 4 * self.max_faces), max_faces=self.max_faces)
+
+
+class StepOutputs(NamedTuple):
+    detections: FaceDetections  # (C, K, ...)
+    tracks: tracking.TrackOutputs  # (C, T)
+
+
+@partial(jax.jit, static_argnames=("model_config", "sort_config", "pre_nms_topk", "max_faces"))
+def detect_track_step(det_params, frames_uint8, image_hw, camera_valid, min_score, nms_iou, sort_state, *,
+                      model_config, sort_config, pre_nms_topk, max_faces):
+    """One frame of every camera: detect faces, then advance every camera's tracker (pure).
+
+    Args:
+        frames_uint8: (C, H, W, 3) uint8 BGR canvases; image_hw (C, 2) real sizes; camera_valid (C,) bool (a camera
+            that has ended or whose frame was unreadable gets no detections this step).
+    """
+    det = detect_faces(det_params, frames_uint8, image_hw, min_score, nms_iou, model_config=model_config,
+                       pre_nms_topk=pre_nms_topk, max_faces=max_faces)
+    det = det._replace(valid=det.valid & camera_valid[:, None])
+    sort_state, tracks = tracking.step(sort_config, sort_state, det.boxes, det.scores, det.valid)
+    return sort_state, StepOutputs(det, tracks)
+
+
+@partial(jax.jit, static_argnames=("sort_config",))
+def predict_track_step(sort_state, *, sort_config):
+    return tracking.predict_step(sort_config, sort_state)
+
+
+@dataclass
+class TrackEvidence:
+    votes: dict = field(default_factory=lambda: defaultdict(float))  # name -> summed similarity
+    counts: dict = field(default_factory=lambda: defaultdict(int))  # name -> recognitions
+    recognitions: int = 0
+    last_similarity: float = -1.0
+
+
+class TrackIdentities:
+    """Identity evidence per (camera, track id): the similarity of every confident recognition is summed per name,
+    and the track's name is the one with the largest sum, so one bad frame cannot flip it; recognitions below the
+    gallery threshold count as seen but add no vote, and a track with no vote is 'unknown'."""
+
+    def __init__(self):
+        self.tracks: dict[tuple[int, int], TrackEvidence] = {}
+
+    def add(self, camera: int, track_id: int, name: str, similarity: float, known: bool) -> None:
+        ev = self.tracks.setdefault((camera, track_id), TrackEvidence())
+        ev.recognitions += 1
+        ev.last_similarity = float(similarity)
+        if known:
+            ev.votes[name] += float(similarity)
+            ev.counts[name] += 1
+
+    def identity(self, camera: int, track_id: int) -> tuple[str, float]:
+        """(name, mean similarity of its votes) or ('unknown', last similarity)."""
+        ev = self.tracks.get((camera, track_id))
+        if ev is None:
+            return UNKNOWN, -1.0
+        if not ev.votes:
+            return UNKNOWN, ev.last_similarity
+        name = max(ev.votes, key=ev.votes.get)
+        return name, ev.votes[name] / ev.counts[name]
+
+    def has(self, camera: int, track_id: int) -> bool:
+        return (camera, track_id) in self.tracks
+
+    def is_known(self, camera: int, track_id: int) -> bool:
+        ev = self.tracks.get((camera, track_id))
+        return bool(ev and ev.votes)
+
+    def forget_dead(self, camera: int, alive_ids: set[int]) -> None:
+        """Drop the evidence of tracks that no longer exist (keeps memory flat over long footage)."""
+        for key in [k for k in self.tracks if k[0] == camera and k[1] not in alive_ids]:
+            del self.tracks[key]
+
+    def to_json(self) -> dict:
+        return {f"{c}:{t}": {"votes": dict(e.votes), "counts": dict(e.counts), "recognitions": e.recognitions,
+                             "last_similarity": e.last_similarity} for (c, t), e in self.tracks.items()}
+
+    @classmethod
+    def from_json(cls, data: dict) -> "TrackIdentities":
+        out = cls()
+        for key, e in data.items():
+            c, t = (int(v) for v in key.split(":"))
+            ev = TrackEvidence(recognitions=e["recognitions"], last_similarity=e["last_similarity"])
+            ev.votes.update(e["votes"])
+            ev.counts.update(e["counts"])
+            out.tracks[(c, t)] = ev
+        return out
+
+
+@dataclass
+class TrackRow:
+    """One reported face of one camera on one frame (pixels of the input frames)."""
+
+    frame: int  # 1-based frame number of the camera
+    track_id: int  # per camera, 1-based
+    box_xyxy: tuple[float, float, float, float]
+    score: float  # detection score; -1 on frames where the box is a Kalman prediction only
+    identity: str
+    similarity: float
+    landmarks: np.ndarray | None = None  # (5, 2), when the row came from a detection
+
+
+class FacePipeline:
+    """Detector, recogniser, gallery and tracker, loaded once and compiled once for a camera layout.
+
+    >>> pipe = FacePipeline(gallery="people.db")                      # doctest: +SKIP
+    >>> rows = pipe.process([frames_cam0, frames_cam1])                # doctest: +SKIP
+    >>> pipe.run(["cam0.mp4", "cam1/"], "out/")                        # doctest: +SKIP
+    """
+
+    def __init__(self, gallery=None, weights: str | Path | None = None, recognizer: str = "mobilefacenet",
+                 detector: str = "retinaface", config: PipelineConfig = PipelineConfig()):
+        from jaxface.gallery import Gallery
+
+        self.config = config
+        self.detector = FaceDetector(weights, detector, config.detector_config())
+        self.recognizer = Recognizer(weights, recognizer)
+        if gallery is None or isinstance(gallery, Gallery):
+            self.gallery = gallery
+        else:
+            self.gallery = Gallery.open(gallery, self.recognizer.identity)
+        if self.gallery is not None:
+            self.gallery.check_compatible(self.recognizer.identity)
+        self.threshold = config.threshold if config.threshold is not None else (
+            self.gallery.threshold if self.gallery is not None else 1.0)
+        self.sort_config = config.sort_config()
+        self.timings = defaultdict(float)
+
+    # ---- the compiled pieces ------------------------------------------------------------------------------------
+    def _detect_track(self, frames, sizes, cam_valid, state):
+        dc = self.detector.config
+        return detect_track_step(
+            self.detector.params, frames, sizes, cam_valid, jnp.float32(dc.min_score), jnp.float32(dc.nms_iou), state,
+            model_config=self.detector.model_config, sort_config=self.sort_config, pre_nms_topk=dc.pre_nms_topk,
+            max_faces=dc.max_faces)
+
+    def _embed(self, frames_device, landmarks, valid) -> np.ndarray:
+        return np.asarray(self.recognizer._embed_faces(self.recognizer.params, frames_device, jnp.asarray(landmarks),
+                                                       jnp.asarray(valid)))
+
+    def init_state(self, num_cameras: int):
+        return tracking.init_state(self.sort_config, num_cameras)
+
+    # ---- one step on the host ------------------------------------------------------------------------------------
+    def recognise(self, frames_device, step_index: int, tracks, detections, identities: TrackIdentities,
+                  camera_valid: np.ndarray, detector_ran: bool) -> int:
+        """Embed and match the faces whose tracks need recognition on this step; returns how many were embedded."""
+        if not detector_ran or self.gallery is None:
+            return 0
+        full = step_index % self.config.recognize_every == 0
+        num_cams = tracks.ids.shape[0]
+        wanted: list[list[tuple[int, int]]] = [[] for _ in range(num_cams)]  # per camera (slot, det index)
+        for c in range(num_cams):
+            if not camera_valid[c]:
+                continue
+            for slot in np.nonzero(tracks.alive[c] & (tracks.det_index[c] >= 0))[0]:
+                tid = int(tracks.ids[c, slot])
+                if full or tracks.is_new[c, slot] or not identities.has(c, tid) or (
+                        self.config.retry_unknown and not identities.is_known(c, tid)):
+                    wanted[c].append((int(slot), int(tracks.det_index[c, slot])))
+        most = max((len(w) for w in wanted), default=0)
+        if most == 0:
+            return 0
+        width = bucket_size(most, EMBED_BUCKETS)
+        lmk = np.zeros((num_cams, width, 5, 2), np.float32)
+        valid = np.zeros((num_cams, width), bool)
+        for c, items in enumerate(wanted):
+            for j, (_, d) in enumerate(items[:width]):
+                lmk[c, j] = detections.landmarks[c, d]
+                valid[c, j] = True
+        t0 = time.perf_counter()
+        emb = self._embed(frames_device, lmk, valid)
+        self.timings["embed_s"] += time.perf_counter() - t0
+        flat = [(c, j, slot) for c, items in enumerate(wanted) for j, (slot, _) in enumerate(items[:width])]
+        result = self.gallery.match(np.stack([emb[c, j] for c, j, _ in flat]), self.threshold)
+        for (c, j, slot), name, sim, known in zip(flat, result.names, result.similarity, result.known):
+            identities.add(c, int(tracks.ids[c, slot]), name, float(sim), bool(known))
+        return len(flat)
+
+    def rows_for_step(self, tracks, detections, identities: TrackIdentities, frame_numbers, camera_valid,
+                      scale_back: np.ndarray) -> list[list[TrackRow]]:
+        """The reported rows of every camera for this step (boxes mapped back to input pixels)."""
+        out = []
+        for c in range(tracks.ids.shape[0]):
+            rows = []
+            if camera_valid[c]:
+                for slot in np.nonzero(tracks.reported[c] & tracks.alive[c])[0]:
+                    tid = int(tracks.ids[c, slot])
+                    name, sim = identities.identity(c, tid)
+                    d = int(tracks.det_index[c, slot])
+                    box = tuple(float(v) for v in tracks.boxes_xyxy[c, slot] * scale_back[c])
+                    score = float(detections.scores[c, d]) if (detections is not None and d >= 0) else -1.0
+                    lmk = detections.landmarks[c, d] * scale_back[c][:2] if (detections is not None and d >= 0) else None
+                    rows.append(TrackRow(int(frame_numbers[c]), tid, box, score, name, sim, lmk))
+            out.append(rows)
+            identities.forget_dead(c, {int(i) for i in tracks.ids[c][tracks.alive[c]]})
+        return out
+
+    # ---- the whole job ------------------------------------------------------------------------------------------
+    def process(self, cameras: list, fps: float = 25.0) -> list[list[TrackRow]]:
+        """Run the job on in-memory footage: ``cameras`` is a list of (F, H, W, 3) uint8 BGR arrays (or lists of
+        frames, or paths). Returns every reported row of every camera."""
+        from jaxface.runner import MemorySink, run_job
+
+        sink = MemorySink()
+        run_job(self, cameras, sink, names=[f"camera{i}" for i in range(len(cameras))], fps=fps, progress=False)
+        return sink.rows
+
+    def run(self, inputs: list, out_dir: str | Path, **kwargs):
+        """Run the job on files and write the outputs (see ``jaxface.runner.run_to_directory``)."""
+        from jaxface.runner import run_to_directory
+
+        return run_to_directory(self, inputs, out_dir, **kwargs)
+
+
+def pipeline_metadata(pipe: FacePipeline) -> dict:
+    return {
+        "config": asdict(pipe.config),
+        "threshold": pipe.threshold,
+        "detector": {"name": pipe.detector.meta.get("name"), "source": pipe.detector.meta.get("source_checkpoint"),
+                     "sha256": pipe.detector.meta.get("source_sha256")},
+        "recognizer": pipe.recognizer.identity,
+        "gallery": None if pipe.gallery is None else str(pipe.gallery.path),
+    }
