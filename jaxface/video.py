@@ -86,7 +86,7 @@ class FrameFolderSource(FrameSource):
     def __init__(self, path: Path, name: str, fps: float | None = None):
         if not path.is_dir():
             raise SourceError(f"{path}: not a folder")
-        files = sorted(p for p in path.iterdir() if p.is_file() and p.suffix.lower() in FRAME_SUFFIXES)
+        files = sorted((p for p in path.iterdir() if p.is_file() and p.suffix.lower() in FRAME_SUFFIXES), key=natural_key)
         if not files:
             raise SourceError(f"{path}: folder holds no frames ({', '.join(FRAME_SUFFIXES)})")
         self.files = files
@@ -128,6 +128,13 @@ class ArraySource(FrameSource):
                 yield index, None, f"{self.info.name}: frame {index + 1} is {frame.shape} {frame.dtype}, expected (H, W, 3) uint8"
             else:
                 yield index, frame, None
+
+
+def natural_key(path: Path):
+    """Name order with digit runs compared as numbers ('0.47.jpg' before '0.100.jpg', as frame folders mean it)."""
+    import re
+
+    return [(0, int(t), "") if t.isdigit() else (1, 0, t) for t in re.split(r"(\d+)", path.name)]
 
 
 def _imread(path: Path):
