@@ -17,6 +17,7 @@ convolution or linear layer. All missing keys, unused keys and shape mismatches 
 
 from dataclasses import dataclass
 
+import jax
 import numpy as np
 
 from jaxface.models.mobilefacenet import MobileFaceNetConfig
@@ -208,13 +209,35 @@ def _set(tree: dict, path: str, leaf: str, value: np.ndarray) -> None:
     node[leaf] = value
 
 
-def apply_table(rules: list, reader: StateDictReader) -> dict:
-    """Run every rule against the reader (which records missing keys and shape mismatches); the nested params."""
+def _torch_shape(flax_shape: tuple, kind: str) -> tuple:
+    """The torch shape that converts to ``flax_shape``: conv HWIO -> OIHW, dense (in, out) -> (out, in)."""
+    if kind == "conv":
+        kh, kw, i, o = flax_shape
+        return (o, i, kh, kw)
+    return tuple(reversed(flax_shape))
+
+
+def apply_table(rules: list, reader: StateDictReader, expected: dict | None = None) -> dict:
+    """Run every rule against the reader (which records missing keys and shape mismatches); the nested params.
+
+    ``expected`` ('/'-joined Flax path -> shape, from ``eval_shape``) lets every wrong-shaped weight be reported
+    together with the missing and unused keys, in torch's layout.
+    """
     params: dict = {}
+    expected = expected or {}
+
+    def shape_ok(rule, value, kind) -> bool:
+        want = expected.get(f"{rule.path}/kernel")
+        if want is None or tuple(value.shape) == tuple(want):
+            return True
+        got = _torch_shape(tuple(value.shape), kind)
+        reader.missing.append(f"{rule.weight} (shape {got}, expected {_torch_shape(tuple(want), kind)})")
+        return False
+
     for rule in rules:
         if isinstance(rule, ConvRule):
             kernel, bias = fold_bn(reader, rule.weight, rule.bn, rule.out_channels, conv_bias_key=rule.conv_bias)
-            if kernel is not None:
+            if kernel is not None and shape_ok(rule, kernel, "conv"):
                 _set(params, rule.path, "kernel", kernel)
                 _set(params, rule.path, "bias", bias)
         elif isinstance(rule, PReLURule):
@@ -236,6 +259,8 @@ def apply_table(rules: list, reader: StateDictReader) -> dict:
                 )
                 continue
             bias = (b if b is not None else 0.0) * scale + shift
+            if not shape_ok(rule, w.T, "dense"):
+                continue
             _set(params, rule.path, "kernel", (w * scale[:, None]).T)
             _set(params, rule.path, "bias", np.asarray(bias))
         else:  # pragma: no cover - table construction bug
@@ -287,8 +312,13 @@ def convert(obj, source: str, *, verify_forward: bool = True):
         )
     cfg = infer_config(state, layout)
     reader = StateDictReader(state, source)
-    params = apply_table(build_table(layout, cfg), reader)
-    check_tree(source, f"MobileFaceNet/{layout} ({cfg.name})", params, reader, expected_shapes(cfg))
+    shapes = expected_shapes(cfg)
+    flat_shapes = {
+        "/".join(str(getattr(k, "key", k)) for k in path): tuple(leaf.shape)
+        for path, leaf in jax.tree_util.tree_flatten_with_path(shapes)[0]
+    }
+    params = apply_table(build_table(layout, cfg), reader, flat_shapes)
+    check_tree(source, f"MobileFaceNet/{layout} ({cfg.name})", params, reader, shapes)
     params = to_float32(params)
     if verify_forward:
         check_finite(params, cfg, source)
