@@ -99,6 +99,12 @@ def detect_landmarks(params, frames_uint8, boxes_xyxy, valid, *, config: PFLDCon
                           jnp.where(ok, quality, 0.0), ok)
 
 
+@functools.lru_cache(maxsize=None)
+def compiled_detect(config: PFLDConfig):
+    """:func:`detect_landmarks` jitted for one config, shared by every LandmarkDetector of that config."""
+    return jax.jit(functools.partial(detect_landmarks, config=config))
+
+
 class LandmarkDetector:
     """Converted PFLD loaded from ``weights_dir/name``; compiled once per (C, H, W, K).
 
@@ -117,7 +123,7 @@ class LandmarkDetector:
         self.meta = meta
         self.config = PFLDConfig.from_dict(meta["config"])
         self.params = jax.tree_util.tree_map(jnp.asarray, params)
-        self._detect = jax.jit(functools.partial(detect_landmarks, config=self.config))
+        self._detect = compiled_detect(self.config)
 
     def detect(self, frames_bgr, boxes_xyxy, valid) -> LandmarkResult:
         """(C, H, W, 3) uint8, (C, K, 4), (C, K) -> LandmarkResult of numpy arrays."""

@@ -25,6 +25,8 @@ from jaxface.ops.align import align_faces, template_for
 DEFAULT_RECOGNIZER = "mobilefacenet"
 # Face-count buckets of Recognizer.embed_aligned (more faces go in chunks of the largest bucket).
 BATCH_BUCKETS = (1, 8, 32, 128)
+# Command-line tools skip the 1-face bucket: one compile fewer matters more there than 7 padded faces (~0.1 s).
+CLI_BUCKETS = (8, 32, 128)
 
 
 def _network(params, x, config: MobileFaceNetConfig, chunk_size: int | None):
@@ -83,6 +85,18 @@ def embed_faces(params, frames_uint8, landmarks5, valid, *, config: MobileFaceNe
     return jnp.where(ok[..., None], emb, 0.0)
 
 
+@functools.lru_cache(maxsize=None)
+def compiled_functions(config: MobileFaceNetConfig, chunk_size: int | None):
+    """(embed_aligned, embed_faces, align) jitted for one config; shared by every Recognizer of that config, so a
+    second instance (or a second CLI command in one process) reuses the compiled code."""
+    crop_hw = tuple(config.input_size)
+    return (
+        jax.jit(functools.partial(embed_aligned, config=config, chunk_size=chunk_size)),
+        jax.jit(functools.partial(embed_faces, config=config, chunk_size=chunk_size)),
+        jax.jit(functools.partial(align_faces, crop_hw=crop_hw, template=template_for(crop_hw))),
+    )
+
+
 def bucket_size(n: int, buckets: tuple[int, ...] = BATCH_BUCKETS) -> int:
     """Smallest bucket >= n, or a multiple of the largest bucket."""
     for b in buckets:
@@ -99,6 +113,13 @@ class Recognizer:
     >>> rec.embed_aligned(crops_bgr_uint8).shape                          # doctest: +SKIP
     (33, 128)
 
+    Args:
+        weights_dir: weights directory (default: :func:`jaxface.weights.default_weights_dir`).
+        name: the converted recogniser's sub-directory.
+        chunk_size: the network runs batches as a sequential map over chunks of this many faces (CPU cache
+            locality; see experiments/bench_recognition.py); None runs the whole batch at once.
+        buckets: face counts that :meth:`embed_aligned` pads to (each is compiled once when first used).
+
     Attributes:
         name: the weights sub-directory name (e.g. 'mobilefacenet', 'mobilefacenet_xiaoccer', 'mobilefacenet512').
         config: its :class:`MobileFaceNetConfig` (variant, input size, embedding size, preprocessing).
@@ -106,20 +127,21 @@ class Recognizer:
     """
 
     def __init__(self, weights_dir: str | Path | None = None, name: str = DEFAULT_RECOGNIZER, *,
-                 chunk_size: int | None = 8):
+                 chunk_size: int | None = 8, buckets: tuple[int, ...] = BATCH_BUCKETS):
         from jaxface.weights import default_weights_dir, load_model
 
         weights_dir = Path(weights_dir).expanduser() if weights_dir is not None else default_weights_dir()
         params, meta = load_model(weights_dir, name, "mobilefacenet")
+        self.weights_dir = weights_dir
         self.name = name
         self.meta = meta
         self.config = MobileFaceNetConfig.from_dict(meta["config"])
         self.params = jax.tree_util.tree_map(jnp.asarray, params)
         self.chunk_size = chunk_size
-        self._embed_aligned = jax.jit(functools.partial(embed_aligned, config=self.config, chunk_size=chunk_size))
-        self._embed_faces = jax.jit(functools.partial(embed_faces, config=self.config, chunk_size=chunk_size))
-        crop_hw = tuple(self.config.input_size)
-        self._align = jax.jit(functools.partial(align_faces, crop_hw=crop_hw, template=template_for(crop_hw)))
+        if not buckets or any(b < 1 for b in buckets) or list(buckets) != sorted(buckets):
+            raise ValueError(f"buckets must be increasing positive face counts, got {buckets}")
+        self.buckets = tuple(int(b) for b in buckets)
+        self._embed_aligned, self._embed_faces, self._align = compiled_functions(self.config, chunk_size)
 
     @property
     def embedding_size(self) -> int:
@@ -152,10 +174,10 @@ class Recognizer:
         if n == 0:
             return np.zeros((0, self.embedding_size), np.float32)
         out = []
-        top = BATCH_BUCKETS[-1]
+        top = self.buckets[-1]
         for start in range(0, n, top):
             part = crops[start:start + top]
-            size = bucket_size(len(part))
+            size = bucket_size(len(part), self.buckets)
             padded = np.zeros((size, *part.shape[1:]), part.dtype)
             padded[: len(part)] = part
             out.append(np.asarray(self._embed_aligned(self.params, jnp.asarray(padded)))[: len(part)])

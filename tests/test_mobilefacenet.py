@@ -204,9 +204,12 @@ def test_recognizer_buckets_do_not_recompile(recognizer):
     data = np.load(require_shared("fixtures", "mobilefacenet_xiaoccer.npz"))
     crops = data["crops_bgr"]
     first = rec.embed_aligned(crops[:3])
+    compiled = rec._embed_aligned._cache_size()
     again = rec.embed_aligned(crops[:7])  # the same 8-face bucket
     np.testing.assert_allclose(first, again[:3], atol=1e-5)
-    assert rec._embed_aligned._cache_size() == 1
+    assert rec._embed_aligned._cache_size() == compiled
+    # a second instance shares the compiled code
+    assert Recognizer(rec.weights_dir, rec.name)._embed_aligned is rec._embed_aligned
     np.testing.assert_allclose(cosine(first, data["embedding"][:3]), 1.0, atol=1e-4)
     assert rec.embed_aligned(crops[:0]).shape == (0, 128)
     with pytest.raises(ValueError, match=r"expects aligned crops \(N, 112, 96, 3\)"):

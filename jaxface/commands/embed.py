@@ -36,7 +36,7 @@ def run(args) -> int:
     import numpy as np
 
     from jaxface.detector import ImageError, read_image
-    from jaxface.recognizer import Recognizer
+    from jaxface.recognizer import CLI_BUCKETS, Recognizer
     from jaxface.weights import WeightsError
 
     if args.out.suffix != ".npy":
@@ -46,7 +46,7 @@ def run(args) -> int:
         print(f"error: output folder {args.out.parent} does not exist", file=sys.stderr)
         return 2
     try:
-        recognizer = Recognizer(weights_dir(args), args.recognizer)
+        recognizer = Recognizer(weights_dir(args), args.recognizer, buckets=CLI_BUCKETS)
     except (WeightsError, ValueError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2

@@ -193,7 +193,7 @@ def print_gallery(gallery, out=sys.stdout) -> None:
 
 def run(args) -> int:
     from jaxface.gallery import Gallery, GalleryError
-    from jaxface.recognizer import DEFAULT_RECOGNIZER, Recognizer
+    from jaxface.recognizer import CLI_BUCKETS, DEFAULT_RECOGNIZER, Recognizer
     from jaxface.weights import WeightsError
 
     if args.list or args.remove:
@@ -227,7 +227,7 @@ def run(args) -> int:
         if name is None and args.gallery.exists():
             with Gallery.open(args.gallery) as existing:
                 name = existing.identity["recognizer"]
-        recognizer = Recognizer(weights_dir(args), name or DEFAULT_RECOGNIZER)
+        recognizer = Recognizer(weights_dir(args), name or DEFAULT_RECOGNIZER, buckets=CLI_BUCKETS)
         gallery = Gallery.open_or_create(args.gallery, recognizer.identity, args.threshold)
         if args.threshold is not None:
             gallery.set_threshold(args.threshold)

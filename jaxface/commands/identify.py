@@ -58,7 +58,7 @@ def run(args) -> int:
     from jaxface.commands.enroll import IMAGE_SUFFIXES
     from jaxface.detector import DetectorConfig, FaceDetector, ImageError, read_image
     from jaxface.gallery import Gallery, GalleryError
-    from jaxface.recognizer import Recognizer
+    from jaxface.recognizer import CLI_BUCKETS, Recognizer
     from jaxface.weights import WeightsError
 
     if not 0.0 <= args.min_score <= 1.0:
@@ -66,7 +66,8 @@ def run(args) -> int:
         return 2
     try:
         gallery = Gallery.open(args.gallery)
-        recognizer = Recognizer(weights_dir(args), args.recognizer or gallery.identity["recognizer"])
+        recognizer = Recognizer(weights_dir(args), args.recognizer or gallery.identity["recognizer"],
+                                buckets=CLI_BUCKETS)
         gallery.check_compatible(recognizer.identity)
         detector = FaceDetector(weights_dir(args), args.detector, DetectorConfig(min_score=args.min_score))
     except (GalleryError, WeightsError, ValueError) as exc:
