@@ -1,0 +1,165 @@
+"""Identity-network speed on this machine: identity-map frames/s for 1, 4 and 8 cameras at 640x360, and training
+examples/s.
+
+Reproduce::
+
+    MALLOC_MMAP_THRESHOLD_=33554432 MALLOC_TRIM_THRESHOLD_=4294967296 \
+    python experiments/bench_idnet.py --out experiments/results/bench_idnet.json
+
+Every measurement compiles and warms up first (compile time reported separately), then times ``--repeats`` calls with
+``block_until_ready`` and reports the median (and min/max: the machines are shared and noisy). Timed:
+
+* ``embed``: the whole pipeline hook :func:`jaxface.models.idnet.idnet_embed` (uint8 frames in, normalisation, box
+  mask, network, parsing of K=32 boxes, L2 normalisation), C cameras batched in one call;
+* ``network``: :class:`jaxface.models.idnet.IdentityNet` alone on float input (the identity map only);
+* ``parse``: :func:`jaxface.ops.idparse.parse_identities_cameras` alone;
+* ``train_step``: one jitted optimisation step on a fixed batch (P x K windows), and the host-side sampler's batch
+  time on synthetic frames (data loading is not overlapped in this measurement).
+"""
+
+import argparse
+import json
+import os
+import platform
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+HERE = Path(__file__).resolve().parent
+
+
+def timeit(fn, repeats: int, warmup: int = 1) -> dict:
+    t = time.perf_counter()
+    fn()
+    compile_s = time.perf_counter() - t
+    for _ in range(warmup):
+        fn()
+    times = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t)
+    return {"compile_and_first_s": round(compile_s, 3), "median_s": float(np.median(times)),
+            "min_s": float(np.min(times)), "max_s": float(np.max(times)), "repeats": repeats}
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description="Identity-network benchmark.")
+    p.add_argument("--out", default=str(HERE / "results" / "bench_idnet.json"), help="result JSON")
+    p.add_argument("--cameras", type=int, nargs="+", default=[1, 4, 8], help="camera counts (default 1 4 8)")
+    p.add_argument("--hw", type=int, nargs=2, default=[360, 640], metavar=("H", "W"), help="frame size (default 360 640)")
+    p.add_argument("--boxes", type=int, default=32, help="box slots per camera (default 32)")
+    p.add_argument("--repeats", type=int, default=7, help="timed calls per measurement (default 7)")
+    p.add_argument("--train-batch", type=int, nargs=2, default=[12, 4], metavar=("P", "K"),
+                   help="training batch: identities x samples (default 12 4)")
+    p.add_argument("--window", type=int, nargs=2, default=[128, 64], metavar=("H", "W"),
+                   help="training window (default 128 64)")
+    args = p.parse_args(argv)
+
+    import jax
+    import jax.numpy as jnp
+
+    from jaxface.idnet_train import TrainConfig, TrackData, TripletBatchSampler, init_train_state, make_train_step
+    from jaxface.models.idnet import IdentityNet, IdNetConfig, idnet_embed, init_idnet
+    from jaxface.ops.idparse import parse_identities_cameras
+    from jaxface.ops.partmaps import grid_hw
+
+    cfg = IdNetConfig.thesis()
+    params = init_idnet(cfg, jax.random.key(0))
+    rng = np.random.default_rng(0)
+    h, w = args.hw
+    gh, gw = grid_hw((h, w))
+    load_before = os.getloadavg()
+    results = {"embed": {}, "network": {}, "parse": {}}
+    for c in args.cameras:
+        frames = jnp.asarray(rng.integers(0, 256, size=(c, h, w, 3), dtype=np.uint8))
+        xy = rng.uniform([0, 0], [w - 40, h - 80], size=(c, args.boxes, 2))
+        boxes = jnp.asarray(np.concatenate([xy, xy + [30, 70]], -1).astype(np.float32))
+        valid = jnp.asarray(rng.uniform(size=(c, args.boxes)) < 0.5)
+        r = timeit(lambda: idnet_embed(params, cfg, frames, boxes, valid).block_until_ready(), args.repeats)
+        r["frames_per_s"] = c / r["median_s"]
+        results["embed"][str(c)] = r
+        images = jnp.asarray(rng.normal(size=(c, h, w, 3)).astype(np.float32))
+        parts = jnp.zeros((c, gh, gw, cfg.part_map_channels), jnp.float32)
+        mask = jnp.ones((c, gh, gw, 1), jnp.float32)
+        net = jax.jit(lambda p_, x, m, k: IdentityNet(cfg).apply({"params": p_}, x, m, k)[0])
+        r = timeit(lambda: net(params, images, parts, mask).block_until_ready(), args.repeats)
+        r["frames_per_s"] = c / r["median_s"]
+        results["network"][str(c)] = r
+        idmaps = jnp.asarray(rng.normal(size=(c, gh, gw, cfg.id_channels)).astype(np.float32))
+        r = timeit(lambda: parse_identities_cameras(idmaps, boxes, valid, (h, w)).block_until_ready(), args.repeats)
+        results["parse"][str(c)] = r
+        print(f"{c} cameras: embed {results['embed'][str(c)]['frames_per_s']:.2f} frames/s, network "
+              f"{results['network'][str(c)]['frames_per_s']:.2f} frames/s, parse {r['median_s'] * 1e3:.2f} ms",
+              flush=True)
+
+    # thesis comparison size: one 240x320 frame
+    f240 = jnp.asarray(rng.integers(0, 256, size=(1, 240, 320, 3), dtype=np.uint8))
+    b240 = jnp.asarray(np.tile(np.asarray([[[100.0, 40.0, 140.0, 200.0]]], np.float32), (1, args.boxes, 1)))
+    v240 = jnp.ones((1, args.boxes), bool)
+    results["embed_240x320_1cam"] = timeit(lambda: idnet_embed(params, cfg, f240, b240, v240).block_until_ready(),
+                                           args.repeats)
+
+    # training
+    tcfg = TrainConfig(ids_per_batch=args.train_batch[0], samples_per_id=args.train_batch[1],
+                       window_hw=tuple(args.window))
+    n_ids, per_id = max(16, tcfg.ids_per_batch), 6
+    m = n_ids * per_id
+    frames = rng.integers(0, 256, size=(m, 270, 480, 3), dtype=np.uint8)
+    xy = rng.uniform([20, 20], [400, 150], size=(m, 2))
+    data = TrackData(
+        frames=(frames,), row_group=np.zeros(m, np.int64), row_frame=np.arange(m),
+        row_box_xyxy=np.concatenate([xy, xy + [25, 80]], -1).astype(np.float32),
+        row_identity=np.repeat(np.arange(n_ids), per_id), row_anchor_ok=np.ones(m, bool),
+        row_landmarks5=np.zeros((m, 5, 2), np.float32), row_has_landmarks=np.zeros(m, bool),
+    )
+    sampler = TripletBatchSampler(data, tcfg)
+    batch = sampler.batch(0)
+    step = make_train_step(cfg, tcfg)
+    holder = {"state": init_train_state(cfg, tcfg)}
+
+    def one_step():
+        holder["state"], metrics = step(holder["state"], batch)
+        jax.block_until_ready(metrics["loss"])
+
+    r = timeit(one_step, max(3, args.repeats // 2))
+    r["batch_size"] = tcfg.batch_size
+    r["examples_per_s"] = tcfg.batch_size / r["median_s"]
+    results["train_step"] = r
+    counter = {"i": 1}
+
+    def one_batch():
+        sampler.batch(counter["i"])
+        counter["i"] += 1
+
+    r = timeit(one_batch, args.repeats)
+    r["examples_per_s"] = tcfg.batch_size / r["median_s"]
+    results["sampler"] = r
+    print(f"training: {results['train_step']['examples_per_s']:.1f} examples/s (step), sampler "
+          f"{results['sampler']['examples_per_s']:.0f} examples/s", flush=True)
+
+    record = {
+        "config": cfg.to_dict(),
+        "frame_hw": [h, w],
+        "boxes_per_camera": args.boxes,
+        "train_batch": {"P": tcfg.ids_per_batch, "K": tcfg.samples_per_id, "window_hw": list(tcfg.window_hw)},
+        "results": results,
+        "load_average_before": load_before,
+        "load_average_after": os.getloadavg(),
+        "cpu_count": os.cpu_count(),
+        "platform": platform.platform(),
+        "jax_version": jax.__version__,
+        "device": str(jax.devices()[0]),
+        "malloc_env": {k: os.environ.get(k) for k in ("MALLOC_MMAP_THRESHOLD_", "MALLOC_TRIM_THRESHOLD_")},
+        "command": "python experiments/bench_idnet.py " + " ".join(argv if argv is not None else sys.argv[1:]),
+    }
+    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+    Path(args.out).write_text(json.dumps(record, indent=2))
+    print(f"wrote {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
