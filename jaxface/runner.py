@@ -437,7 +437,8 @@ def run_job(pipe: FacePipeline, inputs: list, sink, names: list[str] | None = No
             r.close()
         bar.close()
     elapsed = time.perf_counter() - t_start
-    if status == "complete" or status == "interrupted":
+    # an interrupted step may be half written: --resume restarts from the last periodic checkpoint instead
+    if status == "complete":
         try:
             sink.checkpoint(step, state, identities)
         except OSError as exc:
