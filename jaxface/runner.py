@@ -330,7 +330,7 @@ def run_job(pipe: FacePipeline, inputs: list, sink, names: list[str] | None = No
     num = len(sources)
     scale = cfg.scale
     proc_hw = [(max(1, round(i.height * scale)), max(1, round(i.width * scale))) for i in infos]
-    canvas_hw = (round_up(max(h for h, _ in proc_hw), 32), round_up(max(w for _, w in proc_hw), 32))
+    canvas_hw = (max(h for h, _ in proc_hw), max(w for _, w in proc_hw))  # exact: fixed for the whole run
     mean = pipe.detector.model_config.mean_bgr
 
     def resizer(hw):
