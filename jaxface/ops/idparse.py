@@ -12,7 +12,7 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float
 
-from jaxface.ops.partmaps import box_cell_masks
+from jaxface.ops.partmaps import box_cells
 
 
 def parse_identities(
@@ -39,14 +39,30 @@ def parse_identities(
         raise ValueError(
             f"boxes_xyxy, valid: expected shapes (K, 4) and (K,), received {boxes_xyxy.shape} and {valid.shape}"
         )
-    grid = identity_map.shape[:2]
-    row_in, col_in = box_cell_masks(boxes_xyxy, image_hw, grid)
+    gh, gw, d = identity_map.shape
+    cells = box_cells(boxes_xyxy, image_hw, (gh, gw))
+    y0, y1, x0, x1 = cells[:, 0], cells[:, 1], cells[:, 2], cells[:, 3]
     lowest = jnp.finfo(identity_map.dtype).min
-    # Separable max: over each box's rows first, then over its columns; XLA fuses the masks into the reductions.
-    by_col = jnp.max(jnp.where(row_in[:, :, None, None], identity_map[None], lowest), axis=1)  # (K, gw, D)
+    # Row ranges through a sparse table: level l holds the max over 2**l consecutive rows, and any range of n rows is
+    # the max of two (overlapping) level-floor(log2 n) entries. A masked max over (K, gh, gw, D) instead costs 5-10x
+    # more on XLA:CPU (a reduction over a non-minor axis of a large broadcast).
+    levels = [identity_map]
+    while 2 ** len(levels) <= gh:
+        prev, span = levels[-1], 2 ** (len(levels) - 1)
+        levels.append(jnp.maximum(prev[:-span], prev[span:]))  # (gh - 2**l + 1, gw, D)
+    n = y1 - y0  # >= 1
+    powers = 2 ** jnp.arange(len(levels), dtype=jnp.int32)
+    level = jnp.sum(powers[None, :] <= n[:, None], axis=1) - 1  # floor(log2 n)
+    by_col = jnp.full((boxes_xyxy.shape[0], gw, d), lowest, identity_map.dtype)
+    for l, table in enumerate(levels):
+        last = table.shape[0] - 1
+        top = table[jnp.clip(y0, 0, last)]
+        bottom = table[jnp.clip(y1 - 2**l, 0, last)]
+        by_col = jnp.where((level == l)[:, None, None], jnp.maximum(top, bottom), by_col)  # (K, gw, D)
+    cols = jnp.arange(gw, dtype=jnp.int32)
+    col_in = (cols[None, :] >= x0[:, None]) & (cols[None, :] < x1[:, None])
     pooled = jnp.max(jnp.where(col_in[:, :, None], by_col, lowest), axis=1)  # (K, D)
     return jnp.where(valid[:, None], pooled, 0.0)
-
 
 @functools.partial(jax.jit, static_argnames=("image_hw",))
 def parse_identities_cameras(
