@@ -257,3 +257,19 @@ def test_gallery_of_another_recognizer_is_refused(weights_dir, ytf_setup, tmp_pa
     assert rc == 2
     err = capsys.readouterr().err
     assert "mobilefacenet_xiaoccer" in err or "xiaoccer" in err
+
+
+def test_detect_every_carries_tracks_by_prediction_and_video_output(weights_dir, ytf_setup, tmp_path):
+    gallery_path, _, clips = ytf_setup
+    out = tmp_path / "every2"
+    rc = main(["track", str(clips[2][0]), "--gallery", str(gallery_path), "--weights", str(weights_dir), "--quiet",
+               "--out", str(out), "--detect-every", "2", "--max-frames", "30", "--video"])
+    assert rc == 0
+    rows = _read_csv(out / "0.csv")
+    predicted = [r for r in rows if float(r[6]) == -1.0]
+    detected = [r for r in rows if float(r[6]) > 0]
+    assert predicted and detected
+    assert all(int(r[0]) % 2 == 0 for r in predicted)  # frames 2, 4, ... (steps 1, 3, ...) skip the detector
+    assert {r[10] for r in rows} <= {"Aishwarya_Rai", "unknown"}
+    cap = cv2.VideoCapture(str(out / "0.mp4"))
+    assert int(cap.get(cv2.CAP_PROP_FRAME_COUNT)) == 30
