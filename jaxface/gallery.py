@@ -30,11 +30,14 @@ import numpy as np
 
 FORMAT_VERSION = 1
 UNKNOWN = "unknown"
-# Default cosine thresholds per variant, chosen from experiments/eval_recognition.py on ../shared/data/identities
-# (see docs/recognition.md and experiments/results/recognition_eval.json for the data behind them).
+# Default cosine thresholds per variant, chosen by experiments/eval_recognition.py on ../shared/data/identities plus
+# YouTube Faces frames as extra strangers (docs/recognition.md, experiments/results/recognition_eval.json): the middle
+# of the range with perfect open-set accuracy and no false accepts (foamliu 0.32-0.55, xiaoccer 0.37-0.55).
 DEFAULT_THRESHOLDS = {
-    "foamliu": 0.35,
-    "xiaoccer": 0.35,
+    "foamliu": 0.44,
+    "xiaoccer": 0.46,
+    # No trained 512-d weights could be brought here (the checkpoint is random): not calibrated, recalibrate with
+    # experiments/eval_recognition.py before relying on it.
     "insightface": 0.35,
 }
 FALLBACK_THRESHOLD = 0.35
