@@ -47,6 +47,11 @@ class PipelineConfig:
     threshold: float | None = None  # gallery similarity threshold; None: the gallery's own
     retry_unknown: bool = False  # also recognise, on every frame, tracks that are still unknown
     scale: float = 1.0  # resize camera frames by this factor before processing (outputs stay in input pixels)
+    # identity-network option (off by default): appearance embeddings link a new, still unnamed track to a recently
+    # lost named track of the same camera
+    idnet: str | None = None  # folder of trained identity-network weights (jaxface.idnet_train output)
+    idnet_link_threshold: float = 0.9  # cosine similarity of appearance embeddings needed to link
+    idnet_memory_frames: int = 125  # how long a lost named track can be linked to (5 s at 25 fps)
 
     def __post_init__(self):
         for name in ("recognize_every", "detect_every", "max_faces", "max_tracks", "min_hits"):
@@ -61,6 +66,10 @@ class PipelineConfig:
             raise ValueError(f"iou_threshold must be in (0, 1), got {self.iou_threshold}")
         if self.threshold is not None and not -1.0 <= self.threshold <= 1.0:
             raise ValueError(f"threshold must be a cosine similarity in [-1, 1], got {self.threshold}")
+        if not -1.0 <= self.idnet_link_threshold <= 1.0:
+            raise ValueError(f"idnet_link_threshold must be in [-1, 1], got {self.idnet_link_threshold}")
+        if not isinstance(self.idnet_memory_frames, int) or self.idnet_memory_frames < 0:
+            raise ValueError(f"idnet_memory_frames must be an integer >= 0, got {self.idnet_memory_frames!r}")
         if not 0.05 <= self.scale <= 4.0:
             raise ValueError(f"scale must be in [0.05, 4], got {self.scale}")
 
@@ -105,6 +114,8 @@ class TrackEvidence:
     counts: dict = field(default_factory=lambda: defaultdict(int))  # name -> recognitions
     recognitions: int = 0
     last_similarity: float = -1.0
+    appearance: np.ndarray | None = None  # summed identity-network embeddings (option)
+    linked: tuple[str, float] | None = None  # name inherited from a lost track by appearance (option)
 
 
 class TrackIdentities:
@@ -112,8 +123,23 @@ class TrackIdentities:
     and the track's name is the one with the largest sum, so one bad frame cannot flip it; recognitions below the
     gallery threshold count as seen but add no vote, and a track with no vote is 'unknown'."""
 
-    def __init__(self):
+    def __init__(self, link_threshold: float = 0.9, memory_frames: int = 125):
         self.tracks: dict[tuple[int, int], TrackEvidence] = {}
+        self.link_threshold = link_threshold
+        self.memory_frames = memory_frames
+        self.lost: dict[int, list] = defaultdict(list)  # camera -> [(name, unit appearance, step lost)]
+        self.step = 0
+
+    def add_appearance(self, camera: int, track_id: int, embedding: np.ndarray) -> None:
+        """Accumulate an identity-network embedding; an unnamed track is linked to the most similar recently lost
+        named track of its camera when the cosine similarity reaches ``link_threshold``."""
+        ev = self.tracks.setdefault((camera, track_id), TrackEvidence())
+        ev.appearance = embedding.astype(np.float64) if ev.appearance is None else ev.appearance + embedding
+        if ev.votes or not self.lost.get(camera):
+            return
+        unit = ev.appearance / max(np.linalg.norm(ev.appearance), 1e-12)
+        best = max(((float(unit @ emb), name) for name, emb, _ in self.lost[camera]), default=(-1.0, ""))
+        ev.linked = (best[1], best[0]) if best[0] >= self.link_threshold else None
 
     def add(self, camera: int, track_id: int, name: str, similarity: float, known: bool) -> None:
         ev = self.tracks.setdefault((camera, track_id), TrackEvidence())
@@ -129,6 +155,8 @@ class TrackIdentities:
         if ev is None:
             return UNKNOWN, -1.0
         if not ev.votes:
+            if ev.linked is not None:
+                return ev.linked
             return UNKNOWN, ev.last_similarity
         name = max(ev.votes, key=ev.votes.get)
         return name, ev.votes[name] / ev.counts[name]
@@ -143,21 +171,37 @@ class TrackIdentities:
     def forget_dead(self, camera: int, alive_ids: set[int]) -> None:
         """Drop the evidence of tracks that no longer exist (keeps memory flat over long footage)."""
         for key in [k for k in self.tracks if k[0] == camera and k[1] not in alive_ids]:
-            del self.tracks[key]
+            ev = self.tracks.pop(key)
+            if ev.appearance is not None and ev.votes and self.memory_frames > 0:
+                name = max(ev.votes, key=ev.votes.get)
+                unit = ev.appearance / max(np.linalg.norm(ev.appearance), 1e-12)
+                self.lost[camera].append((name, unit, self.step))
+        if camera in self.lost:
+            self.lost[camera] = [x for x in self.lost[camera] if self.step - x[2] <= self.memory_frames]
 
     def to_json(self) -> dict:
-        return {f"{c}:{t}": {"votes": dict(e.votes), "counts": dict(e.counts), "recognitions": e.recognitions,
-                             "last_similarity": e.last_similarity} for (c, t), e in self.tracks.items()}
+        tracks = {f"{c}:{t}": {"votes": dict(e.votes), "counts": dict(e.counts), "recognitions": e.recognitions,
+                               "last_similarity": e.last_similarity, "linked": e.linked,
+                               "appearance": None if e.appearance is None else e.appearance.tolist()}
+                  for (c, t), e in self.tracks.items()}
+        lost = {str(c): [[n, emb.tolist(), s] for n, emb, s in v] for c, v in self.lost.items()}
+        return {"tracks": tracks, "lost": lost, "step": self.step, "link_threshold": self.link_threshold,
+                "memory_frames": self.memory_frames}
 
     @classmethod
     def from_json(cls, data: dict) -> "TrackIdentities":
-        out = cls()
-        for key, e in data.items():
+        out = cls(data["link_threshold"], data["memory_frames"])
+        out.step = data["step"]
+        for key, e in data["tracks"].items():
             c, t = (int(v) for v in key.split(":"))
             ev = TrackEvidence(recognitions=e["recognitions"], last_similarity=e["last_similarity"])
             ev.votes.update(e["votes"])
             ev.counts.update(e["counts"])
+            ev.linked = tuple(e["linked"]) if e.get("linked") else None
+            ev.appearance = None if e.get("appearance") is None else np.asarray(e["appearance"])
             out.tracks[(c, t)] = ev
+        for c, items in data["lost"].items():
+            out.lost[int(c)] = [(n, np.asarray(emb), s) for n, emb, s in items]
         return out
 
 
@@ -199,6 +243,17 @@ class FacePipeline:
             self.gallery.threshold if self.gallery is not None else 1.0)
         self.sort_config = config.sort_config()
         self.timings = defaultdict(float)
+        self.idnet = None
+        if config.idnet is not None:
+            from jaxface.models.idnet import load_idnet
+
+            try:
+                self.idnet = load_idnet(config.idnet)
+            except (FileNotFoundError, ValueError) as exc:
+                raise ValueError(f"identity network {config.idnet}: {exc}") from exc
+
+    def new_identities(self) -> "TrackIdentities":
+        return TrackIdentities(self.config.idnet_link_threshold, self.config.idnet_memory_frames)
 
     # ---- the compiled pieces ------------------------------------------------------------------------------------
     def _detect_track(self, frames, sizes, cam_valid, state):
@@ -249,7 +304,29 @@ class FacePipeline:
         result = self.gallery.match(np.stack([emb[c, j] for c, j, _ in flat]), self.threshold)
         for (c, j, slot), name, sim, known in zip(flat, result.names, result.similarity, result.known):
             identities.add(c, int(tracks.ids[c, slot]), name, float(sim), bool(known))
+        if self.idnet is not None:
+            self._add_appearance(frames_device, wanted, width, detections, tracks, identities)
         return len(flat)
+
+    def _add_appearance(self, frames_device, wanted, width, detections, tracks, identities) -> None:
+        """Identity-network embeddings of the same faces (one whole-frame pass per camera, read out per box)."""
+        from jaxface.models.idnet import idnet_embed
+
+        num_cams = len(wanted)
+        boxes = np.zeros((num_cams, width, 4), np.float32)
+        lmk = np.zeros((num_cams, width, 5, 2), np.float32)
+        valid = np.zeros((num_cams, width), bool)
+        for c, items in enumerate(wanted):
+            for j, (_, d) in enumerate(items[:width]):
+                boxes[c, j], lmk[c, j], valid[c, j] = detections.boxes[c, d], detections.landmarks[c, d], True
+        params, config = self.idnet
+        t0 = time.perf_counter()
+        app = np.asarray(idnet_embed(params, config, frames_device, jnp.asarray(boxes), jnp.asarray(valid),
+                                     jnp.asarray(lmk), face_boxes=True))
+        self.timings["idnet_s"] += time.perf_counter() - t0
+        for c, items in enumerate(wanted):
+            for j, (slot, _) in enumerate(items[:width]):
+                identities.add_appearance(c, int(tracks.ids[c, slot]), app[c, j])
 
     def rows_for_step(self, tracks, detections, identities: TrackIdentities, frame_numbers, camera_valid,
                       scale_back: np.ndarray) -> list[list[TrackRow]]:

@@ -340,7 +340,7 @@ def run_job(pipe: FacePipeline, inputs: list, sink, names: list[str] | None = No
 
     start = 0
     state = pipe.init_state(num)
-    identities = TrackIdentities()
+    identities = pipe.new_identities()
     if restored is not None:
         ck, arrays = restored
         start = int(ck["step"])
@@ -408,6 +408,7 @@ def run_job(pipe: FacePipeline, inputs: list, sink, names: list[str] | None = No
             tracks = jax.device_get(tracks_dev)
             dets = jax.device_get(det_dev) if det_dev is not None else None
             pipe.timings["detect_track_s"] += time.perf_counter() - t0
+            identities.step = step
             recognised += pipe.recognise(frames_device, step, tracks, dets, identities, valid, detector_ran)
             rows = pipe.rows_for_step(tracks, dets, identities, numbers, valid, scale_back)
             for c in range(num):

@@ -168,6 +168,43 @@ def test_identity_evidence_resists_one_bad_frame():
     assert restored.identity(1, 3) == ids.identity(1, 3)
 
 
+def test_appearance_links_a_new_track_to_a_recently_lost_named_one():
+    ids = TrackIdentities(link_threshold=0.9, memory_frames=10)
+    a = np.array([1.0, 0.0, 0.0])
+    b = np.array([0.0, 1.0, 0.0])
+    ids.add(0, 1, "alice", 0.6, True)
+    ids.add_appearance(0, 1, a)
+    ids.step = 5
+    ids.forget_dead(0, set())  # alice's track is lost
+    ids.add(0, 2, "x", 0.1, False)
+    ids.add_appearance(0, 2, 0.99 * a + 0.05 * b)  # looks like alice, face not recognisable
+    assert ids.identity(0, 2)[0] == "alice"
+    ids.add_appearance(0, 3, b)  # looks like nobody lost
+    assert ids.identity(0, 3)[0] == "unknown"
+    ids.add(0, 4, "bob", 0.2, False)
+    ids.step = 50  # beyond the memory: the lost track is forgotten
+    ids.forget_dead(0, {2, 3, 4})
+    ids.add_appearance(0, 4, a)
+    assert ids.identity(0, 4)[0] == "unknown"
+    again = TrackIdentities.from_json(json.loads(json.dumps(ids.to_json())))
+    assert again.identity(0, 2) == ids.identity(0, 2)
+
+
+def test_idnet_option_runs_in_the_job(weights_dir, ytf_setup, tmp_path):
+    import jax
+
+    from jaxface.models.idnet import IdNetConfig, init_idnet, save_idnet
+
+    config = IdNetConfig()
+    save_idnet(tmp_path / "idnet", init_idnet(config, jax.random.key(0)), config)
+    gallery_path, _, clips = ytf_setup
+    pipe = FacePipeline(gallery_path, weights_dir, config=PipelineConfig(idnet=str(tmp_path / "idnet")))
+    rows = pipe.process([str(clips[2][0]), str(clips[1][0])])
+    assert rows[0] and rows[1]
+    assert pipe.timings["idnet_s"] > 0
+    assert {r.identity for r in rows[0]} <= {"Aishwarya_Rai", "unknown"}
+
+
 def test_interrupted_run_resumes_to_the_same_result(weights_dir, ytf_setup, tmp_path, monkeypatch):
     gallery_path, _, clips = ytf_setup
     inputs = [str(clips[0][0]), str(clips[2][0])]

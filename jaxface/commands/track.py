@@ -34,6 +34,11 @@ def add_parser(sub) -> None:
                    help="also recognise still-unknown tracks on every frame (default: off, as the framework)")
     p.add_argument("--scale", type=float, default=1.0,
                    help="resize camera frames by this factor before processing; outputs stay in input pixels")
+    p.add_argument("--idnet", default=None, metavar="DIR",
+                   help="trained identity-network weights (python -m jaxface.idnet_train); links a new unnamed track "
+                        "to a recently lost named track of the same camera by appearance (default: off)")
+    p.add_argument("--idnet-link-threshold", type=float, default=0.9,
+                   help="appearance cosine similarity needed for such a link (default: 0.9)")
     p.add_argument("--fps", type=float, default=None, help="frame rate of frame folders (default: 25) or override")
     p.add_argument("--video", action="store_true", help="also write an annotated video per camera")
     p.add_argument("--resume", action="store_true", help="continue an interrupted run in OUTDIR from its checkpoint")
@@ -54,7 +59,8 @@ def run(args) -> int:
         config = PipelineConfig(
             recognize_every=args.recognize_every, detect_every=args.detect_every, min_face_score=args.min_score,
             max_faces=args.max_faces, max_tracks=args.max_tracks, max_age=args.max_age, min_hits=args.min_hits,
-            threshold=args.threshold, retry_unknown=args.retry_unknown, scale=args.scale)
+            threshold=args.threshold, retry_unknown=args.retry_unknown, scale=args.scale,
+            idnet=args.idnet, idnet_link_threshold=args.idnet_link_threshold)
         if args.gallery is not None and not args.gallery.is_file():
             raise GalleryError(f"gallery file {args.gallery} does not exist; make one with `jaxface enroll`")
         pipe = FacePipeline(args.gallery, weights_dir(args), args.recognizer, args.detector, config)
