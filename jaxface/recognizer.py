@@ -127,7 +127,7 @@ class Recognizer:
     """
 
     def __init__(self, weights_dir: str | Path | None = None, name: str = DEFAULT_RECOGNIZER, *,
-                 chunk_size: int | None = 8, buckets: tuple[int, ...] = BATCH_BUCKETS):
+                 chunk_size: int | None = 4, buckets: tuple[int, ...] = BATCH_BUCKETS):
         from jaxface.weights import default_weights_dir, load_model
 
         weights_dir = Path(weights_dir).expanduser() if weights_dir is not None else default_weights_dir()

@@ -264,7 +264,8 @@ class GlobalDepthwiseConv(nn.Module):
             )
         kernel = self.param("kernel", nn.initializers.lecun_normal(), (*self.kernel_size, 1, c), jnp.float32)
         bias = self.param("bias", nn.initializers.zeros, (c,), jnp.float32)
-        return jnp.einsum("nhwc,hwc->nc", x, kernel[:, :, 0, :]) + bias
+        # multiply + spatial sum: XLA:CPU ran this 5-7x faster than the equivalent einsum (a batched dot)
+        return jnp.sum(x * kernel[:, :, 0, :], axis=(1, 2)) + bias
 
 
 class MobileFaceNet(nn.Module):
