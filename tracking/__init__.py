@@ -1,0 +1,34 @@
+"""SORT tracking in JAX: a batched, jit-compiled Kalman filter and assignment step over camera streams.
+
+Public API::
+
+    config = tracking.SortConfig(max_age=1, min_hits=3, iou_threshold=0.3, max_tracks=64, max_detections=64)
+    state = tracking.init_state(config, num_streams)
+    state, out = tracking.step(config, state, boxes_xyxy, scores, valid)  # (S, D, 4), (S, D), (S, D)
+    state, out = tracking.predict_step(config, state)                      # detector skipped this frame
+    outs = tracking.run_sequence(config, boxes_xyxy, scores, valid)        # (F, S, D, ...) in one scan
+
+Behaviour: ``docs/SORT_BEHAVIOUR.md`` of the shared folder; details in ``docs/tracking.md``.
+"""
+
+from tracking.sort import (
+    SortConfig,
+    SortState,
+    TrackOutputs,
+    init_state,
+    predict_step,
+    run_sequence,
+    run_sequence_with_state,
+    step,
+)
+
+__all__ = [
+    "SortConfig",
+    "SortState",
+    "TrackOutputs",
+    "init_state",
+    "predict_step",
+    "run_sequence",
+    "run_sequence_with_state",
+    "step",
+]

@@ -1,0 +1,249 @@
+"""``python -m tracking DET_TXT... --out DIR``: SORT over MOTChallenge detection files, all at once.
+
+Every input file is one stream of a single batch; one MOTChallenge result file is written per input
+(``frame,id,left,top,width,height,1,-1,-1,-1``, two decimals, ids from 1 per file).
+
+Bad input (see ``docs/tracking.md``): a file that cannot be used at all (missing, unreadable, binary,
+empty, no usable row, or any bad row with ``--strict``) is reported on stderr with its name and problem
+and gets no output; the other files are tracked as usual and the exit status is 1. Bad rows are
+otherwise skipped and counted per reason, and reported with their line numbers.
+
+Exit status: 0 all files tracked, 1 at least one file failed, 2 usage error.
+"""
+
+import argparse
+import contextlib
+import json
+import os
+import sys
+import time
+from collections.abc import Sequence
+
+import numpy as np
+
+from tracking import motio
+
+# Detection slots per frame are rounded up to a multiple of this, so that similar inputs share a
+# compiled executable.
+_DETECTION_BUCKET = 8
+# Frames per jitted call; longer inputs run in chunks (one compilation, bounded memory).
+_MAX_CHUNK_FRAMES = 1024
+
+
+def output_names(paths: Sequence[str]) -> list[str]:
+    """Result file names for the inputs: ``<name>.txt``.
+
+    The name is the file's stem, except for a file called ``det.txt``, which is named after its folder
+    (``SEQ/det.txt`` and the MOTChallenge layout ``SEQ/det/det.txt`` both give ``SEQ.txt``).
+
+    Raises:
+        ValueError: two inputs would get the same name (lists every clash).
+    """
+    names = []
+    for path in paths:
+        absolute = os.path.abspath(path)
+        stem = os.path.splitext(os.path.basename(absolute))[0]
+        if stem == "det":
+            folder = os.path.dirname(absolute)
+            if os.path.basename(folder) == "det":
+                folder = os.path.dirname(folder)
+            stem = os.path.basename(folder) or stem
+        names.append(stem + ".txt")
+    clashes = {}
+    for path, name in zip(paths, names, strict=True):
+        clashes.setdefault(name, []).append(path)
+    clashes = {name: group for name, group in clashes.items() if len(group) > 1}
+    if clashes:
+        listed = "; ".join(f"{name} <- {', '.join(group)}" for name, group in clashes.items())
+        raise ValueError(f"inputs would write the same output file: {listed}; rename or split the inputs")
+    return names
+
+
+def _parse_args(argv):
+    parser = argparse.ArgumentParser(
+        prog="python -m tracking",
+        description="Track MOTChallenge detection files with SORT, all files as parallel streams of one "
+        "batch; writes one MOTChallenge result file per input.",
+    )
+    parser.add_argument("det_files", nargs="+", metavar="DET_TXT",
+                        help="detection files: frame,-1,left,top,width,height,score,...")
+    parser.add_argument("--out", required=True, metavar="DIR", help="output folder (created if missing)")
+    parser.add_argument("--max-age", type=int, default=1,
+                        help="frames a track survives unmatched (default: 1)")
+    parser.add_argument("--min-hits", type=int, default=3,
+                        help="matched frames before a track is reported (default: 3)")
+    parser.add_argument("--iou-threshold", type=float, default=0.3,
+                        help="minimum IoU of a match (default: 0.3)")
+    parser.add_argument("--max-tracks", type=int, default=64,
+                        help="track slots per stream; detections beyond are dropped and counted "
+                        "(default: 64)")
+    parser.add_argument("--max-detections", type=int, default=None,
+                        help="detection slots per frame (default: the largest frame of the inputs, "
+                        f"rounded up to a multiple of {_DETECTION_BUCKET}); a file with a larger frame fails")
+    parser.add_argument("--dtype", choices=("float64", "float32"), default="float64",
+                        help="filter precision; float64 reproduces the reference output digit for digit "
+                        "(default: float64)")
+    parser.add_argument("--strict", action="store_true",
+                        help="fail a file on its first bad row instead of skipping and counting bad rows")
+    parser.add_argument("--summary-json", metavar="PATH", default=None,
+                        help="also write the per-file report as JSON")
+    return parser.parse_args(argv)
+
+
+def _round_up(value: int, multiple: int) -> int:
+    return max(multiple, -(-value // multiple) * multiple)
+
+
+def _track_batch(config, sequences, num_frames):
+    """Run the batch in chunks of frames; returns per-stream (frames, ids, boxes_xyxy) of reported rows
+    plus per-stream dropped / invalid counts."""
+    import jax  # deferred: keeps `--help` and argument errors fast
+
+    import tracking
+
+    chunk = min(num_frames, _MAX_CHUNK_FRAMES)
+    num_chunks = -(-num_frames // chunk)
+    boxes, scores, valid = motio.pad_sequences(sequences, config.max_detections, num_chunks * chunk)
+    state = tracking.init_state(config, len(sequences))
+    rows = [[] for _ in sequences]
+    for index in range(num_chunks):
+        frames = slice(index * chunk, (index + 1) * chunk)
+        state, outputs = tracking.run_sequence_with_state(
+            config, boxes[frames], scores[frames], valid[frames], state
+        )
+        reported, ids, track_boxes = jax.device_get(
+            (outputs.reported, outputs.ids, outputs.boxes_xyxy)
+        )
+        for stream, sequence in enumerate(sequences):
+            last = min(sequence.num_frames - index * chunk, chunk)
+            if last <= 0:
+                continue
+            frame_idx, slot_idx = np.nonzero(reported[:last, stream])
+            rows[stream].append(
+                (
+                    frame_idx + 1 + index * chunk,
+                    ids[:last, stream][frame_idx, slot_idx],
+                    track_boxes[:last, stream][frame_idx, slot_idx],
+                )
+            )
+    dropped, invalid = jax.device_get((state.dropped_detections, state.invalid_detections))
+    results = []
+    for stream_rows in rows:
+        if stream_rows:
+            frames = np.concatenate([r[0] for r in stream_rows])
+            ids = np.concatenate([r[1] for r in stream_rows])
+            track_boxes = np.concatenate([r[2] for r in stream_rows]).astype(np.float64)
+        else:
+            frames, ids, track_boxes = np.zeros(0, int), np.zeros(0, int), np.zeros((0, 4))
+        results.append((frames, ids, track_boxes))
+    return results, np.asarray(dropped), np.asarray(invalid)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Run the command; returns the exit status (0 ok, 1 a file failed, 2 usage error)."""
+    args = _parse_args(argv)
+    try:
+        import tracking
+
+        config_kwargs = dict(
+            max_age=args.max_age,
+            min_hits=args.min_hits,
+            iou_threshold=args.iou_threshold,
+            max_tracks=args.max_tracks,
+            dtype=args.dtype,
+        )
+        tracking.SortConfig(**config_kwargs)  # validate before reading anything
+        if args.max_detections is not None:
+            tracking.SortConfig(max_detections=args.max_detections)
+        names = output_names(args.det_files)
+    except ValueError as error:
+        print(f"error: {error}", file=sys.stderr)
+        return 2
+
+    report = {}
+    sequences, good_names = [], []
+    for path, name in zip(args.det_files, names, strict=True):
+        try:
+            sequence = motio.read_detections(path, strict=args.strict)
+        except motio.MotFormatError as error:
+            print(f"error: {error}", file=sys.stderr)
+            report[path] = {"status": "failed", "error": str(error)}
+            continue
+        limit = args.max_detections
+        if limit is not None and sequence.max_detections_per_frame > limit:
+            worst = int(np.argmax(np.bincount(sequence.frames)))
+            message = (
+                f"{path}: frame {worst} has {sequence.max_detections_per_frame} detections; expected at "
+                f"most --max-detections={limit}"
+            )
+            print(f"error: {message}", file=sys.stderr)
+            report[path] = {"status": "failed", "error": message}
+            continue
+        if sequence.issues.num_skipped or sequence.issues.out_of_order:
+            print(f"warning: {path}: {sequence.issues.describe()}", file=sys.stderr)
+        sequences.append(sequence)
+        good_names.append((path, name))
+
+    if sequences:
+        max_detections = args.max_detections or _round_up(
+            max(s.max_detections_per_frame for s in sequences), _DETECTION_BUCKET
+        )
+        config = tracking.SortConfig(max_detections=max_detections, **config_kwargs)
+        num_frames = max(s.num_frames for s in sequences)
+        start = time.perf_counter()
+        precision = contextlib.nullcontext()
+        if config.dtype == "float64":
+            import jax
+
+            precision = jax.enable_x64(True)
+        with precision:
+            results, dropped, invalid = _track_batch(config, sequences, num_frames)
+        elapsed = time.perf_counter() - start
+        os.makedirs(args.out, exist_ok=True)
+        for stream, ((path, name), sequence) in enumerate(zip(good_names, sequences, strict=True)):
+            frames, ids, track_boxes = results[stream]
+            out_path = os.path.join(args.out, name)
+            motio.write_tracks(out_path, frames, ids, track_boxes)
+            issues = sequence.issues
+            entry = {
+                "status": "ok",
+                "output": out_path,
+                "frames": sequence.num_frames,
+                "detections": int(len(sequence.frames)),
+                "rows_written": int(len(frames)),
+                "tracks": int(len(np.unique(ids))),
+                "skipped_rows": dict(issues.skipped),
+                "out_of_order_rows": issues.out_of_order,
+                "empty_frames": issues.empty_frames,
+                "dropped_detections": int(dropped[stream]),
+                "invalid_detections": int(invalid[stream]),
+            }
+            report[path] = entry
+            if entry["dropped_detections"]:
+                print(
+                    f"warning: {path}: {entry['dropped_detections']} detections found no free track slot "
+                    f"(--max-tracks={config.max_tracks}); raise --max-tracks",
+                    file=sys.stderr,
+                )
+            print(
+                f"{path} -> {out_path}: {entry['frames']} frames, {entry['detections']} detections, "
+                f"{entry['rows_written']} rows, {entry['tracks']} tracks"
+            )
+        print(
+            f"tracked {len(sequences)} stream(s) x {num_frames} frames in {elapsed:.2f} s "
+            f"(D={config.max_detections}, T={config.max_tracks}, {config.dtype}, compile included)"
+        )
+
+    failed = [path for path, entry in report.items() if entry["status"] == "failed"]
+    if args.summary_json:
+        with open(args.summary_json, "w", encoding="utf-8") as handle:
+            json.dump({"files": report, "failed": failed}, handle, indent=2)
+    if failed:
+        print(f"error: {len(failed)} of {len(args.det_files)} file(s) failed: {', '.join(failed)}",
+              file=sys.stderr)
+        return 1
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
