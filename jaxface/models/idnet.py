@@ -31,12 +31,14 @@ them from face landmarks when given and always ORs a box mask into the person ma
 import dataclasses
 import functools
 import json
+import math
 from pathlib import Path
 from typing import Any
 
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jaxtyping import Array, Bool, Float, UInt8
 
 from jaxface.ops.idparse import parse_identities
@@ -279,13 +281,45 @@ def preprocess(frames_uint8: UInt8[Array, "... 3"]) -> Float[Array, "... 3"]:
     return (frames_uint8.astype(jnp.float32) - 127.5) / 128.0
 
 
-def init_idnet(config: IdNetConfig, key: jax.Array, image_hw: tuple[int, int] = (64, 64)) -> dict:
-    """Fresh parameters (a plain nested dict, Flax's default initialisers) for ``config``; independent of image size."""
+def idnet_param_shapes(config: IdNetConfig, image_hw: tuple[int, int] = (64, 64)) -> dict:
+    """The params tree of ``config`` as ``jax.ShapeDtypeStruct`` leaves (no compute)."""
     h, w = image_hw
     gh, gw = grid_hw((h, w))
-    images = jnp.zeros((1, h, w, 3), jnp.float32)
-    part_maps = jnp.zeros((1, gh, gw, config.part_map_channels), jnp.float32)
-    return IdentityNet(config).init(key, images, part_maps)["params"]
+    images = jax.ShapeDtypeStruct((1, h, w, 3), jnp.float32)
+    part_maps = jax.ShapeDtypeStruct((1, gh, gw, config.part_map_channels), jnp.float32)
+    return jax.eval_shape(IdentityNet(config).init, jax.random.key(0), images, part_maps)["params"]
+
+
+def init_idnet(config: IdNetConfig, key: jax.Array | int = 0, image_hw: tuple[int, int] = (64, 64)) -> dict:
+    """Fresh parameters (a plain nested dict of float32 jax arrays) for ``config``; independent of image size.
+
+    The values follow the distributions of Flax's default ``nn.Conv`` initialisers (LeCun normal: truncated to two
+    standard deviations, variance 1 / fan_in; zero biases) but are drawn with numpy, seeded from ``key`` (a PRNG key or
+    an int): compiling JAX's threefry generator for every kernel shape costs seconds on XLA:CPU.
+    """
+    abstract = idnet_param_shapes(config, image_hw)
+    if isinstance(key, int):
+        seed = [key]
+    else:
+        seed = np.asarray(jax.random.key_data(key)).astype(np.uint64).ravel().tolist()
+    rng = np.random.default_rng(seed)
+    # Flax's variance_scaling(1, "fan_in", "truncated_normal"): std of a unit normal truncated to [-2, 2].
+    truncated_std = 0.87962566103423978
+
+    def draw(path, leaf):
+        name = getattr(path[-1], "key", str(path[-1]))
+        if name == "bias":
+            return jnp.zeros(leaf.shape, jnp.float32)
+        fan_in = int(np.prod(leaf.shape[:-1]))
+        std = math.sqrt(1.0 / fan_in) / truncated_std
+        values = rng.standard_normal(leaf.shape)
+        bad = np.abs(values) > 2.0
+        while bad.any():
+            values[bad] = rng.standard_normal(int(bad.sum()))
+            bad = np.abs(values) > 2.0
+        return jnp.asarray((values * std).astype(np.float32))
+
+    return jax.tree_util.tree_map_with_path(draw, abstract)
 
 
 def l2_normalise(x: Float[Array, "... d"], eps: float = 1e-12) -> Float[Array, "... d"]:
@@ -459,6 +493,6 @@ def load_idnet(path: str | Path) -> tuple[dict, IdNetConfig]:
             f"expected {IDNET_FORMAT!r} v{IDNET_FORMAT_VERSION}"
         )
     config = IdNetConfig.from_dict(record["config"])
-    abstract = jax.eval_shape(functools.partial(init_idnet, config), jax.random.key(0))
+    abstract = idnet_param_shapes(config)
     params = ocp.StandardCheckpointer().restore(path / "params", abstract)
     return params, config
