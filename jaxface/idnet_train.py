@@ -17,6 +17,7 @@ with the same ``--out`` resumes from the latest one. The params are also exporte
 
 import argparse
 import dataclasses
+import functools
 import json
 import math
 import sys
@@ -437,8 +438,10 @@ def batch_loss(
                         num_hardest=train_config.num_hardest)
 
 
+@functools.lru_cache(maxsize=8)
 def make_train_step(idnet_config: IdNetConfig, train_config: TrainConfig):
-    """A jitted ``step(state, batch) -> (state, metrics)`` (the state is donated)."""
+    """A jitted ``step(state, batch) -> (state, metrics)`` (the state is donated); cached per config pair, so repeated
+    runs in one process compile once."""
     import optax
 
     tx = make_optimizer(train_config)
