@@ -1,6 +1,6 @@
 """Recognition on real people: verification and open-set identification on ``../shared/data/identities/``.
 
-    python experiments/eval_recognition.py [--weights DIR] [--splits 50] [--out experiments/results/recognition_eval.json]
+    python experiments/eval_recognition.py [--weights DIR] [--splits 50] [--video-frames 8] [--out FILE.json]
 
 Data: 12 named people (1-11 photos each) and ``unknown/`` (14 single photos of 14 other people). Every photo is run
 through the detector (RetinaFace, min score 0.5, photos scaled to at most 640 px on a 640x640 canvas so that one
@@ -221,7 +221,8 @@ def open_set(emb, labels, splits: int, seed: int = 0, extra_unknown=None):
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--weights", type=Path, default=None, help="weights directory (default: the per-user one)")
-    parser.add_argument("--data", type=Path, default=None, help="identities folder (default: ../shared/data/identities)")
+    parser.add_argument("--data", type=Path, default=None,
+                        help="identities folder (default: ../shared/data/identities)")
     parser.add_argument("--variants", nargs="+", default=list(DEFAULT_VARIANTS), help="converted recognisers")
     parser.add_argument("--splits", type=int, default=50, help="random enrol/probe splits (default: 50)")
     parser.add_argument("--video-frames", type=int, default=8,
@@ -264,7 +265,8 @@ def main(argv=None) -> int:
           f"largest taken), detection {t_detect:.0f} s", flush=True)
     results = {"machine": machine(), "data": str(data), "detector": "retinaface (min score 0.5, canvas 640)",
                "face_choice": "largest detected face per photo", "photos": photo_records,
-               "num_named_photos": int((labels != "unknown").sum()), "num_unknown_photos": int((labels == "unknown").sum()),
+               "num_named_photos": int((labels != "unknown").sum()),
+               "num_unknown_photos": int((labels == "unknown").sum()),
                "num_people": int(len(set(labels) - {"unknown"})),
                "video_strangers": {"source": "youtube_faces (320x240 frames)", "frames_per_clip": args.video_frames,
                                    "faces": int(len(video)), "people": sorted({n for n, _, _ in video})},

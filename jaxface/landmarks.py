@@ -132,7 +132,8 @@ class LandmarkDetector:
         valid = np.asarray(valid, bool)
         if frames.ndim != 4 or frames.dtype != np.uint8 or frames.shape[-1] != 3:
             raise ValueError(f"frames must be (C, H, W, 3) uint8 BGR, got {frames.shape} {frames.dtype}")
-        if boxes.ndim != 3 or boxes.shape[0] != frames.shape[0] or boxes.shape[2] != 4 or valid.shape != boxes.shape[:2]:
+        if (boxes.ndim != 3 or boxes.shape[0] != frames.shape[0] or boxes.shape[2] != 4
+                or valid.shape != boxes.shape[:2]):
             raise ValueError(f"boxes must be (C={frames.shape[0]}, K, 4) with valid (C, K); got {boxes.shape}, "
                              f"{valid.shape}")
         out = self._detect(self.params, jnp.asarray(frames), jnp.asarray(boxes), jnp.asarray(valid))

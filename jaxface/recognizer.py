@@ -30,15 +30,19 @@ CLI_BUCKETS = (8, 32, 128)
 
 
 def _network(params, x, config: MobileFaceNetConfig, chunk_size: int | None):
-    """Raw embeddings of preprocessed input x (N, h, w, 3); with ``chunk_size`` the batch runs as a sequential
-    ``lax.map`` over chunks, which keeps activations cache-sized on CPU (N must be a multiple of it)."""
+    """Raw embeddings of preprocessed input x (N, h, w, 3). With ``chunk_size`` the batch runs as a sequential
+    ``lax.map`` over chunks of that many faces (padded up to a multiple), which keeps activations cache-sized on CPU
+    (experiments/bench_recognition.py: 2-3x faster than one batch of 128)."""
     model = MobileFaceNet(config)
     apply = lambda batch: model.apply({"params": params}, batch)[0]  # noqa: E731
     n = x.shape[0]
-    if chunk_size is None or n <= chunk_size or n % chunk_size:
+    if chunk_size is None or n <= chunk_size:
         return apply(x)
-    chunks = x.reshape(n // chunk_size, chunk_size, *x.shape[1:])
-    return jax.lax.map(apply, chunks).reshape(n, -1)
+    padded = -(-n // chunk_size) * chunk_size
+    if padded != n:
+        x = jnp.concatenate([x, jnp.zeros((padded - n, *x.shape[1:]), x.dtype)])
+    chunks = x.reshape(padded // chunk_size, chunk_size, *x.shape[1:])
+    return jax.lax.map(apply, chunks).reshape(padded, -1)[:n]
 
 
 def embed_aligned(params, crops_bgr, *, config: MobileFaceNetConfig, chunk_size: int | None = None):

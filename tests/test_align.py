@@ -75,8 +75,8 @@ def test_degenerate_points_are_flagged():
 
 def test_invert_affine_matches_opencv():
     m = _similarity(1.7, 0.4, 300.0, -20.0)
-    np.testing.assert_allclose(np.asarray(jax.jit(invert_affine)(jnp.asarray(m))), cv2.invertAffineTransform(m), rtol=1e-5,
-                               atol=1e-4)
+    np.testing.assert_allclose(np.asarray(jax.jit(invert_affine)(jnp.asarray(m))), cv2.invertAffineTransform(m),
+                               rtol=1e-5, atol=1e-4)
 
 
 def test_templates(align_fixture):

@@ -2,13 +2,14 @@
 
 The layout is recognised from the state dict keys:
 
-* ``foamliu`` (foamliu/MobileFaceNet): ``conv1.0`` / ``conv1.1`` (ConvBNReLU), ``dw_conv.{depthwise,pointwise,bn1,bn2}``,
-  ``features.<i>.conv.{0.0,0.1,1.0,1.1,2,3}``, ``conv2.{0,1}``, ``gdconv.{depthwise,bn}``, ``conv3`` (with bias), ``bn``.
+* ``foamliu`` (foamliu/MobileFaceNet): ``conv1.0`` / ``conv1.1`` (ConvBNReLU),
+  ``dw_conv.{depthwise,pointwise,bn1,bn2}``, ``features.<i>.conv.{0.0,0.1,1.0,1.1,2,3}``, ``conv2.{0,1}``,
+  ``gdconv.{depthwise,bn}``, ``conv3`` (with bias), ``bn``.
 * ``xiaoccer`` (Xiaoccer/MobileFaceNet_Pytorch): ``conv1.{conv,bn,prelu}``, ``dw_conv1.*``, ``blocks.<i>.conv.<0-7>``
   (conv, BN, PReLU, dw conv, BN, PReLU, conv, BN), ``conv2.*``, ``linear7.{conv,bn}`` (7x6 GDC), ``linear1.{conv,bn}``.
-* ``insightface`` (TreB1eN/InsightFace_Pytorch ``MobileFaceNet``): ``conv1``, ``conv2_dw``, ``conv_23``, ``conv_3.model.<i>``,
-  ``conv_34``, ``conv_4.model.<i>``, ``conv_45``, ``conv_5.model.<i>`` (each ``conv``, ``conv_dw``, ``project``),
-  ``conv_6_sep``, ``conv_6_dw``, ``linear`` (no bias) and ``bn`` (BatchNorm1d).
+* ``insightface`` (TreB1eN/InsightFace_Pytorch ``MobileFaceNet``): ``conv1``, ``conv2_dw``, ``conv_23``,
+  ``conv_3.model.<i>``, ``conv_34``, ``conv_4.model.<i>``, ``conv_45``, ``conv_5.model.<i>`` (each ``conv``,
+  ``conv_dw``, ``project``), ``conv_6_sep``, ``conv_6_dw``, ``linear`` (no bias) and ``bn`` (BatchNorm1d).
 
 Every rule is one row of an explicit table (Flax path <- torch keys); BatchNorm (eps 1e-5) is folded into the preceding
 convolution or linear layer. All missing keys, unused keys and shape mismatches are collected and raised as one

@@ -3,7 +3,7 @@
 ``PFLDInference`` (98 WFLW landmarks from a 112x112 BGR crop scaled to [0, 1]):
 
     conv1, conv2        3x3 conv + BN + ReLU, 64 ch (stride 2, 1)              -> 56x56
-    conv3_1, block3_2-5 inverted residuals 64 -> 64, t=2 (first stride 2)      -> 28x28  = ``features`` (to AuxiliaryNet)
+    conv3_1, block3_2-5 inverted residuals 64 -> 64, t=2 (first stride 2)      -> 28x28  = ``features`` (aux. input)
     conv4_1             inverted residual 64 -> 128, t=2, stride 2              -> 14x14
     conv5_1, block5_2-6 inverted residuals 128 -> 128, t=4
     conv6_1             inverted residual 128 -> 16, t=2                         -> 14x14 (s1: mean over 14x14)
@@ -84,7 +84,8 @@ class PFLDOutput(NamedTuple):
 
 class InvertedResidual(nn.Module):
     """polarisZhao ``InvertedResidual``: 1x1 conv + BN + ReLU, 3x3 depthwise + BN + ReLU, 1x1 conv + BN; the shortcut is
-    an explicit flag (``use_res_connect``), not derived from the shapes. Params ``expand``, ``depthwise``, ``project``."""
+    an explicit flag (``use_res_connect``), not derived from the shapes. Params ``expand``, ``depthwise``,
+    ``project``."""
 
     out_channels: int
     stride: int
@@ -123,7 +124,8 @@ class AuxiliaryNet(nn.Module):
 class PFLD(nn.Module):
     """PFLDInference + AuxiliaryNet.
 
-    ``__call__(x) -> (PFLDOutput, intermediates)``: x is (N, 112, 112, 3) float32, the BGR crop divided by ``config.pixel_divisor``
+    ``__call__(x) -> (PFLDOutput, intermediates)``: x is (N, 112, 112, 3) float32, the BGR crop divided by
+    ``config.pixel_divisor``
     (see :func:`preprocess`); intermediates holds 'features' (N, 28, 28, 64), the AuxiliaryNet input (the upstream
     ``out1``).
     """
