@@ -26,8 +26,10 @@ from tracking import motio
 # Detection slots per frame are rounded up to a multiple of this, so that similar inputs share a
 # compiled executable.
 _DETECTION_BUCKET = 8
-# Frames per jitted call; longer inputs run in chunks (one compilation, bounded memory).
-_MAX_CHUNK_FRAMES = 1024
+# Frames per jitted call: inputs run in chunks of at most this many frames (bounded memory), and short
+# inputs are padded to a multiple of _FRAME_BUCKET frames, so that the chunk shape repeats.
+_MAX_CHUNK_FRAMES = 512
+_FRAME_BUCKET = 64
 
 
 def output_names(paths: Sequence[str]) -> list[str]:
@@ -101,7 +103,7 @@ def _track_batch(config, sequences, num_frames):
 
     import tracking
 
-    chunk = min(num_frames, _MAX_CHUNK_FRAMES)
+    chunk = min(_round_up(num_frames, _FRAME_BUCKET), _MAX_CHUNK_FRAMES)
     num_chunks = -(-num_frames // chunk)
     boxes, scores, valid = motio.pad_sequences(sequences, config.max_detections, num_chunks * chunk)
     state = tracking.init_state(config, len(sequences))
