@@ -29,7 +29,7 @@ class DetectorConfig:
     nms_iou: float = 0.4  # upstream detect.py
     pre_nms_topk: int = 512
     max_faces: int = 64
-    canvas_multiple: int = 32  # canvas sizes are rounded up to this, so nearby frame sizes share one compile
+    canvas_multiple: int = 128  # canvas sizes are rounded up to this, so photos of nearby sizes share one compile
 
     def __post_init__(self):
         if not 0.0 <= self.min_score <= 1.0:

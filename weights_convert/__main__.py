@@ -44,7 +44,8 @@ def convert_file(kind: str, checkpoint: Path, weights_dir: Path, name: str | Non
     return save_model(weights_dir, name or module.default_name(obj), kind, params, config, meta)
 
 
-def convert_folder(folder: Path, weights_dir: Path, out=sys.stdout) -> int:
+def convert_folder(folder: Path, weights_dir: Path, out=None) -> int:
+    out = out if out is not None else sys.stdout
     files = sorted(p for p in folder.iterdir() if p.is_file() and p.name.endswith(CHECKPOINT_SUFFIXES))
     if not files:
         print(f"error: no checkpoint files ({', '.join(CHECKPOINT_SUFFIXES)}) in {folder}", file=sys.stderr)

@@ -73,7 +73,8 @@ def convert(obj, source: str):
     config = RetinaFaceConfig.mobilenet025()
     params = convert_state_dict(extract_state_dict(obj), source, config)
     # prove the converted params run: a forward pass on a fixed input gives finite outputs
-    heads, _ = RetinaFace(config).apply({"params": params}, jnp.zeros((1, 64, 64, 3), jnp.float32))
+    forward = jax.jit(lambda p, x: RetinaFace(config).apply({"params": p}, x)[0])
+    heads = forward(params, jnp.zeros((1, 64, 64, 3), jnp.float32))
     if not all(bool(jnp.isfinite(v).all()) for v in heads.values()):
         raise ValueError(f"{source}: converted RetinaFace produces non-finite outputs")
     return params, config.to_dict(), {"architecture": "retinaface_mnet025 (biubug6 cfg_mnet)"}

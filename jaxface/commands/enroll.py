@@ -117,8 +117,9 @@ def _largest(boxes) -> int:
 
 
 def enroll_folder(people_dir: Path, gallery, detector, recognizer, *, min_score: float = 0.5,
-                  multi_face: str = "skip", out=sys.stdout) -> EnrollReport:
+                  multi_face: str = "skip", out=None) -> EnrollReport:
     """Enrol every usable photo of ``people_dir`` into ``gallery``; returns what was enrolled and skipped."""
+    out = out if out is not None else sys.stdout
     import numpy as np
 
     from jaxface.detector import ImageError, read_image
@@ -182,7 +183,8 @@ def enroll_folder(people_dir: Path, gallery, detector, recognizer, *, min_score:
     return report
 
 
-def print_gallery(gallery, out=sys.stdout) -> None:
+def print_gallery(gallery, out=None) -> None:
+    out = out if out is not None else sys.stdout
     info = gallery.summary()
     print(f"gallery {info['path']}: {info['num_people']} people, {info['num_photos']} photos", file=out)
     print(f"  recognizer {info.get('recognizer')} ({info.get('variant')}, {info.get('embedding_size')}-d), "
