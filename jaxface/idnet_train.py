@@ -432,7 +432,7 @@ def batch_loss(
     """Triplet loss of one batch: the target (slot 0) embedding of every window."""
     emb, _ = embed_boxes(
         params, idnet_config, batch["images"], batch["boxes"], batch["valid"], batch["landmarks"],
-        batch["landmarks_valid"],
+        batch["landmarks_valid"], camera_loop=False,
     )
     return triplet_loss(emb[:, 0], batch["labels"], batch["valid"][:, 0], key, margin=train_config.margin,
                         num_hardest=train_config.num_hardest)

@@ -48,9 +48,9 @@ from jaxface.ops.partmaps import (
     box_mask,
     face_to_body_boxes,
     grid_hw,
-    person_mask,
     render_face_part_maps,
 )
+from jaxface.ops.partmaps import person_mask as mask_from_part_maps
 
 IDNET_FORMAT = "jaxface-idnet"
 IDNET_FORMAT_VERSION = 1
@@ -223,21 +223,21 @@ class MixingNet(nn.Module):
         self,
         low_level: Float[Array, "b gh gw f"],
         part_maps: Float[Array, "b gh gw p"],
-        person_mask_: Float[Array, "b gh gw 1"] | None = None,
+        person_mask: Float[Array, "b gh gw 1"] | None = None,
     ) -> tuple[Float[Array, "b gh gw d"], dict]:
         cfg = self.config
-        if person_mask_ is None:
-            person_mask_ = person_mask(
+        if person_mask is None:
+            person_mask = mask_from_part_maps(
                 part_maps,
                 num_parts=cfg.num_parts,
                 part_threshold=cfg.part_threshold,
                 paf_threshold=cfg.paf_threshold,
             )
-        x = jnp.concatenate([low_level * person_mask_, part_maps], axis=-1)
+        x = jnp.concatenate([low_level * person_mask, part_maps], axis=-1)
         for i, ch in enumerate(cfg.mix_channels, start=1):
             x = nn.relu(nn.Conv(ch, (3, 3), padding=_PAD3, name=f"conv_{i}")(x))
         identity_map = nn.Conv(cfg.id_channels, (1, 1), padding=_PAD1, name="identity")(x)
-        return identity_map, {"person_mask": person_mask_}
+        return identity_map, {"person_mask": person_mask}
 
 
 class IdentityNet(nn.Module):
@@ -250,12 +250,12 @@ class IdentityNet(nn.Module):
         self,
         images: Float[Array, "b h w 3"],
         part_maps: Float[Array, "b gh gw p"],
-        person_mask_: Float[Array, "b gh gw 1"] | None = None,
+        person_mask: Float[Array, "b gh gw 1"] | None = None,
     ) -> tuple[Float[Array, "b gh gw d"], dict]:
         """Args:
             images: (B, H, W, 3) float images, normalised by :func:`preprocess`.
             part_maps: (B, gh, gw, num_parts + 2 num_limbs) with ``(gh, gw) = grid_hw((H, W))``.
-            person_mask_: optional (B, gh, gw, 1) mask that replaces the one computed from ``part_maps``.
+            person_mask: optional (B, gh, gw, 1) mask that replaces the one computed from ``part_maps``.
 
         Returns:
             ``(identity_map (B, gh, gw, id_channels), intermediates)``; intermediates hold ``low_level`` and
@@ -268,10 +268,10 @@ class IdentityNet(nn.Module):
         if tuple(part_maps.shape) != expected:
             raise ValueError(f"part_maps: expected shape {expected} for images {images.shape}, "
                              f"received {part_maps.shape}")
-        if person_mask_ is not None and tuple(person_mask_.shape) != expected[:3] + (1,):
-            raise ValueError(f"person_mask_: expected shape {expected[:3] + (1,)}, received {person_mask_.shape}")
+        if person_mask is not None and tuple(person_mask.shape) != expected[:3] + (1,):
+            raise ValueError(f"person_mask: expected shape {expected[:3] + (1,)}, received {person_mask.shape}")
         low, inter = LowLevelNet(cfg, name="low_level")(images)
-        identity_map, mix_inter = MixingNet(cfg, name="mixing")(low, part_maps, person_mask_)
+        identity_map, mix_inter = MixingNet(cfg, name="mixing")(low, part_maps, person_mask)
         return identity_map, {**inter, "low_level": low, **mix_inter}
 
 
@@ -336,12 +336,17 @@ def embed_boxes(
     landmarks_valid: Bool[Array, "c k"] | None = None,
     *,
     face_boxes: bool = False,
+    camera_loop: bool | None = None,
 ) -> tuple[Float[Array, "c k d"], dict]:
     """Un-jitted body of :func:`idnet_embed` (also the training forward pass); returns ``(embeddings, aux)``.
 
     ``aux`` holds ``identity_map`` (C, gh, gw, D), ``raw`` (C, K, D) un-normalised vectors, ``person_mask``
     (C, gh, gw, 1), ``part_maps`` (C, gh, gw, 56) and the ``parse_boxes`` (C, K, 4) the vectors were read from.
     ``landmarks_valid`` marks which valid slots have landmarks (default: all of them when landmarks are given).
+    ``camera_loop`` (static) runs the network one camera at a time (``lax.map``) instead of as one batch; the default
+    (None) loops on CPU, where one frame's activations at a time need 1/C of the memory (a 640x360 frame's stem
+    output alone is 15 MB) and side-by-side runs were 0-30 % faster per frame at 4-8 cameras, and batches elsewhere.
+    Both give the same values.
     """
     if frames_uint8.ndim != 4 or frames_uint8.shape[-1] != 3:
         raise ValueError(f"frames_uint8: expected shape (C, H, W, 3), received {frames_uint8.shape}")
@@ -386,20 +391,31 @@ def embed_boxes(
             neck_offset=config.neck_offset,
         )
         part_maps = jax.vmap(render)(landmarks5.astype(jnp.float32), lmk_valid)
-        from_parts = person_mask(
+        from_parts = mask_from_part_maps(
             part_maps,
             num_parts=config.num_parts,
             part_threshold=config.part_threshold,
             paf_threshold=config.paf_threshold,
         )
         mask = jnp.maximum(mask, from_parts)
-    identity_map, inter = IdentityNet(config).apply({"params": params}, preprocess(frames_uint8), part_maps, mask)
+    if camera_loop is None:
+        camera_loop = jax.default_backend() == "cpu"
+    net = IdentityNet(config)
+
+    def network(images, maps, masks):
+        return net.apply({"params": params}, images, maps, masks)[0]
+
+    images = preprocess(frames_uint8)
+    if camera_loop and c > 1:
+        identity_map = jax.lax.map(lambda a: network(a[0][None], a[1][None], a[2][None])[0], (images, part_maps, mask))
+    else:
+        identity_map = network(images, part_maps, mask)
     raw = jax.vmap(parse_identities, in_axes=(0, 0, 0, None))(identity_map, parse_boxes, valid, image_hw)
     embeddings = jnp.where(valid[..., None], l2_normalise(raw), 0.0)
     aux = {
         "identity_map": identity_map,
         "raw": raw,
-        "person_mask": inter["person_mask"],
+        "person_mask": mask,
         "part_maps": part_maps,
         "parse_boxes": parse_boxes,
     }
@@ -415,11 +431,12 @@ def idnet_embed(
     landmarks5: Float[Array, "c k 5 2"] | None = None,
     *,
     face_boxes: bool = False,
+    camera_loop: bool | None = None,
 ) -> Float[Array, "c k d"]:
     """The pipeline hook: L2-normalised identity embeddings for K box slots in each of C frames.
 
-    One whole-frame pass per camera (all cameras in one batched network call), then the per-channel maximum of the
-    identity map inside each box. Compiled once per (config, C, H, W, K, landmarks given or not, face_boxes); the
+    One whole-frame pass per camera (all cameras in one compiled call), then the per-channel maximum of the identity
+    map inside each box. Compiled once per (config, C, H, W, K, landmarks given or not, face_boxes); the
     number of valid boxes only changes ``valid``, never a shape.
 
     Args:
@@ -433,14 +450,18 @@ def idnet_embed(
         landmarks5: optional (C, K, 5, 2) RetinaFace landmarks in pixels; when given, nose, eyes, neck and the face
             limbs' PAFs are rendered as part maps and their mask is ORed with the box mask.
         face_boxes: keyword-only, static; see ``boxes_xyxy``.
+        camera_loop: keyword-only, static; None (default) runs the cameras through the network one after another on
+            CPU and as one batch elsewhere (see :func:`embed_boxes`).
 
     Returns:
         (C, K, id_channels) float32 embeddings, unit length for valid slots, zero for invalid ones.
     """
-    return embed_boxes(params, config, frames_uint8, boxes_xyxy, valid, landmarks5, face_boxes=face_boxes)[0]
+    return embed_boxes(
+        params, config, frames_uint8, boxes_xyxy, valid, landmarks5, face_boxes=face_boxes, camera_loop=camera_loop
+    )[0]
 
 
-idnet_embed = jax.jit(idnet_embed, static_argnums=(1,), static_argnames=("face_boxes",))
+idnet_embed = jax.jit(idnet_embed, static_argnums=(1,), static_argnames=("face_boxes", "camera_loop"))
 
 
 def save_idnet(path: str | Path, params: dict, config: IdNetConfig, meta: dict | None = None) -> Path:

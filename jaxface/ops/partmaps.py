@@ -122,10 +122,10 @@ def box_mask(
 def face_keypoints(landmarks5: Float[Array, "k 5 2"], neck_offset: float) -> Float[Array, "k 4 2"]:
     """Nose, neck, right eye and left eye (the order of :data:`FACE_PARTS`) from RetinaFace's five landmarks.
 
-    RetinaFace's order is image-left eye, image-right eye, nose, image-left mouth corner, image-right mouth corner. For a
-    frontal face the image-left eye is the subject's right eye, which is how OpenPose labels it (``r_eye``). The neck is
-    an estimate: the mouth centre moved ``neck_offset`` eye-to-mouth distances further along the eyes-to-mouth
-    direction (about where OpenPose puts the neck, between the shoulders, for an upright person).
+    RetinaFace's order is image-left eye, image-right eye, nose, image-left mouth corner, image-right mouth corner.
+    For a frontal face the image-left eye is the subject's right eye, which is how OpenPose labels it (``r_eye``). The
+    neck is an estimate: the mouth centre moved ``neck_offset`` eye-to-mouth distances further along the
+    eyes-to-mouth direction (about where OpenPose puts the neck, between the shoulders, for an upright person).
     """
     eyes = 0.5 * (landmarks5[:, 0] + landmarks5[:, 1])
     mouth = 0.5 * (landmarks5[:, 3] + landmarks5[:, 4])
