@@ -18,6 +18,7 @@ from jaxface.idnet_train import (
     hardest_negatives,
     init_train_state,
     latest_checkpoint_step,
+    load_track_data,
     main,
     make_train_step,
     mine_negatives,
@@ -25,6 +26,7 @@ from jaxface.idnet_train import (
     random_similarity,
     restore_checkpoint,
     save_checkpoint,
+    save_track_data,
     train,
     transform_boxes,
     triplet_loss,
@@ -327,11 +329,15 @@ def test_idnet_embed_vmap_over_cameras_equals_loop(tiny_params):
     boxes = jnp.asarray(np.stack([_random_boxes(rng, k, h, w) for _ in range(c)]))
     valid = jnp.asarray(rng.uniform(size=(c, k)) > 0.3)
     lmk = jnp.asarray(rng.uniform(0, 40, size=(c, k, 5, 2)).astype(np.float32))
+    # the network as one batch and as a loop over cameras (the CPU default) agree
+    batched = idnet_embed(tiny_params, TINY, frames, boxes, valid, camera_loop=False)
+    looped = idnet_embed(tiny_params, TINY, frames, boxes, valid, camera_loop=True)
+    np.testing.assert_allclose(np.asarray(batched), np.asarray(looped), atol=1e-5)
     for landmarks in (None, lmk):
-        together = np.asarray(idnet_embed(tiny_params, TINY, frames, boxes, valid, landmarks))
+        together = np.asarray(idnet_embed(tiny_params, TINY, frames, boxes, valid, landmarks, camera_loop=True))
         for i in range(c):
             alone = idnet_embed(tiny_params, TINY, frames[i : i + 1], boxes[i : i + 1], valid[i : i + 1],
-                                None if landmarks is None else landmarks[i : i + 1])
+                                None if landmarks is None else landmarks[i : i + 1], camera_loop=True)
             np.testing.assert_allclose(together[i], np.asarray(alone)[0], atol=1e-5)
 
 
@@ -405,7 +411,8 @@ def test_mining_and_loss_match_brute_force(seed):
     assert int(metrics["pairs"]) == count
     np.testing.assert_allclose(float(loss), ref, rtol=1e-5, atol=1e-6)
     # with one candidate the mining is deterministic: the single hardest negative
-    idx, ok = jax.jit(hardest_negatives, static_argnums=(3,))(jnp.asarray(d), jnp.asarray(labels), jnp.asarray(valid), 1)
+    hardest = jax.jit(hardest_negatives, static_argnums=(3,))
+    idx, ok = hardest(jnp.asarray(d), jnp.asarray(labels), jnp.asarray(valid), 1)
     for a in range(n):
         negs = [j for j in range(n) if valid[a] and valid[j] and labels[j] != labels[a]]
         assert bool(np.asarray(ok)[a, 0]) == bool(negs)
@@ -471,6 +478,17 @@ def test_sampler_windows():
     bad = data._replace(row_anchor_ok=np.ones_like(data.row_anchor_ok))
     with pytest.raises(ValueError, match="identity -1"):
         validate_track_data(bad)
+
+
+def test_track_data_file_roundtrip(tmp_path):
+    data = _synthetic_data()
+    path = save_track_data(tmp_path / "d.npz", data)
+    back = load_track_data(path)
+    assert all(np.array_equal(x, y) for x, y in zip(jax.tree_util.tree_leaves(tuple(data)),
+                                                    jax.tree_util.tree_leaves(tuple(back))))
+    np.savez(tmp_path / "bad.npz", frames_0=data.frames[0])
+    with pytest.raises(ValueError, match="missing"):
+        load_track_data(tmp_path / "bad.npz")
 
 
 def test_augmentation_ranges():
