@@ -7,11 +7,13 @@ Reproduce::
     python experiments/bench_idnet.py --out experiments/results/bench_idnet.json
 
 Every measurement compiles and warms up first (compile time reported separately), then times ``--repeats`` calls with
-``block_until_ready`` and reports the median (and min/max: the machines are shared and noisy). Timed:
+``block_until_ready``; the whole sweep runs ``--rounds`` times, interleaved, and the reported time is the median of the
+per-round medians (per-round values, min and max are kept: the machines are shared and noisy). Timed:
 
 * ``embed``: the whole pipeline hook :func:`jaxface.models.idnet.idnet_embed` (uint8 frames in, normalisation, box
-  mask, network, parsing of K=32 boxes, L2 normalisation), C cameras batched in one call;
-* ``network``: :class:`jaxface.models.idnet.IdentityNet` alone on float input (the identity map only);
+  mask, network, parsing of K=32 boxes, L2 normalisation), C cameras in one call (on CPU the network loops over the
+  cameras inside the jit; ``embed_one_batch`` is the same call with ``camera_loop=False``);
+* ``network``: :class:`jaxface.models.idnet.IdentityNet` alone on float input as one batch (the identity map only);
 * ``parse``: :func:`jaxface.ops.idparse.parse_identities_cameras` alone;
 * ``train_step``: one jitted optimisation step on a fixed batch (P x K windows), and the host-side sampler's batch
   time on synthetic frames (data loading is not overlapped in this measurement).
@@ -49,9 +51,11 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description="Identity-network benchmark.")
     p.add_argument("--out", default=str(HERE / "results" / "bench_idnet.json"), help="result JSON")
     p.add_argument("--cameras", type=int, nargs="+", default=[1, 4, 8], help="camera counts (default 1 4 8)")
-    p.add_argument("--hw", type=int, nargs=2, default=[360, 640], metavar=("H", "W"), help="frame size (default 360 640)")
+    p.add_argument("--hw", type=int, nargs=2, default=[360, 640], metavar=("H", "W"),
+                   help="frame size in pixels (default 360 640)")
     p.add_argument("--boxes", type=int, default=32, help="box slots per camera (default 32)")
-    p.add_argument("--repeats", type=int, default=7, help="timed calls per measurement (default 7)")
+    p.add_argument("--repeats", type=int, default=7, help="timed calls per measurement and round (default 7)")
+    p.add_argument("--rounds", type=int, default=3, help="interleaved rounds of the whole sweep (default 3)")
     p.add_argument("--train-batch", type=int, nargs=2, default=[12, 4], metavar=("P", "K"),
                    help="training batch: identities x samples (default 12 4)")
     p.add_argument("--window", type=int, nargs=2, default=[128, 64], metavar=("H", "W"),
@@ -72,35 +76,51 @@ def main(argv: list[str] | None = None) -> int:
     h, w = args.hw
     gh, gw = grid_hw((h, w))
     load_before = os.getloadavg()
-    results = {"embed": {}, "network": {}, "parse": {}}
+    # Every measurement is a (name, cameras, call) triple; the sweep runs --rounds times, interleaved, so that a burst
+    # of load from other jobs hits all contenders alike.
+    net = jax.jit(lambda p_, x, m, k: IdentityNet(cfg).apply({"params": p_}, x, m, k)[0])
+    calls = []
     for c in args.cameras:
         frames = jnp.asarray(rng.integers(0, 256, size=(c, h, w, 3), dtype=np.uint8))
         xy = rng.uniform([0, 0], [w - 40, h - 80], size=(c, args.boxes, 2))
         boxes = jnp.asarray(np.concatenate([xy, xy + [30, 70]], -1).astype(np.float32))
         valid = jnp.asarray(rng.uniform(size=(c, args.boxes)) < 0.5)
-        r = timeit(lambda: idnet_embed(params, cfg, frames, boxes, valid).block_until_ready(), args.repeats)
-        r["frames_per_s"] = c / r["median_s"]
-        results["embed"][str(c)] = r
         images = jnp.asarray(rng.normal(size=(c, h, w, 3)).astype(np.float32))
         parts = jnp.zeros((c, gh, gw, cfg.part_map_channels), jnp.float32)
         mask = jnp.ones((c, gh, gw, 1), jnp.float32)
-        net = jax.jit(lambda p_, x, m, k: IdentityNet(cfg).apply({"params": p_}, x, m, k)[0])
-        r = timeit(lambda: net(params, images, parts, mask).block_until_ready(), args.repeats)
-        r["frames_per_s"] = c / r["median_s"]
-        results["network"][str(c)] = r
         idmaps = jnp.asarray(rng.normal(size=(c, gh, gw, cfg.id_channels)).astype(np.float32))
-        r = timeit(lambda: parse_identities_cameras(idmaps, boxes, valid, (h, w)).block_until_ready(), args.repeats)
-        results["parse"][str(c)] = r
-        print(f"{c} cameras: embed {results['embed'][str(c)]['frames_per_s']:.2f} frames/s, network "
-              f"{results['network'][str(c)]['frames_per_s']:.2f} frames/s, parse {r['median_s'] * 1e3:.2f} ms",
-              flush=True)
-
-    # thesis comparison size: one 240x320 frame
+        calls.append(("embed", c, lambda f=frames, b=boxes, v=valid: idnet_embed(params, cfg, f, b, v)))
+        if c > 1:  # the CPU default loops over cameras inside the jit; the one-batch variant side by side
+            calls.append(("embed_one_batch", c, lambda f=frames, b=boxes, v=valid: idnet_embed(
+                params, cfg, f, b, v, camera_loop=False)))
+        calls.append(("network", c, lambda x=images, m=parts, k=mask: net(params, x, m, k)))
+        calls.append(("parse", c, lambda i=idmaps, b=boxes, v=valid: parse_identities_cameras(i, b, v, (h, w))))
     f240 = jnp.asarray(rng.integers(0, 256, size=(1, 240, 320, 3), dtype=np.uint8))
     b240 = jnp.asarray(np.tile(np.asarray([[[100.0, 40.0, 140.0, 200.0]]], np.float32), (1, args.boxes, 1)))
     v240 = jnp.ones((1, args.boxes), bool)
-    results["embed_240x320_1cam"] = timeit(lambda: idnet_embed(params, cfg, f240, b240, v240).block_until_ready(),
-                                           args.repeats)
+    calls.append(("embed_240x320", 1, lambda: idnet_embed(params, cfg, f240, b240, v240)))
+    rounds: dict[tuple[str, int], list[dict]] = {}
+    for rnd in range(args.rounds):
+        for name, c, fn in calls:
+            r = timeit(lambda fn=fn: fn().block_until_ready(), args.repeats, warmup=1 if rnd == 0 else 0)
+            rounds.setdefault((name, c), []).append(r)
+        print(f"round {rnd + 1}: " + ", ".join(
+            f"{name} x{c} {c / rounds[(name, c)][-1]['median_s']:.1f}/s" for name, c, _ in calls if name == "embed"),
+            flush=True)
+    results: dict = {}
+    for (name, c), rs in rounds.items():
+        medians = [r["median_s"] for r in rs]
+        entry = {"compile_and_first_s": rs[0]["compile_and_first_s"], "round_medians_s": medians,
+                 "median_s": float(np.median(medians)), "min_s": float(min(r["min_s"] for r in rs)),
+                 "max_s": float(max(r["max_s"] for r in rs)), "repeats_per_round": args.repeats}
+        entry["frames_per_s"] = c / entry["median_s"]
+        entry["frames_per_s_per_round"] = [round(c / m, 2) for m in medians]
+        results.setdefault(name, {})[str(c)] = entry
+    for c in args.cameras:
+        print(f"{c} cameras: embed {results['embed'][str(c)]['frames_per_s']:.2f} frames/s "
+              f"(rounds {results['embed'][str(c)]['frames_per_s_per_round']}), network "
+              f"{results['network'][str(c)]['frames_per_s']:.2f} frames/s, parse "
+              f"{results['parse'][str(c)]['median_s'] * 1e3:.2f} ms", flush=True)
 
     # training
     tcfg = TrainConfig(ids_per_batch=args.train_batch[0], samples_per_id=args.train_batch[1],
@@ -124,7 +144,7 @@ def main(argv: list[str] | None = None) -> int:
         holder["state"], metrics = step(holder["state"], batch)
         jax.block_until_ready(metrics["loss"])
 
-    r = timeit(one_step, max(3, args.repeats // 2))
+    r = timeit(one_step, args.repeats)
     r["batch_size"] = tcfg.batch_size
     r["examples_per_s"] = tcfg.batch_size / r["median_s"]
     results["train_step"] = r

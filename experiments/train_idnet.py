@@ -31,7 +31,8 @@ def main(argv: list[str] | None = None) -> int:
     d = TrainConfig()
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--out", default="/work/weights/idnet/run1", help="run folder (default /work/weights/idnet/run1)")
-    p.add_argument("--steps", type=int, default=3000, help="total steps (default 3000; --max-minutes usually stops first)")
+    p.add_argument("--steps", type=int, default=3000,
+                   help="total steps (default 3000; --max-minutes usually stops first)")
     p.add_argument("--max-minutes", type=float, default=22.0, help="wall-time limit in minutes (default 22)")
     p.add_argument("--lr", type=float, default=1e-3, help="Adam learning rate (default 1e-3)")
     p.add_argument("--margin", type=float, default=d.margin, help=f"triplet margin (default {d.margin})")
