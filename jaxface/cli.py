@@ -5,7 +5,7 @@ import importlib
 import sys
 
 # sub-command name -> module in jaxface.commands (imported only when the CLI runs)
-COMMANDS = ("detect", "enroll", "identify", "embed", "track")
+COMMANDS = ("detect", "enroll", "identify", "embed", "track", "train-idnet")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -19,9 +19,9 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     for name in COMMANDS:
         try:
-            module = importlib.import_module(f"jaxface.commands.{name}")
+            module = importlib.import_module(f"jaxface.commands.{name.replace('-', '_')}")
         except ModuleNotFoundError as exc:
-            if exc.name != f"jaxface.commands.{name}":
+            if exc.name != f"jaxface.commands.{name.replace('-', '_')}":
                 raise
             continue
         module.add_parser(sub)
@@ -29,6 +29,11 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else list(argv)
+    if argv[:1] == ["train-idnet"]:  # its options are the training module's own
+        from jaxface.idnet_train import main as train_main
+
+        return int(train_main(argv[1:]) or 0)
     parser = build_parser()
     args = parser.parse_args(argv)
     try:
