@@ -335,7 +335,11 @@ def associate_streams(
 
     def search_chunk(carry):
         col_for_row, row_for_col, pending = carry
-        picked = jnp.nonzero(pending, size=batch, fill_value=num_streams)[0]
+        # The first `batch` pending streams, in stream order (jnp.nonzero would lower to a cumsum).
+        rank = rank_of_true(pending)
+        picked = jnp.full((batch,), num_streams, jnp.int32).at[
+            jnp.where(pending & (rank < batch), rank, batch)
+        ].set(jnp.arange(num_streams, dtype=jnp.int32), mode="drop")
         real = picked < num_streams
         take = jnp.clip(picked, 0, num_streams - 1)
         sub_col_for_row, sub_row_for_col = jax.vmap(_augment)(
