@@ -131,6 +131,7 @@ class OnlineContender:
                 (len(group), [(boxes[f].astype(np.float32), scores[f].astype(np.float32), valid[f])
                               for f in range(boxes.shape[0])])
             )
+        self.padded_stream_frames = sum(n * len(frames) for n, frames in self.frames)
         start = time.perf_counter()
         num_streams, first = self.frames[0][0], self.frames[0][1][0]
         jax.block_until_ready(tracking.step(config, tracking.init_state(config, num_streams), *first))
@@ -176,7 +177,8 @@ def main(argv=None) -> int:
 
     names, sequences = load_sequences()
     real_per_copy = sum(s.num_frames for s in sequences)
-    print(f"{len(sequences)} sequences, {real_per_copy} stream-frames per copy; machine: {machine()}")
+    machine_start = machine()
+    print(f"{len(sequences)} sequences, {real_per_copy} stream-frames per copy; machine: {machine_start}")
 
     contenders = {}
     for max_tracks in args.max_tracks:
@@ -235,7 +237,7 @@ def main(argv=None) -> int:
               f"{row['speedup_vs_numpy']:8.1f}")
     payload = {
         "command": "python experiments/bench_tracking.py " + " ".join(argv if argv is not None else sys.argv[1:]),
-        "machine": {**machine(), "load_avg_1m_end": os.getloadavg()[0]},
+        "machine": {**machine_start, "load_avg_1m_end": os.getloadavg()[0]},
         "sequences": names,
         "repeats": args.repeats,
         "dtype": "float32",

@@ -56,10 +56,33 @@ def threshold_shortcut(
         ``above`` (N, M) bool: the thresholded entries (the matches when ``applies``).
     """
     above = pair_valid & (iou > iou_threshold)
-    row_counts = jnp.sum(above, axis=1, dtype=jnp.int32)
-    col_counts = jnp.sum(above, axis=0, dtype=jnp.int32)
-    applies = jnp.any(above) & jnp.all(row_counts <= 1) & jnp.all(col_counts <= 1)
+    row_counts = _reduce(above.astype(jnp.int32), 1, "sum")
+    col_counts = _reduce(above.astype(jnp.int32), 0, "sum")
+    applies = jnp.any(row_counts > 0) & jnp.all(row_counts <= 1) & jnp.all(col_counts <= 1)
     return applies, above
+
+
+# XLA:CPU rewrites every reduction over an axis longer than 32 into a reduce-window plus a reduce
+# (its TreeReductionRewriter), and reduce-window is slow there (about 25 us per call at (88, 16, 64)).
+# Long axes are therefore first folded in halves with elementwise ops.
+_FOLD_WIDTH = 32
+
+
+def _reduce(x: jnp.ndarray, axis: int, kind: str) -> jnp.ndarray:
+    """min / max / any / sum of ``x`` along one axis, folding axes longer than 32 elementwise first."""
+    pairwise = {"min": jnp.minimum, "max": jnp.maximum, "any": jnp.logical_or, "sum": jnp.add}[kind]
+    final = {"min": jnp.min, "max": jnp.max, "any": jnp.any, "sum": jnp.sum}[kind]
+    axis = axis % x.ndim
+    while x.shape[axis] > _FOLD_WIDTH:
+        size = x.shape[axis]
+        half = size // 2
+        folded = pairwise(
+            lax.slice_in_dim(x, 0, half, axis=axis), lax.slice_in_dim(x, half, 2 * half, axis=axis)
+        )
+        if size % 2:
+            folded = jnp.concatenate([folded, lax.slice_in_dim(x, 2 * half, size, axis=axis)], axis=axis)
+        x = folded
+    return final(x, axis=axis)
 
 
 # Index searches are written as a min over ``where(mask, iota, size)``: XLA:CPU runs argmin/argmax
@@ -70,7 +93,7 @@ def _first_true(mask: jnp.ndarray, axis: int = -1, missing: int = 0) -> jnp.ndar
     """Index of the first True entry along ``axis`` (``missing`` where there is none), int32."""
     size = mask.shape[axis]
     iota = lax.broadcasted_iota(jnp.int32, mask.shape, axis % mask.ndim)
-    first = jnp.min(jnp.where(mask, iota, size), axis=axis)
+    first = _reduce(jnp.where(mask, iota, size), axis, "min")
     return jnp.where(first < size, first, missing)
 
 
@@ -100,9 +123,9 @@ def _initial_assignment(cost: jnp.ndarray):
     n, m = cost.shape
     row_ids = jnp.arange(n, dtype=jnp.int32)
     col_ids = jnp.arange(m, dtype=jnp.int32)
-    u = jnp.min(cost, axis=1)
+    u = _reduce(cost, 1, "min")
     v = jnp.zeros((m,), dtype=cost.dtype)
-    flexible = jnp.max(cost, axis=1) == u
+    flexible = _reduce(cost, 1, "max") == u
     wanted = _first_true(cost == u[:, None], axis=1)
     # The lowest-index asking row wins each column (scatter-min; flexible rows ask for nothing).
     winner = jnp.full((m,), n, jnp.int32).at[jnp.where(flexible, m, wanted)].min(row_ids, mode="drop")
@@ -136,7 +159,7 @@ def _augment(cost, u, v, col_for_row, row_for_col, active):
     inf = jnp.asarray(jnp.inf, dtype=cost.dtype)
 
     def pending(carry):
-        return active & jnp.any(carry[2] < 0)
+        return active & _reduce(carry[2] < 0, 0, "any")
 
     def augment_one(carry):
         u, v, col_for_row, row_for_col = carry
@@ -156,11 +179,13 @@ def _augment(cost, u, v, col_for_row, row_for_col, active):
             path = jnp.where(better, row, path)
             distance = jnp.where(better, reduced, distance)
             open_distance = jnp.where(scanned_cols, inf, distance)
-            lowest = jnp.min(open_distance)
+            lowest = _reduce(open_distance, 0, "min")
             candidates = open_distance == lowest
             free_candidates = candidates & (row_for_col < 0)
             col = jnp.where(
-                jnp.any(free_candidates), _first_true(free_candidates), _first_true(candidates)
+                _reduce(free_candidates, 0, "any"),
+                _first_true(free_candidates),
+                _first_true(candidates),
             )
             scanned_cols = scanned_cols | (col_ids == col)
             sink = jnp.where(row_for_col[col] < 0, col, -1)
@@ -245,7 +270,7 @@ def _prepare(iou: jnp.ndarray, pair_valid: jnp.ndarray, iou_threshold: float):
     num_dets, num_tracks = iou.shape
     iou = jnp.where(pair_valid, iou, 0.0)
     shortcut_applies, above = threshold_shortcut(iou, pair_valid, iou_threshold)
-    needs_optimal = (~shortcut_applies) & jnp.any(pair_valid)
+    needs_optimal = (~shortcut_applies) & jnp.any(_reduce(pair_valid, 1, "any"))
     # The solver assigns every row, so rows are the shorter side (static choice).
     cost = -iou if num_dets <= num_tracks else -iou.T
     u, v, col_for_row, row_for_col = _initial_assignment(cost)
@@ -264,7 +289,7 @@ def _finish(iou, pair_valid, iou_threshold, shortcut_applies, above, needs_optim
     # generic gather costs about 100 us here).
     chosen = (track_for_det[:, None] == jnp.arange(num_tracks, dtype=jnp.int32)[None, :]) & pair_valid
     chosen = chosen & (iou >= iou_threshold)
-    pair_ok = jnp.any(chosen, axis=1)
+    pair_ok = _reduce(chosen, 1, "any")
     track_for_det = jnp.where(pair_ok, track_for_det, -1)
     det_for_track = _first_true(chosen, axis=0, missing=-1)
     return track_for_det, det_for_track
@@ -350,7 +375,7 @@ def associate_streams(
         pending = pending.at[picked].set(False, mode="drop")
         return col_for_row, row_for_col, pending
 
-    pending = needs_optimal & jnp.any(col_for_row < 0, axis=1)
+    pending = needs_optimal & _reduce(col_for_row < 0, 1, "any")
     col_for_row, row_for_col, _ = lax.while_loop(
         lambda carry: jnp.any(carry[2]), search_chunk, (col_for_row, row_for_col, pending)
     )
