@@ -1,20 +1,21 @@
 """Benchmark: batched JAX SORT against a per-stream python/numpy SORT, in stream-frames per second.
 
-Streams are the 11 MOT15 training sequences (public detections), and 8 copies of them for 88 streams.
-For every batch size S in (1, 11, 88) and every track capacity T:
+Streams are the 11 MOT15 training sequences (public detections), and 8 copies of them for 88
+streams. For every batch size S in (1, 11, 88) and every track capacity T:
 
-* ``scan``: ``tracking.run_sequence`` over all frames of the batch in one jitted ``lax.scan``. S=1 runs
-  each sequence on its own, in chunks of 64 frames with the state carried over (one compilation for
-  every sequence); S=11 and S=88 run all frames (1000) in one call, shorter sequences padded with
-  empty frames.
+* ``scan``: ``tracking.run_sequence`` over all frames of the batch in one jitted ``lax.scan``. S=1
+  runs each sequence on its own, in chunks of 64 frames with the state carried over (one compilation
+  for every sequence); S=11 and S=88 run all frames (1000) in one call, shorter sequences padded
+  with empty frames.
 * ``online``: ``tracking.step`` called once per frame from python, as a live pipeline calls it.
-* ``numpy``: ``experiments/sort_numpy_loop.py``, one python object per stream, run stream after stream
-  over the same S streams.
+* ``numpy``: ``experiments/sort_numpy_loop.py``, one python object per stream, run stream after
+  stream over the same S streams.
 
-Throughput counts real stream-frames only (the 5,500 frames of the 11 sequences, times 8); padding is
-work the batch does but is not counted. Compile time is measured separately (``lower().compile()``).
-Every repeat runs all contenders back to back, and the table shows medians over the repeats: the
-development machines are shared and noisy, so compare the ratios of one run, never numbers across runs.
+Throughput counts real stream-frames only (the 5,500 frames of the 11 sequences, times 8); padding
+is work the batch does but is not counted. Compile time is measured separately
+(``lower().compile()``). Every repeat runs all contenders back to back, and the table shows medians
+over the repeats: the development machines are shared and noisy, so compare the ratios of one run,
+never numbers across runs.
 
 Usage::
 
@@ -63,7 +64,9 @@ def machine() -> dict:
 def load_sequences():
     root = shared_path("data", "mot15")
     if root is None:
-        raise SystemExit("MOT15 data not found: set JAXFACE_SHARED or place the shared folder at ../shared")
+        raise SystemExit(
+            "MOT15 data not found: set JAXFACE_SHARED or place the shared folder at ../shared"
+        )
     names = sorted(n for n in os.listdir(root) if os.path.isfile(os.path.join(root, n, "det.txt")))
     return names, [read_detections(os.path.join(root, n, "det.txt")) for n in names]
 
@@ -84,7 +87,11 @@ class ScanContender:
                     [
                         tuple(
                             jax.device_put(a[i : i + CHUNK_FRAMES].astype(dtype))
-                            for a, dtype in ((boxes, np.float32), (scores, np.float32), (valid, bool))
+                            for a, dtype in (
+                                (boxes, np.float32),
+                                (scores, np.float32),
+                                (valid, bool),
+                            )
                         )
                         for i in range(0, frames, CHUNK_FRAMES)
                     ]
@@ -95,7 +102,8 @@ class ScanContender:
         else:
             boxes, scores, valid = pad_sequences(sequences * copies, config.max_detections)
             self.batch = tuple(
-                jax.device_put(a) for a in (boxes.astype(np.float32), scores.astype(np.float32), valid)
+                jax.device_put(a)
+                for a in (boxes.astype(np.float32), scores.astype(np.float32), valid)
             )
             self.state0 = tracking.init_state(config, boxes.shape[1])
             self.compiled = run.lower(config, *self.batch, self.state0).compile()
@@ -128,13 +136,20 @@ class OnlineContender:
         for group in groups:
             boxes, scores, valid = pad_sequences(group, config.max_detections)
             self.frames.append(
-                (len(group), [(boxes[f].astype(np.float32), scores[f].astype(np.float32), valid[f])
-                              for f in range(boxes.shape[0])])
+                (
+                    len(group),
+                    [
+                        (boxes[f].astype(np.float32), scores[f].astype(np.float32), valid[f])
+                        for f in range(boxes.shape[0])
+                    ],
+                )
             )
         self.padded_stream_frames = sum(n * len(frames) for n, frames in self.frames)
         start = time.perf_counter()
         num_streams, first = self.frames[0][0], self.frames[0][1][0]
-        jax.block_until_ready(tracking.step(config, tracking.init_state(config, num_streams), *first))
+        jax.block_until_ready(
+            tracking.step(config, tracking.init_state(config, num_streams), *first)
+        )
         self.compile_s = time.perf_counter() - start  # first call: trace, compile and one step
 
     def __call__(self):
@@ -162,13 +177,28 @@ def timed(fn):
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--repeats", type=int, default=5, help="timed repeats per contender (default 5)")
-    parser.add_argument("--streams", type=int, nargs="+", default=[1, 11, 88],
-                        help="batch sizes: 1, or multiples of 11 (copies of the 11 sequences)")
-    parser.add_argument("--max-tracks", type=int, nargs="+", default=[32, 64], help="T values (default 32 64)")
-    parser.add_argument("--max-detections", type=int, default=16,
-                        help="D (default 16: MOT15 has at most 16 detections per frame)")
-    parser.add_argument("--no-online", action="store_true", help="skip the per-frame step() contender")
+    parser.add_argument(
+        "--repeats", type=int, default=5, help="timed repeats per contender (default 5)"
+    )
+    parser.add_argument(
+        "--streams",
+        type=int,
+        nargs="+",
+        default=[1, 11, 88],
+        help="batch sizes: 1, or multiples of 11 (copies of the 11 sequences)",
+    )
+    parser.add_argument(
+        "--max-tracks", type=int, nargs="+", default=[32, 64], help="T values (default 32 64)"
+    )
+    parser.add_argument(
+        "--max-detections",
+        type=int,
+        default=16,
+        help="D (default 16: MOT15 has at most 16 detections per frame)",
+    )
+    parser.add_argument(
+        "--no-online", action="store_true", help="skip the per-frame step() contender"
+    )
     parser.add_argument("--out", default=RESULTS, help=f"JSON output (default {RESULTS})")
     args = parser.parse_args(argv)
     for streams in args.streams:
@@ -178,14 +208,19 @@ def main(argv=None) -> int:
     names, sequences = load_sequences()
     real_per_copy = sum(s.num_frames for s in sequences)
     machine_start = machine()
-    print(f"{len(sequences)} sequences, {real_per_copy} stream-frames per copy; machine: {machine_start}")
+    print(
+        f"{len(sequences)} sequences, {real_per_copy} stream-frames per copy; "
+        f"machine: {machine_start}"
+    )
 
     contenders = {}
     for max_tracks in args.max_tracks:
         config = tracking.SortConfig(max_tracks=max_tracks, max_detections=args.max_detections)
         for streams in args.streams:
             single, copies = streams == 1, max(1, streams // 11)
-            contenders[("scan", max_tracks, streams)] = ScanContender(config, sequences, copies, single)
+            contenders[("scan", max_tracks, streams)] = ScanContender(
+                config, sequences, copies, single
+            )
             if not args.no_online:
                 contenders[("online", max_tracks, streams)] = OnlineContender(
                     config, sequences, copies, single
@@ -227,16 +262,21 @@ def main(argv=None) -> int:
         )
 
     print()
-    header = (f"{'contender':9s} {'S':>3s} {'T':>3s} {'compile s':>9s} {'median s':>9s} "
-              f"{'stream-frames/s':>15s} {'x numpy':>8s}")
+    header = (
+        f"{'contender':9s} {'S':>3s} {'T':>3s} {'compile s':>9s} {'median s':>9s} "
+        f"{'stream-frames/s':>15s} {'x numpy':>8s}"
+    )
     print(header)
     print("-" * len(header))
     for row in rows:
-        print(f"{row['contender']:9s} {row['streams']:3d} {str(row['max_tracks'] or '-'):>3s} "
-              f"{row['compile_s']:9.2f} {row['median_s']:9.3f} {row['stream_frames_per_s']:15,.0f} "
-              f"{row['speedup_vs_numpy']:8.1f}")
+        print(
+            f"{row['contender']:9s} {row['streams']:3d} {str(row['max_tracks'] or '-'):>3s} "
+            f"{row['compile_s']:9.2f} {row['median_s']:9.3f} {row['stream_frames_per_s']:15,.0f} "
+            f"{row['speedup_vs_numpy']:8.1f}"
+        )
     payload = {
-        "command": "python experiments/bench_tracking.py " + " ".join(argv if argv is not None else sys.argv[1:]),
+        "command": "python experiments/bench_tracking.py "
+        + " ".join(argv if argv is not None else sys.argv[1:]),
         "machine": {**machine_start, "load_avg_1m_end": os.getloadavg()[0]},
         "sequences": names,
         "repeats": args.repeats,

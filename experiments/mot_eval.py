@@ -2,12 +2,12 @@
 
 Written from the published definitions, no py-motmetrics:
 
-* CLEAR-MOT (Bernardin and Stiefelhagen 2008): per frame, a ground-truth object and a hypothesis can be
-  matched when their IoU is at least 0.5. Correspondences of the previous frames are kept while still
-  allowed (continuity preference); the remaining objects and hypotheses are matched by a Hungarian
-  assignment on ``1 - IoU``. An identity switch is counted when an object is matched to a hypothesis
-  other than the one it was last matched to. ``MOTA = 1 - (FN + FP + IDSW) / GT``, ``MOTP`` is the mean
-  ``1 - IoU`` of the matches.
+* CLEAR-MOT (Bernardin and Stiefelhagen 2008): per frame, a ground-truth object and a hypothesis can
+  be matched when their IoU is at least 0.5. Correspondences of the previous frames are kept while
+  still allowed (continuity preference); the remaining objects and hypotheses are matched by a
+  Hungarian assignment on ``1 - IoU``. An identity switch is counted when an object is matched to a
+  hypothesis other than the one it was last matched to. ``MOTA = 1 - (FN + FP + IDSW) / GT``,
+  ``MOTP`` is the mean ``1 - IoU`` of the matches.
 * IDF1 (Ristani et al. 2016): one global bipartite matching between ground-truth and hypothesis
   trajectories that maximises the number of frames where matched trajectories overlap with
   IoU >= 0.5 (IDTP); ``IDF1 = 2 IDTP / (GT detections + hypothesis detections)``.
@@ -40,8 +40,12 @@ def _iou_ltwh(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """(N, 4), (M, 4) ``left, top, width, height`` -> (N, M) IoU."""
     a_x2, a_y2 = a[:, 0] + a[:, 2], a[:, 1] + a[:, 3]
     b_x2, b_y2 = b[:, 0] + b[:, 2], b[:, 1] + b[:, 3]
-    inter_w = np.maximum(0.0, np.minimum(a_x2[:, None], b_x2[None]) - np.maximum(a[:, None, 0], b[None, :, 0]))
-    inter_h = np.maximum(0.0, np.minimum(a_y2[:, None], b_y2[None]) - np.maximum(a[:, None, 1], b[None, :, 1]))
+    inter_w = np.maximum(
+        0.0, np.minimum(a_x2[:, None], b_x2[None]) - np.maximum(a[:, None, 0], b[None, :, 0])
+    )
+    inter_h = np.maximum(
+        0.0, np.minimum(a_y2[:, None], b_y2[None]) - np.maximum(a[:, None, 1], b[None, :, 1])
+    )
     inter = inter_w * inter_h
     union = (a[:, 2] * a[:, 3])[:, None] + (b[:, 2] * b[:, 3])[None] - inter
     return np.where(union > 0, inter / np.where(union > 0, union, 1.0), 0.0)
@@ -62,7 +66,9 @@ def clean_ground_truth(gt_rows: np.ndarray) -> np.ndarray:
     return gt_rows
 
 
-def evaluate(gt_rows: np.ndarray, hyp_rows: np.ndarray, iou_threshold: float = IOU_THRESHOLD) -> dict:
+def evaluate(
+    gt_rows: np.ndarray, hyp_rows: np.ndarray, iou_threshold: float = IOU_THRESHOLD
+) -> dict:
     """CLEAR-MOT and identity metrics of one sequence.
 
     Args:
@@ -91,7 +97,11 @@ def evaluate(gt_rows: np.ndarray, hyp_rows: np.ndarray, iou_threshold: float = I
         hyp = hyp_frames.get(frame, empty)
         g_ids = gt[:, 1].astype(np.int64)
         h_ids = hyp[:, 1].astype(np.int64)
-        iou = _iou_ltwh(gt[:, 2:6], hyp[:, 2:6]) if len(gt) and len(hyp) else np.zeros((len(gt), len(hyp)))
+        iou = (
+            _iou_ltwh(gt[:, 2:6], hyp[:, 2:6])
+            if len(gt) and len(hyp)
+            else np.zeros((len(gt), len(hyp)))
+        )
         allowed = iou >= iou_threshold
         # IDF1 counts every allowed pair, independently of the per-frame matching.
         for gi, hj in zip(*np.nonzero(allowed), strict=True):
@@ -155,15 +165,17 @@ def evaluate(gt_rows: np.ndarray, hyp_rows: np.ndarray, iou_threshold: float = I
 
 
 def _printed(values: np.ndarray) -> np.ndarray:
-    """Values as the two-decimal integers a MOTChallenge file holds (x100, rounded half-even on text)."""
-    return np.array([[round(float(f"{v:.2f}") * 100) for v in row] for row in values], dtype=np.int64)
+    """Values as the two-decimal integers a MOTChallenge file holds (x100)."""
+    return np.array(
+        [[round(float(f"{v:.2f}") * 100) for v in row] for row in values], dtype=np.int64
+    )
 
 
 def compare_to_reference(ours: np.ndarray, reference: np.ndarray) -> dict:
     """Parity of two MOTChallenge result files of one sequence, up to a relabelling of ids.
 
-    Rows of a frame are paired by a minimum-cost assignment on the largest coordinate difference; the
-    id pairs of all frames must form one bijection.
+    Rows of a frame are paired by a minimum-cost assignment on the largest coordinate difference;
+    the id pairs of all frames must form one bijection.
 
     Args:
         ours, reference: (N, >=6) rows ``frame, id, left, top, width, height``.
@@ -200,7 +212,10 @@ def compare_to_reference(ours: np.ndarray, reference: np.ndarray) -> dict:
         max_dev = max(max_dev, frame_dev)
         for r, c in zip(rows, cols, strict=True):
             mine, theirs = int(a[r, 1]), int(b[c, 1])
-            if forward.setdefault(mine, theirs) != theirs or backward.setdefault(theirs, mine) != mine:
+            if (
+                forward.setdefault(mine, theirs) != theirs
+                or backward.setdefault(theirs, mine) != mine
+            ):
                 conflicts.append((frame, mine, theirs))
     return {
         "rows": int(len(ours)),
@@ -212,17 +227,26 @@ def compare_to_reference(ours: np.ndarray, reference: np.ndarray) -> dict:
         "ids": len(forward),
         "max_abs_deviation": max_dev / 100.0,
         "differing_values": differing,
-        "identical": not (count_frames or coord_frames or conflicts) and len(ours) == len(reference),
+        "identical": not (count_frames or coord_frames or conflicts)
+        and len(ours) == len(reference),
     }
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description="MOTA/IDF1/IDsw against a gt.txt, or parity with a reference.")
+    parser = argparse.ArgumentParser(
+        description="MOTA/IDF1/IDsw against a gt.txt, or parity with a reference."
+    )
     target = parser.add_mutually_exclusive_group(required=True)
-    target.add_argument("--gt", help="MOTChallenge ground truth (frame,id,left,top,width,height,conf,...)")
-    target.add_argument("--reference", help="reference tracker output to compare with, up to id relabelling")
+    target.add_argument(
+        "--gt", help="MOTChallenge ground truth (frame,id,left,top,width,height,conf,...)"
+    )
+    target.add_argument(
+        "--reference", help="reference tracker output to compare with, up to id relabelling"
+    )
     parser.add_argument("results", nargs="+", help="tracker result files (MOTChallenge format)")
-    parser.add_argument("--iou", type=float, default=IOU_THRESHOLD, help="match IoU threshold (default 0.5)")
+    parser.add_argument(
+        "--iou", type=float, default=IOU_THRESHOLD, help="match IoU threshold (default 0.5)"
+    )
     parser.add_argument("--json", action="store_true", help="print JSON instead of a table")
     args = parser.parse_args(argv)
     target_rows = read_mot_rows(args.gt or args.reference)
@@ -236,16 +260,23 @@ def main(argv: list[str] | None = None) -> int:
     if args.json:
         print(json.dumps(report, indent=2))
     elif args.gt:
-        print(f"{'result':40s} {'MOTA':>7s} {'IDF1':>7s} {'IDsw':>5s} {'FP':>6s} {'FN':>6s} {'MOTP':>6s}")
+        print(
+            f"{'result':40s} {'MOTA':>7s} {'IDF1':>7s} {'IDsw':>5s} "
+            f"{'FP':>6s} {'FN':>6s} {'MOTP':>6s}"
+        )
         for path, m in report.items():
-            print(f"{path[-40:]:40s} {100 * m['mota']:7.2f} {100 * m['idf1']:7.2f} {m['idsw']:5d} "
-                  f"{m['fp']:6d} {m['fn']:6d} {m['motp']:6.3f}")
+            print(
+                f"{path[-40:]:40s} {100 * m['mota']:7.2f} {100 * m['idf1']:7.2f} {m['idsw']:5d} "
+                f"{m['fp']:6d} {m['fn']:6d} {m['motp']:6.3f}"
+            )
     else:
         for path, p in report.items():
-            print(f"{path}: identical={p['identical']} rows {p['rows']}/{p['reference_rows']}, "
-                  f"count-differing frames {len(p['frames_with_different_counts'])}, "
-                  f"coordinate-differing frames {len(p['frames_with_different_coordinates'])}, "
-                  f"id conflicts {len(p['id_conflicts'])}, max deviation {p['max_abs_deviation']:.2f}")
+            print(
+                f"{path}: identical={p['identical']} rows {p['rows']}/{p['reference_rows']}, "
+                f"count-differing frames {len(p['frames_with_different_counts'])}, "
+                f"coordinate-differing frames {len(p['frames_with_different_coordinates'])}, "
+                f"id conflicts {len(p['id_conflicts'])}, max deviation {p['max_abs_deviation']:.2f}"
+            )
     return 0
 
 

@@ -1,8 +1,8 @@
 """A plain per-stream python/numpy SORT, written from docs/SORT_BEHAVIOUR.md for comparison.
 
-This is the baseline of ``experiments/bench_tracking.py`` and an independent float64 cross-check of the
-JAX tracker: one python object per stream, called once per frame, the tracks of a stream held in numpy
-arrays with full 7x7 covariances (batched over the tracks of the stream), scipy's
+This is the baseline of ``experiments/bench_tracking.py`` and an independent float64 cross-check of
+the JAX tracker: one python object per stream, called once per frame, the tracks of a stream held in
+numpy arrays with full 7x7 covariances (batched over the tracks of the stream), scipy's
 ``linear_sum_assignment`` for the optimal assignment. No JAX.
 
 Run it on MOTChallenge files::
@@ -47,7 +47,12 @@ def _x_to_xyxy(x: np.ndarray) -> np.ndarray:
     width = np.sqrt(x[:, 2] * x[:, 3])
     height = x[:, 2] / width
     return np.stack(
-        [x[:, 0] - width / 2.0, x[:, 1] - height / 2.0, x[:, 0] + width / 2.0, x[:, 1] + height / 2.0],
+        [
+            x[:, 0] - width / 2.0,
+            x[:, 1] - height / 2.0,
+            x[:, 0] + width / 2.0,
+            x[:, 1] + height / 2.0,
+        ],
         axis=1,
     )
 
@@ -157,13 +162,13 @@ class NumpySort:
 
 
 def run_stream(frames_dets: list[np.ndarray], **params) -> list[np.ndarray]:
-    """Run one stream: a list of (N_f, 4) xyxy arrays, one per frame from frame 1. Returns per-frame outputs."""
+    """Run one stream: (N_f, 4) xyxy arrays, one per frame from frame 1 -> per-frame outputs."""
     tracker = NumpySort(**params)
     return [tracker.update(dets) for dets in frames_dets]
 
 
 def split_frames(frames: np.ndarray, boxes_xyxy: np.ndarray, num_frames: int) -> list[np.ndarray]:
-    """Group sorted rows by 1-based frame number into a list of (N_f, 4) arrays for frames 1..num_frames."""
+    """Group sorted rows by 1-based frame into (N_f, 4) arrays for frames 1..num_frames."""
     bounds = np.searchsorted(frames, np.arange(1, num_frames + 2))
     return [boxes_xyxy[bounds[i] : bounds[i + 1]] for i in range(num_frames)]
 
@@ -181,7 +186,9 @@ def main(argv: list[str] | None = None) -> int:
     for path, name in zip(args.det_files, output_names(args.det_files), strict=True):
         sequence = read_detections(path)
         start = time.perf_counter()
-        outputs = run_stream(split_frames(sequence.frames, sequence.boxes_xyxy, sequence.num_frames))
+        outputs = run_stream(
+            split_frames(sequence.frames, sequence.boxes_xyxy, sequence.num_frames)
+        )
         elapsed = time.perf_counter() - start
         frames = np.concatenate([np.full(len(o), i + 1) for i, o in enumerate(outputs)])
         rows = np.concatenate(outputs)

@@ -1,7 +1,5 @@
 """Exact assignment against scipy, SORT's association rule, padding and masking."""
 
-import zlib
-
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -10,8 +8,8 @@ from scipy.optimize import linear_sum_assignment
 
 from tracking import assignment
 
-# Few distinct shapes: every shape costs a compilation of the solver's loops (seconds on 2 cores), so
-# the small hand-made cases below are padded into the shapes of the random ones.
+# Few distinct shapes: every shape costs a compilation of the solver's loops (seconds on 2 cores),
+# so the small hand-made cases below are padded into the shapes of the random ones.
 solve_batch = jax.jit(jax.vmap(assignment.solve_assignment))
 associate_batch = jax.jit(jax.vmap(assignment.associate, in_axes=(0, 0, None)), static_argnums=2)
 associate_streams = jax.jit(assignment.associate_streams, static_argnums=(2, 3))
@@ -31,7 +29,7 @@ def _total(cost, col_for_row, row_for_col):
 
 
 def _sort_like(rng, batch, n, m):
-    """Negative IoU-like costs: mostly zero, a few overlaps, many zero (padding) rows and columns."""
+    """Negative IoU-like costs: mostly zero, a few overlaps, many zero (padding) rows."""
     cost = -rng.uniform(0.0, 1.0, (batch, n, m)) * (rng.uniform(size=(batch, n, m)) < 0.15)
     cost[:, n // 2 :, :] *= rng.uniform(size=(batch, 1, 1)) < 0.5  # padding rows in half the batch
     return cost

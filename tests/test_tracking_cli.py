@@ -90,7 +90,9 @@ def test_missing_file_and_strict_mode(tmp_path):
     with pytest.raises(motio.MotFormatError, match="cannot read"):
         motio.read_detections(tmp_path / "nope.txt")
     lines = det_rows(2) + ["3,-1,1,1,-4,5,0.9"]
-    with pytest.raises(motio.MotFormatError, match=r"det\.txt:5: bad detection row \(non_positive_size\)"):
+    with pytest.raises(
+        motio.MotFormatError, match=r"det\.txt:5: bad detection row \(non_positive_size\)"
+    ):
         motio.read_detections(write(tmp_path / "det.txt", lines), strict=True)
 
 
@@ -99,13 +101,17 @@ def test_pad_sequences_and_too_many_detections(tmp_path):
     boxes, scores, valid = motio.pad_sequences([sequence], max_detections=3, num_frames=6)
     assert boxes.shape == (6, 1, 3, 4) and valid[:4, 0].sum(axis=1).tolist() == [2, 2, 2, 2]
     assert not valid[4:].any()
-    with pytest.raises(ValueError, match=r"a\.txt: frame 1 has 2 detections; expected at most max_detections=1"):
+    with pytest.raises(
+        ValueError, match=r"a\.txt: frame 1 has 2 detections; expected at most max_detections=1"
+    ):
         motio.pad_sequences([sequence], max_detections=1)
 
 
 def test_track_rows_round_trip(tmp_path):
     path = tmp_path / "out.txt"
-    motio.write_tracks(path, np.array([1, 2]), np.array([7, 7]), np.array([[1.0, 2.0, 11.5, 22.25]] * 2))
+    motio.write_tracks(
+        path, np.array([1, 2]), np.array([7, 7]), np.array([[1.0, 2.0, 11.5, 22.25]] * 2)
+    )
     assert path.read_text().splitlines()[0] == "1,7,1.00,2.00,10.50,20.25,1,-1,-1,-1"
     rows = motio.read_mot_rows(path)
     assert rows.shape == (2, 10) and rows[1, 1] == 7
@@ -159,13 +165,29 @@ def test_command_tracks_good_files_and_reports_failed_ones(tmp_path, inputs, cap
 
 def test_command_skips_bad_rows_and_strict_mode_fails_the_file(tmp_path, inputs, capsys):
     summary = tmp_path / "summary.json"
-    argv = [inputs["a"], inputs["rows"], "--out", str(tmp_path / "out"), "--summary-json", str(summary)]
+    argv = [
+        inputs["a"],
+        inputs["rows"],
+        "--out",
+        str(tmp_path / "out"),
+        "--summary-json",
+        str(summary),
+    ]
     assert main(argv) == 0
     err = capsys.readouterr().err
     assert f"warning: {inputs['rows']}: skipped 2 rows" in err
     entry = json.loads(summary.read_text())["files"][inputs["rows"]]
-    assert entry["skipped_rows"]["non_positive_size"] == 1 and entry["skipped_rows"]["unparsable"] == 1
-    strict = [inputs["a"], inputs["b"], inputs["rows"], "--out", str(tmp_path / "strict"), "--strict"]
+    assert (
+        entry["skipped_rows"]["non_positive_size"] == 1 and entry["skipped_rows"]["unparsable"] == 1
+    )
+    strict = [
+        inputs["a"],
+        inputs["b"],
+        inputs["rows"],
+        "--out",
+        str(tmp_path / "strict"),
+        "--strict",
+    ]
     assert main(strict) == 1
     assert f"{inputs['rows']}:5: bad detection row (non_positive_size)" in capsys.readouterr().err
     assert sorted(os.listdir(tmp_path / "strict")) == ["cam_a.txt", "cam_b.txt"]

@@ -17,7 +17,11 @@ P0 = np.diag([10.0, 10.0, 10.0, 10.0, 1e4, 1e4, 1e4])
 
 
 # Jitted once per dtype and shape (eager dispatch compiles every primitive separately).
-predict, update, initiate = jax.jit(kalman.predict), jax.jit(kalman.update), jax.jit(kalman.initiate)
+predict, update, initiate = (
+    jax.jit(kalman.predict),
+    jax.jit(kalman.update),
+    jax.jit(kalman.initiate),
+)
 expand, to_xyxy = jax.jit(kalman.covariance_7x7), jax.jit(kalman.state_to_xyxy)
 
 
@@ -50,8 +54,8 @@ def test_negative_area_times_aspect_gives_nan_box():
 
 
 def test_hand_computed_first_predict_and_update():
-    # One track born from z = (100, 50, 400, 1): the first prediction adds the velocity variance to the
-    # position variance, P_pp = 10 + 1e4 + 1, P_pv = 1e4, P_vv = 1e4 + q_v.
+    # One track born from z = (100, 50, 400, 1): the first prediction adds the velocity variance to
+    # the position variance, P_pp = 10 + 1e4 + 1, P_pv = 1e4, P_vv = 1e4 + q_v.
     mean, cov = initiate(jnp.asarray([100.0, 50.0, 400.0, 1.0]))
     mean, cov = predict(mean, cov)
     np.testing.assert_allclose(mean, [100.0, 50.0, 400.0, 1.0, 0.0, 0.0, 0.0])
@@ -81,7 +85,14 @@ def test_random_sequences_match_full_matrix_filter(dtype):
     rtol, atol = {"float32": (2e-5, 5e-3), "float64": (1e-10, 1e-9)}[dtype]
     with jax.enable_x64(dtype == "float64"):
         for _ in range(5):
-            z0 = np.array([rng.uniform(0, 1000), rng.uniform(0, 500), rng.uniform(500, 5e4), rng.uniform(0.3, 0.8)])
+            z0 = np.array(
+                [
+                    rng.uniform(0, 1000),
+                    rng.uniform(0, 500),
+                    rng.uniform(500, 5e4),
+                    rng.uniform(0.3, 0.8),
+                ]
+            )
             x, P = np.concatenate([z0, np.zeros(3)]), P0.copy()
             mean, cov = initiate(jnp.asarray(z0, dtype))
             for _ in range(20):

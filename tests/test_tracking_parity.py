@@ -1,7 +1,7 @@
 """Parity with the reference SORT output on the 11 MOT15 training sequences, and equal MOT metrics.
 
-The sequences run through the command (``python -m tracking``) exactly as a user runs them: all files
-as one batch of 11 streams.
+The sequences run through the command (``python -m tracking``) exactly as a user runs them: all
+files as one batch of 11 streams.
 """
 
 import os
@@ -72,7 +72,7 @@ def test_mot_metrics_equal_the_reference_output(float64_outputs, sequence):
 
 @pytest.mark.slow
 def test_float32_differs_at_most_in_the_last_printed_digit(tmp_path_factory):
-    """float32 tracking: the same rows, frames and ids; some coordinates one unit off in the 2nd decimal.
+    """float32: the same rows, frames and ids; some coordinates one unit off in the 2nd decimal.
 
     float32 spacing is 6e-5 near 1000 px, so about 0.2 % of printed values sit close enough to a
     rounding boundary to print differently (measured: 268 of 112,812 values; docs/tracking.md).

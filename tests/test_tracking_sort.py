@@ -1,7 +1,7 @@
 """Track lifecycle, padding, capacity overflow, predict-only frames and the absence of retracing.
 
-Every scenario runs through the same small configuration and the same (F, S, D) shape, so the step is
-compiled only a few times for the whole file.
+Every scenario runs through the same small configuration and the same (F, S, D) shape, so the step
+is compiled only a few times for the whole file.
 """
 
 import chex
@@ -76,7 +76,9 @@ def test_warm_up_reporting_and_death():
 def test_reported_box_is_the_updated_state():
     out = run([[[moving_box(f)] for f in range(6)], []])
     # Birth: the box is the detection itself.
-    np.testing.assert_allclose(out.boxes_xyxy[0, 0][out.reported[0, 0]][0], moving_box(0), atol=1e-3)
+    np.testing.assert_allclose(
+        out.boxes_xyxy[0, 0][out.reported[0, 0]][0], moving_box(0), atol=1e-3
+    )
     # Later the filter lags slightly behind a box moving at constant speed, but stays within 2 px.
     later = out.boxes_xyxy[5, 0][out.reported[5, 0]][0]
     np.testing.assert_allclose(later, moving_box(5), atol=2.0)
@@ -119,8 +121,8 @@ def test_capacity_overflow_is_counted():
 def test_invalid_slots_never_match_and_bad_boxes_are_counted():
     box = moving_box(0)
     boxes, scores, valid = make_batch([[[box]] * 6, [[box]] * 6])
-    # Stream 1, frames 2-6: the real box sits in a slot marked invalid, and the valid slots hold a NaN
-    # box and a box of negative width.
+    # Stream 1, frames 2-6: the real box sits in a slot marked invalid, and the valid slots hold a
+    # NaN box and a box of negative width.
     valid[1:6, 1, 0] = False
     boxes[1:6, 1, 1] = [np.nan, 0.0, 10.0, 10.0]
     boxes[1:6, 1, 2] = [50.0, 0.0, 40.0, 10.0]
@@ -134,7 +136,9 @@ def test_invalid_slots_never_match_and_bad_boxes_are_counted():
 
 def test_streams_are_independent():
     good = [[moving_box(f)] for f in range(NUM_FRAMES)]
-    chaos = [[(np.inf, 0.0, 5.0, 5.0), moving_box(f, x0=10.0, speed=30.0)] for f in range(NUM_FRAMES)]
+    chaos = [
+        [(np.inf, 0.0, 5.0, 5.0), moving_box(f, x0=10.0, speed=30.0)] for f in range(NUM_FRAMES)
+    ]
     alone = run([good, []])
     together = run([good, chaos])
     for field in tracking.TrackOutputs._fields:
@@ -154,7 +158,9 @@ def test_run_sequence_equals_repeated_steps_and_no_retracing():
         state, out = tracking.step(CONFIG, state, boxes[f], scores[f], valid[f])
         out = jax.device_get(out)
         for field in tracking.TrackOutputs._fields:
-            np.testing.assert_array_equal(getattr(out, field), getattr(expected, field)[f], err_msg=field)
+            np.testing.assert_array_equal(
+                getattr(out, field), getattr(expected, field)[f], err_msg=field
+            )
     # Frames with 0 to 3 valid detections all reuse one compiled step.
     assert tracking.step._cache_size() - before <= 1
 
@@ -211,7 +217,9 @@ def test_config_validation_names_argument_value_and_range(kwargs, words):
 def test_wrong_shapes_are_reported_with_expected_and_received():
     state = tracking.init_state(CONFIG, NUM_STREAMS)
     with pytest.raises(ValueError, match=r"boxes_xyxy: expected \(2, 3, 4\), received \(2, 5, 4\)"):
-        tracking.step(CONFIG, state, jnp.zeros((2, 5, 4)), jnp.zeros((2, 3)), jnp.zeros((2, 3), bool))
+        tracking.step(
+            CONFIG, state, jnp.zeros((2, 5, 4)), jnp.zeros((2, 3)), jnp.zeros((2, 3), bool)
+        )
 
 
 def test_float64_needs_x64():

@@ -1,12 +1,16 @@
-"""SORT tracking in JAX: a batched, jit-compiled Kalman filter and assignment step over camera streams.
+"""SORT tracking in JAX: a batched, jit-compiled Kalman filter and assignment over camera streams.
 
 Public API::
 
-    config = tracking.SortConfig(max_age=1, min_hits=3, iou_threshold=0.3, max_tracks=64, max_detections=64)
+    config = tracking.SortConfig(max_age=1, min_hits=3, iou_threshold=0.3,
+                                 max_tracks=64, max_detections=64)
     state = tracking.init_state(config, num_streams)
-    state, out = tracking.step(config, state, boxes_xyxy, scores, valid)  # (S, D, 4), (S, D), (S, D)
-    state, out = tracking.predict_step(config, state)                      # detector skipped this frame
-    outs = tracking.run_sequence(config, boxes_xyxy, scores, valid)        # (F, S, D, ...) in one scan
+    # boxes_xyxy (S, D, 4), scores (S, D), valid (S, D) bool:
+    state, out = tracking.step(config, state, boxes_xyxy, scores, valid)
+    # a frame where the detector was skipped:
+    state, out = tracking.predict_step(config, state)
+    # F frames at once, inputs (F, S, D, ...), one lax.scan:
+    outs = tracking.run_sequence(config, boxes_xyxy, scores, valid)
 
 Behaviour: ``docs/SORT_BEHAVIOUR.md`` of the shared folder; details in ``docs/tracking.md``.
 """

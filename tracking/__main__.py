@@ -3,10 +3,10 @@
 Every input file is one stream of a single batch; one MOTChallenge result file is written per input
 (``frame,id,left,top,width,height,1,-1,-1,-1``, two decimals, ids from 1 per file).
 
-Bad input (see ``docs/tracking.md``): a file that cannot be used at all (missing, unreadable, binary,
-empty, no usable row, or any bad row with ``--strict``) is reported on stderr with its name and problem
-and gets no output; the other files are tracked as usual and the exit status is 1. Bad rows are
-otherwise skipped and counted per reason, and reported with their line numbers.
+Bad input (see ``docs/tracking.md``): a file that cannot be used at all (missing, unreadable,
+binary, empty, no usable row, or any bad row with ``--strict``) is reported on stderr with its name
+and problem and gets no output; the other files are tracked as usual and the exit status is 1. Bad
+rows are otherwise skipped and counted per reason, and reported with their line numbers.
 
 Exit status: 0 all files tracked, 1 at least one file failed, 2 usage error.
 """
@@ -26,8 +26,8 @@ from tracking import motio
 # Detection slots per frame are rounded up to a multiple of this, so that similar inputs share a
 # compiled executable.
 _DETECTION_BUCKET = 8
-# Frames per jitted call: inputs run in chunks of at most this many frames (bounded memory), and short
-# inputs are padded to a multiple of _FRAME_BUCKET frames, so that the chunk shape repeats.
+# Frames per jitted call: inputs run in chunks of at most this many frames (bounded memory), and
+# short inputs are padded to a multiple of _FRAME_BUCKET frames, so that the chunk shape repeats.
 _MAX_CHUNK_FRAMES = 512
 _FRAME_BUCKET = 64
 
@@ -35,8 +35,8 @@ _FRAME_BUCKET = 64
 def output_names(paths: Sequence[str]) -> list[str]:
     """Result file names for the inputs: ``<name>.txt``.
 
-    The name is the file's stem, except for a file called ``det.txt``, which is named after its folder
-    (``SEQ/det.txt`` and the MOTChallenge layout ``SEQ/det/det.txt`` both give ``SEQ.txt``).
+    The name is the file's stem, except for a file called ``det.txt``, which is named after its
+    folder (``SEQ/det.txt`` and the MOTChallenge layout ``SEQ/det/det.txt`` both give ``SEQ.txt``).
 
     Raises:
         ValueError: two inputs would get the same name (lists every clash).
@@ -57,38 +57,71 @@ def output_names(paths: Sequence[str]) -> list[str]:
     clashes = {name: group for name, group in clashes.items() if len(group) > 1}
     if clashes:
         listed = "; ".join(f"{name} <- {', '.join(group)}" for name, group in clashes.items())
-        raise ValueError(f"inputs would write the same output file: {listed}; rename or split the inputs")
+        raise ValueError(
+            f"inputs would write the same output file: {listed}; rename or split the inputs"
+        )
     return names
 
 
 def _parse_args(argv):
     parser = argparse.ArgumentParser(
         prog="python -m tracking",
-        description="Track MOTChallenge detection files with SORT, all files as parallel streams of one "
+        description="Track MOTChallenge detection files with SORT, all files as parallel "
+        "streams of one "
         "batch; writes one MOTChallenge result file per input.",
     )
-    parser.add_argument("det_files", nargs="+", metavar="DET_TXT",
-                        help="detection files: frame,-1,left,top,width,height,score,...")
-    parser.add_argument("--out", required=True, metavar="DIR", help="output folder (created if missing)")
-    parser.add_argument("--max-age", type=int, default=1,
-                        help="frames a track survives unmatched (default: 1)")
-    parser.add_argument("--min-hits", type=int, default=3,
-                        help="matched frames before a track is reported (default: 3)")
-    parser.add_argument("--iou-threshold", type=float, default=0.3,
-                        help="minimum IoU of a match (default: 0.3)")
-    parser.add_argument("--max-tracks", type=int, default=64,
-                        help="track slots per stream; detections beyond are dropped and counted "
-                        "(default: 64)")
-    parser.add_argument("--max-detections", type=int, default=None,
-                        help="detection slots per frame (default: the largest frame of the inputs, "
-                        f"rounded up to a multiple of {_DETECTION_BUCKET}); a file with a larger frame fails")
-    parser.add_argument("--dtype", choices=("float64", "float32"), default="float64",
-                        help="filter precision; float64 reproduces the reference output digit for digit "
-                        "(default: float64)")
-    parser.add_argument("--strict", action="store_true",
-                        help="fail a file on its first bad row instead of skipping and counting bad rows")
-    parser.add_argument("--summary-json", metavar="PATH", default=None,
-                        help="also write the per-file report as JSON")
+    parser.add_argument(
+        "det_files",
+        nargs="+",
+        metavar="DET_TXT",
+        help="detection files: frame,-1,left,top,width,height,score,...",
+    )
+    parser.add_argument(
+        "--out", required=True, metavar="DIR", help="output folder (created if missing)"
+    )
+    parser.add_argument(
+        "--max-age", type=int, default=1, help="frames a track survives unmatched (default: 1)"
+    )
+    parser.add_argument(
+        "--min-hits",
+        type=int,
+        default=3,
+        help="matched frames before a track is reported (default: 3)",
+    )
+    parser.add_argument(
+        "--iou-threshold", type=float, default=0.3, help="minimum IoU of a match (default: 0.3)"
+    )
+    parser.add_argument(
+        "--max-tracks",
+        type=int,
+        default=64,
+        help="track slots per stream; detections beyond are dropped and counted (default: 64)",
+    )
+    parser.add_argument(
+        "--max-detections",
+        type=int,
+        default=None,
+        help="detection slots per frame (default: the largest frame of the inputs, "
+        f"rounded up to a multiple of {_DETECTION_BUCKET}); a file with a larger frame fails",
+    )
+    parser.add_argument(
+        "--dtype",
+        choices=("float64", "float32"),
+        default="float64",
+        help="filter precision; float64 reproduces the reference output digit for digit "
+        "(default: float64)",
+    )
+    parser.add_argument(
+        "--strict",
+        action="store_true",
+        help="fail a file on its first bad row instead of skipping and counting bad rows",
+    )
+    parser.add_argument(
+        "--summary-json",
+        metavar="PATH",
+        default=None,
+        help="also write the per-file report as JSON",
+    )
     return parser.parse_args(argv)
 
 
@@ -97,7 +130,9 @@ def _round_up(value: int, multiple: int) -> int:
 
 
 def _track_batch(config, sequences, num_frames):
-    """Run the batch in chunks of frames; returns per-stream (frames, ids, boxes_xyxy) of reported rows
+    """Run the batch in chunks of frames.
+
+    Returns per-stream (frames, ids, boxes_xyxy) of the reported rows
     plus per-stream dropped / invalid counts."""
     import jax  # deferred: keeps `--help` and argument errors fast
 
@@ -175,7 +210,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         if limit is not None and sequence.max_detections_per_frame > limit:
             worst = int(np.argmax(np.bincount(sequence.frames)))
             message = (
-                f"{path}: frame {worst} has {sequence.max_detections_per_frame} detections; expected at "
+                f"{path}: frame {worst} has {sequence.max_detections_per_frame} detections; "
+                "expected at "
                 f"most --max-detections={limit}"
             )
             print(f"error: {message}", file=sys.stderr)
@@ -223,12 +259,14 @@ def main(argv: Sequence[str] | None = None) -> int:
             report[path] = entry
             if entry["dropped_detections"]:
                 print(
-                    f"warning: {path}: {entry['dropped_detections']} detections found no free track slot "
+                    f"warning: {path}: {entry['dropped_detections']} detections found no free "
+                    "track slot "
                     f"(--max-tracks={config.max_tracks}); raise --max-tracks",
                     file=sys.stderr,
                 )
             print(
-                f"{path} -> {out_path}: {entry['frames']} frames, {entry['detections']} detections, "
+                f"{path} -> {out_path}: {entry['frames']} frames, "
+                f"{entry['detections']} detections, "
                 f"{entry['rows_written']} rows, {entry['tracks']} tracks"
             )
         print(
@@ -241,8 +279,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         with open(args.summary_json, "w", encoding="utf-8") as handle:
             json.dump({"files": report, "failed": failed}, handle, indent=2)
     if failed:
-        print(f"error: {len(failed)} of {len(args.det_files)} file(s) failed: {', '.join(failed)}",
-              file=sys.stderr)
+        print(
+            f"error: {len(failed)} of {len(args.det_files)} file(s) failed: {', '.join(failed)}",
+            file=sys.stderr,
+        )
         return 1
     return 0
 

@@ -1,16 +1,18 @@
 """IoU cost, exact linear assignment and SORT's association rule for one stream, in JAX.
 
-Everything here works on one stream (one cost matrix); the tracker batches it over streams with ``vmap``.
-Under ``vmap`` a ``lax.while_loop`` runs until its slowest member finishes, so the solver is built to need
-few iterations on tracking costs (see :func:`solve_assignment`), and streams that do not need it run none.
+Everything here works on one stream (one cost matrix); the tracker batches it over streams with
+``vmap``. Under ``vmap`` a ``lax.while_loop`` runs until its slowest member finishes, so the solver
+is built to need few iterations on tracking costs (see :func:`solve_assignment`), and streams that
+do not need it run none.
 
 Association (docs/SORT_BEHAVIOUR.md, step 3):
 
-1. IoU between detections and predicted track boxes; invalid detection slots and dead track slots get
-   IoU 0 (cost 0 under the ``-IoU`` cost), so they can only ever be paired with IoU 0 and are then rejected.
-2. If the matrix thresholded at ``> iou_threshold`` has at most one entry per row and per column and at
-   least one entry, those entries are the matches (the reference's shortcut, which can differ from the
-   optimum, so it is reproduced rather than skipped).
+1. IoU between detections and predicted track boxes; invalid detection slots and dead track slots
+   get IoU 0 (cost 0 under the ``-IoU`` cost), so they can only ever be paired with IoU 0 and are
+   then rejected.
+2. If the matrix thresholded at ``> iou_threshold`` has at most one entry per row and per column and
+   at least one entry, those entries are the matches (the reference's shortcut, which can differ
+   from the optimum, so it is reproduced rather than skipped).
 3. Otherwise the matches are an optimal assignment maximising the total IoU.
 4. Matches with IoU below ``iou_threshold`` are rejected.
 """
@@ -33,8 +35,12 @@ def iou_matrix(boxes_a_xyxy: jnp.ndarray, boxes_b_xyxy: jnp.ndarray) -> jnp.ndar
     """
     a = boxes_a_xyxy[:, None, :]
     b = boxes_b_xyxy[None, :, :]
-    inter_w = jnp.maximum(0.0, jnp.minimum(a[..., 2], b[..., 2]) - jnp.maximum(a[..., 0], b[..., 0]))
-    inter_h = jnp.maximum(0.0, jnp.minimum(a[..., 3], b[..., 3]) - jnp.maximum(a[..., 1], b[..., 1]))
+    inter_w = jnp.maximum(
+        0.0, jnp.minimum(a[..., 2], b[..., 2]) - jnp.maximum(a[..., 0], b[..., 0])
+    )
+    inter_h = jnp.maximum(
+        0.0, jnp.minimum(a[..., 3], b[..., 3]) - jnp.maximum(a[..., 1], b[..., 1])
+    )
     intersection = inter_w * inter_h
     area_a = (a[..., 2] - a[..., 0]) * (a[..., 3] - a[..., 1])
     area_b = (b[..., 2] - b[..., 0]) * (b[..., 3] - b[..., 1])
@@ -63,13 +69,13 @@ def threshold_shortcut(
 
 
 # XLA:CPU rewrites every reduction over an axis longer than 32 into a reduce-window plus a reduce
-# (its TreeReductionRewriter), and reduce-window is slow there (about 25 us per call at (88, 16, 64)).
-# Long axes are therefore first folded in halves with elementwise ops.
+# (its TreeReductionRewriter), and reduce-window is slow there (about 25 us per call at (88, 16,
+# 64)). Long axes are therefore first folded in halves with elementwise ops.
 _FOLD_WIDTH = 32
 
 
 def _reduce(x: jnp.ndarray, axis: int, kind: str) -> jnp.ndarray:
-    """min / max / any / sum of ``x`` along one axis, folding axes longer than 32 elementwise first."""
+    """min / max / any / sum of ``x`` along one axis; axes longer than 32 are folded first."""
     pairwise = {"min": jnp.minimum, "max": jnp.maximum, "any": jnp.logical_or, "sum": jnp.add}[kind]
     final = {"min": jnp.min, "max": jnp.max, "any": jnp.any, "sum": jnp.sum}[kind]
     axis = axis % x.ndim
@@ -80,7 +86,9 @@ def _reduce(x: jnp.ndarray, axis: int, kind: str) -> jnp.ndarray:
             lax.slice_in_dim(x, 0, half, axis=axis), lax.slice_in_dim(x, half, 2 * half, axis=axis)
         )
         if size % 2:
-            folded = jnp.concatenate([folded, lax.slice_in_dim(x, 2 * half, size, axis=axis)], axis=axis)
+            folded = jnp.concatenate(
+                [folded, lax.slice_in_dim(x, 2 * half, size, axis=axis)], axis=axis
+            )
         x = folded
     return final(x, axis=axis)
 
@@ -100,9 +108,10 @@ def _first_true(mask: jnp.ndarray, axis: int = -1, missing: int = 0) -> jnp.ndar
 def rank_of_true(mask: jnp.ndarray) -> jnp.ndarray:
     """For a 1-D bool mask (n,), the number of True entries before each position (int32).
 
-    ``rank_of_true(mask)[i]`` is the rank of entry ``i`` among the True entries when ``mask[i]``. Written
-    as a product with a triangular matrix: XLA:CPU lowers ``cumsum`` to a quadratic reduce-window,
-    which costs about 100 us per call at (88, 32); the small float32 matmul is exact for any n < 2^24.
+    ``rank_of_true(mask)[i]`` is the rank of entry ``i`` among the True entries when ``mask[i]``.
+    Written as a product with a triangular matrix: XLA:CPU lowers ``cumsum`` to a quadratic
+    reduce-window, which costs about 100 us per call at (88, 32); the small float32 matmul is exact
+    for any n < 2^24.
     """
     n = mask.shape[-1]
     strictly_before = jnp.triu(jnp.ones((n, n), jnp.float32), k=1)  # [j, i] = 1 where j < i
@@ -110,33 +119,38 @@ def rank_of_true(mask: jnp.ndarray) -> jnp.ndarray:
 
 
 def _initial_assignment(cost: jnp.ndarray):
-    """Exact start for an (n, m) problem, n <= m: potentials and a partial assignment on tight pairs.
+    """Exact start for an (n, m) problem, n <= m: potentials, partial assignment on tight pairs.
 
-    * Row reduction ``u_i = min_j c_ij`` with ``v = 0`` is dual feasible; a pair with ``c_ij = u_i`` is
-      tight.
+    * Row reduction ``u_i = min_j c_ij`` with ``v = 0`` is dual feasible; a pair with ``c_ij = u_i``
+      is tight.
     * Rows whose entries are all equal (padding, or a detection overlapping no track) are tight with
       every column: they take the columns left free, in order, at the end.
     * Every other row asks for its cheapest column; each column goes to the lowest-index row asking.
 
-    Returns ``(u, v, col_for_row, row_for_col)``; rows that lost their column have ``col_for_row = -1``.
+    Returns ``(u, v, col_for_row, row_for_col)``; rows that lost their column have ``col_for_row =
+    -1``.
     """
     n, m = cost.shape
     row_ids = jnp.arange(n, dtype=jnp.int32)
     col_ids = jnp.arange(m, dtype=jnp.int32)
     u = _reduce(cost, 1, "min")
     v = jnp.zeros((m,), dtype=cost.dtype)
-    flexible = _reduce(cost, 1, "max") == u
+    # (an or-reduction: a float max here would be sent to a slow library reduction by XLA:CPU)
+    flexible = ~_reduce(cost != u[:, None], 1, "any")
     wanted = _first_true(cost == u[:, None], axis=1)
     # The lowest-index asking row wins each column (scatter-min; flexible rows ask for nothing).
-    winner = jnp.full((m,), n, jnp.int32).at[jnp.where(flexible, m, wanted)].min(row_ids, mode="drop")
+    winner = (
+        jnp.full((m,), n, jnp.int32).at[jnp.where(flexible, m, wanted)].min(row_ids, mode="drop")
+    )
     row_for_col = jnp.where(winner < n, winner, -1)
     wins = (~flexible) & (row_for_col[wanted] == row_ids)
     col_for_row = jnp.where(wins, wanted, -1)
-    # The k-th flexible row gets the k-th free column (enough exist: winners + flexible rows <= n <= m).
+    # The k-th flexible row gets the k-th free column (enough exist: winners + flexible rows <= n <=
+    # m).
     col_free = row_for_col < 0
     free_rank = rank_of_true(col_free)
-    free_cols = jnp.full((m,), m, jnp.int32).at[jnp.where(col_free, free_rank, m)].set(
-        col_ids, mode="drop"
+    free_cols = (
+        jnp.full((m,), m, jnp.int32).at[jnp.where(col_free, free_rank, m)].set(col_ids, mode="drop")
     )
     flexible_rank = rank_of_true(flexible)
     target = free_cols[jnp.clip(flexible_rank, 0, m - 1)]
@@ -149,9 +163,9 @@ def _augment(cost, u, v, col_for_row, row_for_col, active):
     """Complete a partial assignment of an (n, m) problem, n <= m, by shortest augmenting paths.
 
     One Dijkstra search on the reduced costs ``c_ij - u_i - v_j`` per unassigned row (the
-    Jonker-Volgenant / Crouse scheme), preferring free columns on ties, then the potential update and
-    the flip of the path. Potentials keep ``v <= 0`` and ``v = 0`` on free columns, so the result is
-    optimal for the rectangular problem. Returns ``(col_for_row, row_for_col)``.
+    Jonker-Volgenant / Crouse scheme), preferring free columns on ties, then the potential update
+    and the flip of the path. Potentials keep ``v <= 0`` and ``v = 0`` on free columns, so the
+    result is optimal for the rectangular problem. Returns ``(col_for_row, row_for_col)``.
     """
     n, m = cost.shape
     row_ids = jnp.arange(n, dtype=jnp.int32)
@@ -247,13 +261,12 @@ def solve_assignment(
     Every row is assigned when N <= M, every column when N > M (the total cost is that of
     ``scipy.optimize.linear_sum_assignment``; among equal-cost optima the choice may differ).
 
-    Args:
-        cost: (N, M) finite costs.
-        active: () bool; when False no path search runs (under ``vmap`` this lets members that do not
-            need the assignment cost nothing) and the result is only the greedy initialisation.
+    Args: cost: (N, M) finite costs. active: () bool; when False no path search runs (under ``vmap``
+        this lets members that do not need the assignment cost nothing) and the result is only the
+        greedy initialisation.
 
-    Returns:
-        ``col_for_row`` (N,) int32 (-1 where unassigned) and ``row_for_col`` (M,) int32 (-1 likewise).
+    Returns: ``col_for_row`` (N,) int32 (-1 where unassigned) and ``row_for_col`` (M,) int32 (-1
+        likewise).
     """
     n, m = cost.shape
     if n == 0 or m == 0:
@@ -266,7 +279,7 @@ def solve_assignment(
 
 
 def _prepare(iou: jnp.ndarray, pair_valid: jnp.ndarray, iou_threshold: float):
-    """Masking, the shortcut and the solver's start for one stream (everything but the path search)."""
+    """Masking, the shortcut and the solver's start for one stream (all but the path search)."""
     num_dets, num_tracks = iou.shape
     iou = jnp.where(pair_valid, iou, 0.0)
     shortcut_applies, above = threshold_shortcut(iou, pair_valid, iou_threshold)
@@ -287,7 +300,9 @@ def _finish(iou, pair_valid, iou_threshold, shortcut_applies, above, needs_optim
     track_for_det = jnp.where(needs_optimal | shortcut_applies, track_for_det, -1)
     # Rejection below the threshold, written as masks over (D, T) rather than gathers (XLA:CPU's
     # generic gather costs about 100 us here).
-    chosen = (track_for_det[:, None] == jnp.arange(num_tracks, dtype=jnp.int32)[None, :]) & pair_valid
+    chosen = (
+        track_for_det[:, None] == jnp.arange(num_tracks, dtype=jnp.int32)[None, :]
+    ) & pair_valid
     chosen = chosen & (iou >= iou_threshold)
     pair_ok = _reduce(chosen, 1, "any")
     track_for_det = jnp.where(pair_ok, track_for_det, -1)
@@ -362,9 +377,11 @@ def associate_streams(
         col_for_row, row_for_col, pending = carry
         # The first `batch` pending streams, in stream order (jnp.nonzero would lower to a cumsum).
         rank = rank_of_true(pending)
-        picked = jnp.full((batch,), num_streams, jnp.int32).at[
-            jnp.where(pending & (rank < batch), rank, batch)
-        ].set(jnp.arange(num_streams, dtype=jnp.int32), mode="drop")
+        picked = (
+            jnp.full((batch,), num_streams, jnp.int32)
+            .at[jnp.where(pending & (rank < batch), rank, batch)]
+            .set(jnp.arange(num_streams, dtype=jnp.int32), mode="drop")
+        )
         real = picked < num_streams
         take = jnp.clip(picked, 0, num_streams - 1)
         sub_col_for_row, sub_row_for_col = jax.vmap(_augment)(
@@ -380,6 +397,12 @@ def associate_streams(
         lambda carry: jnp.any(carry[2]), search_chunk, (col_for_row, row_for_col, pending)
     )
     track_for_det, det_for_track = jax.vmap(_finish, in_axes=(0, 0, None, 0, 0, 0, 0))(
-        iou, pair_valid, iou_threshold, shortcut_applies, above, needs_optimal, (col_for_row, row_for_col)
+        iou,
+        pair_valid,
+        iou_threshold,
+        shortcut_applies,
+        above,
+        needs_optimal,
+        (col_for_row, row_for_col),
     )
     return track_for_det, det_for_track, needs_optimal

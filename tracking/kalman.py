@@ -2,21 +2,22 @@
 
 Model (docs/SORT_BEHAVIOUR.md, "State and filter"; Bewley et al., ICIP 2016):
 
-* state ``mean`` (..., 7) = ``[u, v, s, r, du, dv, ds]``: box centre, area ``s = w * h``, aspect
-  ``r = w / h`` and the velocities of ``u, v, s`` (``r`` is constant); measurement ``z = [u, v, s, r]``;
+* state ``mean`` (..., 7) = ``[u, v, s, r, du, dv, ds]``: box centre, area ``s = w * h``, aspect ``r
+  = w / h`` and the velocities of ``u, v, s`` (``r`` is constant); measurement ``z = [u, v, s, r]``;
 * ``F`` = identity plus ones at (0, 4), (1, 5), (2, 6); ``H = [I4 | 0]``;
 * ``R = diag(1, 1, 10, 10)``, ``Q = diag(1, 1, 1, 1, 0.01, 0.01, 1e-4)``,
   initial ``P = diag(10, 10, 10, 10, 1e4, 1e4, 1e4)``; update in Joseph form.
 
-Because ``F``, ``H``, ``Q``, ``R`` and the initial ``P`` never couple different axes, the 7x7 covariance
-is block diagonal for ever: three 2x2 (position, velocity) blocks for ``u``, ``v``, ``s`` and a scalar for
-``r``. The filter is therefore exactly four independent filters with a scalar measurement each, and the
-covariance is stored compactly as ``cov`` (..., 4, 3): for axis ``a`` in ``(u, v, s, r)`` the entries
-``(P_pos_pos, P_pos_vel, P_vel_vel)``. The ``r`` axis is the same 2-state filter with a velocity whose
-variance, process noise and coupling are zero, so its extra entries stay exactly zero (adding zeros is
-exact in floating point). This is the same arithmetic as the 7x7 matrix products minus the products with
-structural zeros; :func:`covariance_7x7` expands it for inspection. Every function broadcasts over
-leading axes (tracks, streams) and is elementwise, so XLA fuses it into a few loops.
+Because ``F``, ``H``, ``Q``, ``R`` and the initial ``P`` never couple different axes, the 7x7
+covariance is block diagonal for ever: three 2x2 (position, velocity) blocks for ``u``, ``v``, ``s``
+and a scalar for ``r``. The filter is therefore exactly four independent filters with a scalar
+measurement each, and the covariance is stored compactly as ``cov`` (..., 4, 3): for axis ``a`` in
+``(u, v, s, r)`` the entries ``(P_pos_pos, P_pos_vel, P_vel_vel)``. The ``r`` axis is the same
+2-state filter with a velocity whose variance, process noise and coupling are zero, so its extra
+entries stay exactly zero (adding zeros is exact in floating point). This is the same arithmetic as
+the 7x7 matrix products minus the products with structural zeros; :func:`covariance_7x7` expands it
+for inspection. Every function broadcasts over leading axes (tracks, streams) and is elementwise, so
+XLA fuses it into a few loops.
 """
 
 import jax.numpy as jnp
@@ -98,8 +99,8 @@ def initiate(measurement: jnp.ndarray) -> tuple[jnp.ndarray, jnp.ndarray]:
 def predict(mean: jnp.ndarray, cov: jnp.ndarray) -> tuple[jnp.ndarray, jnp.ndarray]:
     """One constant-velocity step: ``x = F x``, ``P = F P F^T + Q``.
 
-    If the predicted area would not be positive (``ds + s <= 0``) the area velocity is zeroed first, as
-    the reference does.
+    If the predicted area would not be positive (``ds + s <= 0``) the area velocity is zeroed first,
+    as the reference does.
 
     Args:
         mean: (..., 7) states.

@@ -3,20 +3,20 @@
 Host-side numpy only (nothing here is jitted). Box conventions:
 
 * MOTChallenge rows store ``left, top, width, height`` in pixels.
-* Everything returned by this module uses ``xyxy``: ``x1 = left``, ``y1 = top``, ``x2 = left + width``,
-  ``y2 = top + height`` (float64, exactly as the reference SORT forms them).
+* Everything returned by this module uses ``xyxy``: ``x1 = left``, ``y1 = top``, ``x2 = left +
+  width``, ``y2 = top + height`` (float64, exactly as the reference SORT forms them).
 
 Bad input treatment (documented in ``docs/tracking.md``):
 
 * file-level problems (missing or unreadable file, not text, no usable row at all) raise
   :class:`MotFormatError`, whose message names the file and the problem;
-* row-level problems are skipped and counted per reason in :class:`RowIssues` (with the first few line
-  numbers), or raise in ``strict`` mode: ``unparsable`` (fewer than 7 fields or a non-numeric field),
-  ``bad_frame`` (frame number not an integer in ``[1, max_frame]``), ``non_finite`` (NaN or inf in
-  left/top/width/height) and ``non_positive_size`` (width or height <= 0);
-* rows whose frame numbers go backwards are kept, sorted by frame (stable, so the order within a frame
-  is kept) and counted as ``out_of_order``; frames without any row are run as empty frames, exactly as the
-  reference SORT does, and counted as ``empty_frames``.
+* row-level problems are skipped and counted per reason in :class:`RowIssues` (with the first few
+  line numbers), or raise in ``strict`` mode: ``unparsable`` (fewer than 7 fields or a non-numeric
+  field), ``bad_frame`` (frame number not an integer in ``[1, max_frame]``), ``non_finite`` (NaN or
+  inf in left/top/width/height) and ``non_positive_size`` (width or height <= 0);
+* rows whose frame numbers go backwards are kept, sorted by frame (stable, so the order within a
+  frame is kept) and counted as ``out_of_order``; frames without any row are run as empty frames,
+  exactly as the reference SORT does, and counted as ``empty_frames``.
 """
 
 import dataclasses
@@ -35,7 +35,7 @@ _MAX_EXAMPLES = 5
 
 
 class MotFormatError(ValueError):
-    """A MOTChallenge file that cannot be used at all; the message names the file and the problem."""
+    """A MOTChallenge file that cannot be used at all; the message names the file and problem."""
 
 
 @dataclasses.dataclass
@@ -61,7 +61,10 @@ class RowIssues:
             self.examples[reason].append(line_number)
 
     def describe(self) -> str:
-        """One line for a report, e.g. ``skipped 2 rows (non_finite: 2 at lines 4, 9); 3 empty frames``."""
+        """One line for a report.
+
+        E.g. ``skipped 2 rows (non_finite: 2 at lines 4, 9); 3 frames without detections (...)``.
+        """
         parts = []
         if self.num_skipped:
             reasons = ", ".join(
@@ -82,13 +85,11 @@ class RowIssues:
 class DetectionSequence:
     """The usable detections of one MOTChallenge ``det.txt``.
 
-    Attributes:
-        path: the file read.
-        frames: (N,) int64 frame numbers (1-based), sorted ascending.
-        boxes_xyxy: (N, 4) float64 ``x1, y1, x2, y2`` pixels (``x2 = left + width``).
-        scores: (N,) float64 detection scores (carried, not used by SORT).
-        num_frames: the last frame number that has a detection; the tracker runs frames 1..num_frames.
-        issues: rows skipped and irregularities tolerated.
+    Attributes: path: the file read. frames: (N,) int64 frame numbers (1-based), sorted ascending.
+        boxes_xyxy: (N, 4) float64 ``x1, y1, x2, y2`` pixels (``x2 = left + width``). scores: (N,)
+        float64 detection scores (carried, not used by SORT). num_frames: the last frame number that
+        has a detection; the tracker runs frames 1..num_frames. issues: rows skipped and
+        irregularities tolerated.
     """
 
     path: str
@@ -131,7 +132,9 @@ def read_detections(
         with open(path, "rb") as handle:
             raw = handle.read()
     except OSError as error:
-        raise MotFormatError(f"{path}: cannot read detection file ({error.strerror or error})") from None
+        raise MotFormatError(
+            f"{path}: cannot read detection file ({error.strerror or error})"
+        ) from None
     try:
         text = raw.decode("utf-8")
     except UnicodeDecodeError as error:
@@ -173,7 +176,8 @@ def read_detections(
             if strict:
                 raise MotFormatError(
                     f"{path}:{line_number}: bad detection row ({reason}): expected "
-                    f"'frame,id,left,top,width,height,score,...' with an integer frame in [1, {max_frame}], "
+                    f"'frame,id,left,top,width,height,score,...' with an integer frame in "
+                    f"[1, {max_frame}], "
                     f"finite coordinates and positive width/height; received {stripped[:80]!r}"
                 )
             issues.add(reason, line_number)
@@ -213,8 +217,8 @@ def pad_sequences(
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Lay several sequences out as one padded batch of parallel streams.
 
-    Frame ``f`` (1-based) of stream ``s`` goes to index ``[f - 1, s]``; rows keep their order within a
-    frame. Streams shorter than the batch get empty (all invalid) trailing frames.
+    Frame ``f`` (1-based) of stream ``s`` goes to index ``[f - 1, s]``; rows keep their order within
+    a frame. Streams shorter than the batch get empty (all invalid) trailing frames.
 
     Args:
         sequences: S sequences.
@@ -245,7 +249,8 @@ def pad_sequences(
         if slot.max() >= max_detections:
             worst = int(frames[np.argmax(slot)])
             raise ValueError(
-                f"{sequence.path}: frame {worst} has {int(slot.max()) + 1} detections; expected at most "
+                f"{sequence.path}: frame {worst} has {int(slot.max()) + 1} detections; "
+                "expected at most "
                 f"max_detections={max_detections}"
             )
         boxes[frames - 1, stream, slot] = sequence.boxes_xyxy[keep]
@@ -257,11 +262,9 @@ def pad_sequences(
 def format_track_rows(frames: np.ndarray, ids: np.ndarray, boxes_xyxy: np.ndarray) -> str:
     """MOTChallenge result text: ``frame,id,left,top,width,height,1,-1,-1,-1`` with two decimals.
 
-    Args:
-        frames: (N,) 1-based frame numbers.
-        ids: (N,) track ids.
-        boxes_xyxy: (N, 4) boxes; width and height are written as ``x2 - x1`` and ``y2 - y1`` in float64,
-            as the reference SORT forms them.
+    Args: frames: (N,) 1-based frame numbers. ids: (N,) track ids. boxes_xyxy: (N, 4) boxes; width
+        and height are written as ``x2 - x1`` and ``y2 - y1`` in float64, as the reference SORT
+        forms them.
     """
     boxes = np.asarray(boxes_xyxy, dtype=np.float64)
     lines = [
@@ -297,8 +300,12 @@ def read_mot_rows(path: str | os.PathLike, min_columns: int = 6) -> np.ndarray:
         return np.zeros((0, min_columns), dtype=np.float64)
     width = min(len(fields) for fields in lines)
     if width < min_columns:
-        raise MotFormatError(f"{path}: expected at least {min_columns} fields per row, received {width}")
+        raise MotFormatError(
+            f"{path}: expected at least {min_columns} fields per row, received {width}"
+        )
     try:
-        return np.asarray([[float(v) for v in fields[:width]] for fields in lines], dtype=np.float64)
+        return np.asarray(
+            [[float(v) for v in fields[:width]] for fields in lines], dtype=np.float64
+        )
     except ValueError as error:
         raise MotFormatError(f"{path}: non-numeric field ({error})") from None

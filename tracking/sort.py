@@ -1,8 +1,9 @@
 """SORT over a batch of streams: a fixed-capacity track table per stream and a pure, jitted step.
 
-Every per-frame rule follows docs/SORT_BEHAVIOUR.md (written from the paper and that description, never
-from the GPL reference code). Shapes: S streams, T track slots per stream (``max_tracks``), D detection
-slots per frame (``max_detections``). Boxes are ``x1, y1, x2, y2`` pixels (``xyxy``) everywhere.
+Every per-frame rule follows docs/SORT_BEHAVIOUR.md (written from the paper and that description,
+never from the GPL reference code). Shapes: S streams, T track slots per stream (``max_tracks``), D
+detection slots per frame (``max_detections``). Boxes are ``x1, y1, x2, y2`` pixels (``xyxy``)
+everywhere.
 
 Per frame and stream, :func:`step`:
 
@@ -15,8 +16,8 @@ Per frame and stream, :func:`step`:
 5. removes tracks with ``time_since_update > max_age`` (these are never reported, so removing them
    before the births only frees their slots earlier than the reference's list would);
 6. starts a track for every unmatched detection, in detection order, in the free slots in slot order
-   (the k-th unmatched detection takes the k-th free slot); detections left without a slot are counted
-   (``dropped_detections``) and the frame is flagged (``overflow``);
+   (the k-th unmatched detection takes the k-th free slot); detections left without a slot are
+   counted (``dropped_detections``) and the frame is flagged (``overflow``);
 7. reports every live track with ``time_since_update < 1`` and
    (``hit_streak >= min_hits`` or ``frame_count <= min_hits``), with its box after the update.
 """
@@ -37,25 +38,25 @@ _DTYPES = ("float32", "float64")
 def _check_int(name: str, value, minimum: int, maximum: int | None = None) -> None:
     legal = f"[{minimum}, {maximum}]" if maximum is not None else f">= {minimum}"
     if isinstance(value, bool) or not isinstance(value, int):
-        raise ValueError(f"{name} must be an int {legal}, received {value!r} ({type(value).__name__})")
+        raise ValueError(
+            f"{name} must be an int {legal}, received {value!r} ({type(value).__name__})"
+        )
     if value < minimum or (maximum is not None and value > maximum):
         raise ValueError(f"{name} must be an int {legal}, received {value}")
 
 
 @dataclasses.dataclass(frozen=True)
 class SortConfig:
-    """SORT parameters and the static capacities of the track table (hashable: a static jit argument).
+    """SORT parameters and the static capacities of the track table (hashable: a static arg).
 
-    Attributes:
-        max_age: frames a track survives without a matched detection (reference 1).
-        min_hits: consecutive matched frames before a track is reported (reference 3); during the first
-            ``min_hits`` frames of a stream every matched or new track is reported.
-        iou_threshold: minimum IoU of an accepted match, in [0, 1] (reference 0.3).
-        max_tracks: T, track slots per stream.
-        max_detections: D, detection slots per frame and stream.
-        dtype: ``"float32"`` (default) or ``"float64"`` for the filter and boxes. ``"float64"`` needs
-            64-bit JAX (``jax.config.update("jax_enable_x64", True)`` or ``with jax.enable_x64(True):``)
-            and reproduces the reference's float64 output digit for digit.
+    Attributes: max_age: frames a track survives without a matched detection (reference 1).
+        min_hits: consecutive matched frames before a track is reported (reference 3); during the
+        first ``min_hits`` frames of a stream every matched or new track is reported. iou_threshold:
+        minimum IoU of an accepted match, in [0, 1] (reference 0.3). max_tracks: T, track slots per
+        stream. max_detections: D, detection slots per frame and stream. dtype: ``"float32"``
+        (default) or ``"float64"`` for the filter and boxes. ``"float64"`` needs 64-bit JAX
+        (``jax.config.update("jax_enable_x64", True)`` or ``with jax.enable_x64(True):``) and
+        reproduces the reference's float64 output digit for digit.
     """
 
     max_age: int = 1
@@ -85,22 +86,18 @@ class SortConfig:
 class SortState(NamedTuple):
     """Track tables of S streams with T slots each (a pytree; every leaf has the stream axis first).
 
-    Attributes:
-        mean: (S, T, 7) Kalman states ``[u, v, s, r, du, dv, ds]`` (centre, area, aspect, velocities).
-        cov: (S, T, 4, 3) compact block-diagonal covariances (see :mod:`tracking.kalman`;
-            :func:`tracking.kalman.covariance_7x7` expands them to (S, T, 7, 7)).
-        age: (S, T) int32 frames since birth.
-        hits: (S, T) int32 matched frames.
-        hit_streak: (S, T) int32 consecutive matched frames.
-        time_since_update: (S, T) int32 frames since the last match (0: matched or born this frame).
-        ids: (S, T) int32 track ids, 1-based and unique within a stream; 0 in never-used slots.
-        alive: (S, T) bool, which slots hold a track.
-        next_id: (S,) int32 id of the next new track.
-        frame_count: (S,) int32 frames stepped (``predict_step`` does not count).
-        dropped_detections: (S,) int32 detections, so far, that found no free track slot.
-        overflow_frames: (S,) int32 frames, so far, in which a detection found no free slot.
-        invalid_detections: (S,) int32 detections, so far, flagged valid but non-finite or of
-            non-positive size, and ignored.
+    Attributes: mean: (S, T, 7) Kalman states ``[u, v, s, r, du, dv, ds]`` (centre, area, aspect,
+        velocities). cov: (S, T, 4, 3) compact block-diagonal covariances (see
+        :mod:`tracking.kalman`; :func:`tracking.kalman.covariance_7x7` expands them to (S, T, 7,
+        7)). age: (S, T) int32 frames since birth. hits: (S, T) int32 matched frames. hit_streak:
+        (S, T) int32 consecutive matched frames. time_since_update: (S, T) int32 frames since the
+        last match (0: matched or born this frame). ids: (S, T) int32 track ids, 1-based and unique
+        within a stream; 0 in never-used slots. alive: (S, T) bool, which slots hold a track.
+        next_id: (S,) int32 id of the next new track. frame_count: (S,) int32 frames stepped
+        (``predict_step`` does not count). dropped_detections: (S,) int32 detections, so far, that
+        found no free track slot. overflow_frames: (S,) int32 frames, so far, in which a detection
+        found no free slot. invalid_detections: (S,) int32 detections, so far, flagged valid but
+        non-finite or of non-positive size, and ignored.
     """
 
     mean: jnp.ndarray
@@ -123,18 +120,16 @@ class TrackOutputs(NamedTuple):
 
     ``run_sequence`` stacks every field with a leading frame axis (F, ...).
 
-    Attributes:
-        boxes_xyxy: (S, T, 4) track boxes after this frame's update (prediction for unmatched tracks).
-        ids: (S, T) int32 track ids (1-based per stream; the global identity is ``(stream, id)``).
-        reported: (S, T) bool, the SORT output rule: the rows a MOTChallenge result file holds.
-        det_index: (S, T) int32 detection slot (index along D) that updated or started the track this
-            frame, -1 if none; use it to carry landmarks, embeddings or identities along tracks.
-        scores: (S, T) score of that detection, 0 where ``det_index`` is -1.
-        alive: (S, T) bool, slots that hold a track after this frame.
-        is_new: (S, T) bool, tracks born this frame.
-        dropped_detections: (S,) int32 detections of this frame that found no free slot.
-        overflow: (S,) bool, this frame dropped a detection.
-        invalid_detections: (S,) int32 detections of this frame flagged valid but unusable.
+    Attributes: boxes_xyxy: (S, T, 4) track boxes after this frame's update (prediction for
+        unmatched tracks). ids: (S, T) int32 track ids (1-based per stream; the global identity is
+        ``(stream, id)``). reported: (S, T) bool, the SORT output rule: the rows a MOTChallenge
+        result file holds. det_index: (S, T) int32 detection slot (index along D) that updated or
+        started the track this frame, -1 if none; use it to carry landmarks, embeddings or
+        identities along tracks. scores: (S, T) score of that detection, 0 where ``det_index`` is
+        -1. alive: (S, T) bool, slots that hold a track after this frame. is_new: (S, T) bool,
+        tracks born this frame. dropped_detections: (S,) int32 detections of this frame that found
+        no free slot. overflow: (S,) bool, this frame dropped a detection. invalid_detections: (S,)
+        int32 detections of this frame flagged valid but unusable.
     """
 
     boxes_xyxy: jnp.ndarray
@@ -265,16 +260,20 @@ def _after_association(
     free_rank = assignment.rank_of_true(free)  # (T,)
     num_unmatched = jnp.sum(unmatched, dtype=jnp.int32)
     num_free = jnp.sum(free, dtype=jnp.int32)
-    free_slots = jnp.full((num_tracks,), num_tracks, jnp.int32).at[
-        jnp.where(free, free_rank, num_tracks)
-    ].set(jnp.arange(num_tracks, dtype=jnp.int32), mode="drop")
+    free_slots = (
+        jnp.full((num_tracks,), num_tracks, jnp.int32)
+        .at[jnp.where(free, free_rank, num_tracks)]
+        .set(jnp.arange(num_tracks, dtype=jnp.int32), mode="drop")
+    )
     target_slot = jnp.where(
         unmatched & (birth_rank < num_free),
         free_slots[jnp.clip(birth_rank, 0, num_tracks - 1)],
         num_tracks,
     )
-    born_from = jnp.full((num_tracks,), -1, jnp.int32).at[target_slot].set(
-        jnp.arange(safe_boxes.shape[0], dtype=jnp.int32), mode="drop"
+    born_from = (
+        jnp.full((num_tracks,), -1, jnp.int32)
+        .at[target_slot]
+        .set(jnp.arange(safe_boxes.shape[0], dtype=jnp.int32), mode="drop")
     )
     born = born_from >= 0
     det_index = jnp.where(matched, det_for_track, born_from)  # -1: neither
@@ -362,7 +361,9 @@ def _check_inputs(config: SortConfig, state: SortState, boxes_xyxy, scores, vali
             f"received {state.mean.shape}"
         )
     if wrong:
-        raise ValueError("tracking.step: wrong input shapes (S streams, D=max_detections): " + "; ".join(wrong))
+        raise ValueError(
+            "tracking.step: wrong input shapes (S streams, D=max_detections): " + "; ".join(wrong)
+        )
 
 
 def _step_batch(config, state, boxes_xyxy, scores, valid):
@@ -392,16 +393,15 @@ def step(
 ) -> tuple[SortState, TrackOutputs]:
     """Advance every stream by one frame with its detections (pure; jitted with ``config`` static).
 
-    Call it on every frame, also on frames without detections (``valid`` all False), as the reference
-    is called. It may be called inside another jitted function or ``lax.scan``.
+    Call it on every frame, also on frames without detections (``valid`` all False), as the
+    reference is called. It may be called inside another jitted function or ``lax.scan``.
 
-    Args:
-        config: the tracker configuration (static).
-        state: the :class:`SortState` of S streams.
-        boxes_xyxy: (S, D, 4) detection boxes ``x1, y1, x2, y2`` pixels, D = ``config.max_detections``.
-        scores: (S, D) detection scores (carried into the outputs, not used by the filter).
-        valid: (S, D) bool, which detection slots hold a detection. Valid boxes that are non-finite or
-            have a non-positive width or height are ignored and counted in ``invalid_detections``.
+    Args: config: the tracker configuration (static). state: the :class:`SortState` of S streams.
+        boxes_xyxy: (S, D, 4) detection boxes ``x1, y1, x2, y2`` pixels, D =
+        ``config.max_detections``. scores: (S, D) detection scores (carried into the outputs, not
+        used by the filter). valid: (S, D) bool, which detection slots hold a detection. Valid boxes
+        that are non-finite or have a non-positive width or height are ignored and counted in
+        ``invalid_detections``.
 
     Returns:
         The new state and this frame's :class:`TrackOutputs` (S, T).
@@ -418,15 +418,14 @@ def predict_step(config: SortConfig, state: SortState) -> tuple[SortState, Track
 
     Choice (for ``--detect-every N``): only ``mean`` and ``cov`` change. ``frame_count``, ``age``,
     ``time_since_update`` and ``hit_streak`` are untouched, so skipped frames neither age tracks
-    towards deletion nor count as misses; ``max_age`` and ``min_hits`` count detector frames. The next
-    :func:`step` predicts once more and then associates, so after N - 1 skipped frames the tracks have
-    been carried N frames forward at their estimated velocity. Tracks whose predicted box turns NaN are
-    dropped, as in :func:`step`.
+    towards deletion nor count as misses; ``max_age`` and ``min_hits`` count detector frames. The
+    next :func:`step` predicts once more and then associates, so after N - 1 skipped frames the
+    tracks have been carried N frames forward at their estimated velocity. Tracks whose predicted
+    box turns NaN are dropped, as in :func:`step`.
 
-    Returns:
-        The new state and :class:`TrackOutputs` with the predicted boxes; ``reported`` is the output
-        rule on the unchanged counters (the tracks reported at the last detector frame that are still
-        alive), ``det_index`` is -1 and ``is_new`` False everywhere.
+    Returns: The new state and :class:`TrackOutputs` with the predicted boxes; ``reported`` is the
+        output rule on the unchanged counters (the tracks reported at the last detector frame that
+        are still alive), ``det_index`` is -1 and ``is_new`` False everywhere.
     """
     _dtype(config)
     return jax.vmap(functools.partial(_predict_one, config))(state)
@@ -475,7 +474,8 @@ def run_sequence_with_state(
     """:func:`run_sequence` that also returns the state after the last frame."""
     if jnp.ndim(boxes_xyxy) != 4:
         raise ValueError(
-            f"run_sequence: expected boxes_xyxy of shape (F, S, D, 4), received {jnp.shape(boxes_xyxy)}"
+            "run_sequence: expected boxes_xyxy of shape (F, S, D, 4), "
+            f"received {jnp.shape(boxes_xyxy)}"
         )
     if initial_state is None:
         initial_state = init_state(config, jnp.shape(boxes_xyxy)[1])
