@@ -28,7 +28,7 @@ from jaxface.detector import FaceDetections, FaceDetector, DetectorConfig, detec
 from jaxface.recognizer import Recognizer, bucket_size
 
 UNKNOWN = "unknown"
-EMBED_BUCKETS = (1, 2, 4, 8, 16, 32, 64)
+EMBED_BUCKETS = (1, 2, 4, 8, 16, 32, 64, 128)
 
 
 @dataclass(frozen=True)
@@ -106,6 +106,14 @@ def detect_track_step(det_params, frames_uint8, image_hw, camera_valid, min_scor
 @partial(jax.jit, static_argnames=("sort_config",))
 def predict_track_step(sort_state, *, sort_config):
     return tracking.predict_step(sort_config, sort_state)
+
+
+@partial(jax.jit, static_argnames=("config", "chunk_size"))
+def _embed_gathered(rec_params, frames_uint8, cams, landmarks5, valid, *, config, chunk_size):
+    """Align and embed N faces, each from its own camera's frame (frames gathered on the device)."""
+    from jaxface.recognizer import embed_faces
+
+    return embed_faces(rec_params, frames_uint8[cams], landmarks5, valid, config=config, chunk_size=chunk_size)
 
 
 @dataclass
@@ -263,9 +271,11 @@ class FacePipeline:
             model_config=self.detector.model_config, sort_config=self.sort_config, pre_nms_topk=dc.pre_nms_topk,
             max_faces=dc.max_faces)
 
-    def _embed(self, frames_device, landmarks, valid) -> np.ndarray:
-        return np.asarray(self.recognizer._embed_faces(self.recognizer.params, frames_device, jnp.asarray(landmarks),
-                                                       jnp.asarray(valid)))
+    def _embed_gathered(self, frames_device, cams, landmarks, valid) -> np.ndarray:
+        """Embeddings of N faces, face j taken from camera ``cams[j]``: (N, 1, D)."""
+        return np.asarray(_embed_gathered(self.recognizer.params, frames_device, jnp.asarray(cams),
+                                          jnp.asarray(landmarks), jnp.asarray(valid), config=self.recognizer.config,
+                                          chunk_size=self.recognizer.chunk_size))
 
     def init_state(self, num_cameras: int):
         return tracking.init_state(self.sort_config, num_cameras)
@@ -287,25 +297,25 @@ class FacePipeline:
                 if full or tracks.is_new[c, slot] or not identities.has(c, tid) or (
                         self.config.retry_unknown and not identities.is_known(c, tid)):
                     wanted[c].append((int(slot), int(tracks.det_index[c, slot])))
-        most = max((len(w) for w in wanted), default=0)
-        if most == 0:
+        flat = [(c, slot, d) for c, items in enumerate(wanted) for slot, d in items]
+        if not flat:
             return 0
-        width = bucket_size(most, EMBED_BUCKETS)
-        lmk = np.zeros((num_cams, width, 5, 2), np.float32)
-        valid = np.zeros((num_cams, width), bool)
-        for c, items in enumerate(wanted):
-            for j, (_, d) in enumerate(items[:width]):
-                lmk[c, j] = detections.landmarks[c, d]
-                valid[c, j] = True
+        # one crop per wanted face, padded to a bucket: cost follows the faces, not cameras x widest camera
+        width = bucket_size(len(flat), EMBED_BUCKETS)
+        cams = np.zeros((width,), np.int32)
+        lmk = np.zeros((width, 1, 5, 2), np.float32)
+        valid = np.zeros((width, 1), bool)
+        for j, (c, _, d) in enumerate(flat[:width]):
+            cams[j], lmk[j, 0], valid[j, 0] = c, detections.landmarks[c, d], True
         t0 = time.perf_counter()
-        emb = self._embed(frames_device, lmk, valid)
+        emb = self._embed_gathered(frames_device, cams, lmk, valid)[:, 0]
         self.timings["embed_s"] += time.perf_counter() - t0
-        flat = [(c, j, slot) for c, items in enumerate(wanted) for j, (slot, _) in enumerate(items[:width])]
-        result = self.gallery.match(np.stack([emb[c, j] for c, j, _ in flat]), self.threshold)
-        for (c, j, slot), name, sim, known in zip(flat, result.names, result.similarity, result.known):
+        result = self.gallery.match(emb[: len(flat)], self.threshold)
+        for (c, slot, _), name, sim, known in zip(flat, result.names, result.similarity, result.known):
             identities.add(c, int(tracks.ids[c, slot]), name, float(sim), bool(known))
         if self.idnet is not None:
-            self._add_appearance(frames_device, wanted, width, detections, tracks, identities)
+            self._add_appearance(frames_device, wanted, bucket_size(max(len(w) for w in wanted), EMBED_BUCKETS),
+                                 detections, tracks, identities)
         return len(flat)
 
     def _add_appearance(self, frames_device, wanted, width, detections, tracks, identities) -> None:
