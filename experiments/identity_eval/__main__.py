@@ -310,9 +310,21 @@ def run(args, log=print) -> dict:
         if native is not None:
             results["recommended_at_native"] = _recommended_native(models, gallery, clips, cams, results, log)
     results["threshold"] = args.threshold
+    results = _relative_paths(results)
     results["machine"]["load_avg_1m_end"] = os.getloadavg()[0]
     results["elapsed_s"] = round(time.perf_counter() - t_start, 1)
     return results
+
+
+def _relative_paths(results: dict) -> dict:
+    """The results with the shared folder and the repository written as ``shared/`` and ``./`` (no machine paths)."""
+    from jaxface._shared import shared_dir
+
+    text = json.dumps(results, default=str)
+    root = shared_dir()
+    if root is not None:
+        text = text.replace(str(root.resolve()) + "/", "shared/").replace(str(root) + "/", "shared/")
+    return json.loads(text.replace(str(REPO) + "/", "./"))
 
 
 def recommended_variant(results: dict) -> dict | None:

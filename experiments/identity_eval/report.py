@@ -234,7 +234,7 @@ def make_plots(results: dict, out_dir: Path) -> list[Path]:
             if v["name"] != "baseline" and "breakdown" in v:
                 rows.append((f"{s['label']} {v['name']}", v["breakdown"]))
     labels = scales[0]["breakdown"]["labels"]
-    fig, ax = plt.subplots(figsize=(10, 0.36 * len(rows) + 1.6))
+    fig, ax = plt.subplots(figsize=(13, 0.36 * len(rows) + 1.6))
     left = [0] * len(rows)
     for key in labels:
         text = SHORT_LABELS.get(key, key)
