@@ -54,10 +54,12 @@ class PipelineConfig:
     idnet_memory_frames: int = 125  # how long a lost named track can be linked to (5 s at 25 fps)
 
     def __post_init__(self):
-        for name in ("recognize_every", "detect_every", "max_faces", "max_tracks", "min_hits"):
+        for name in ("recognize_every", "detect_every", "max_faces", "max_tracks"):
             value = getattr(self, name)
             if not isinstance(value, int) or value < 1:
                 raise ValueError(f"{name} must be an integer >= 1, got {value!r}")
+        if not isinstance(self.min_hits, int) or self.min_hits < 0:
+            raise ValueError(f"min_hits must be an integer >= 0 (0 reports tracks from birth), got {self.min_hits!r}")
         if not isinstance(self.max_age, int) or self.max_age < 0:
             raise ValueError(f"max_age must be an integer >= 0, got {self.max_age!r}")
         if not 0.0 <= self.min_face_score <= 1.0:
