@@ -6,7 +6,7 @@ size, ``pre_nms_topk`` candidates and ``max_faces`` outputs per frame. The numbe
 mask, so it never causes a recompile.
 """
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from functools import partial
 from pathlib import Path
 from typing import NamedTuple

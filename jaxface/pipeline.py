@@ -24,7 +24,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import tracking
-from jaxface.detector import FaceDetections, FaceDetector, DetectorConfig, detect_faces, letterbox, round_up
+from jaxface.detector import FaceDetections, FaceDetector, DetectorConfig, detect_faces
 from jaxface.recognizer import Recognizer, bucket_size
 
 UNKNOWN = "unknown"

@@ -17,8 +17,6 @@ import json
 import os
 import sys
 import time
-from collections import defaultdict
-from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
@@ -303,7 +301,7 @@ def run_job(pipe: FacePipeline, inputs: list, sink, names: list[str] | None = No
     import jax.numpy as jnp
 
     from jaxface import __version__
-    from jaxface.detector import letterbox, round_up
+    from jaxface.detector import letterbox
     from jaxface.pipeline import predict_track_step
     import tracking
 
