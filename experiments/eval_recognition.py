@@ -44,7 +44,7 @@ THRESHOLDS = np.round(np.arange(0.0, 1.0001, 0.01), 2)
 
 
 def list_photos(root: Path) -> list[tuple[str, Path]]:
-    from jaxface.commands.enroll import IMAGE_SUFFIXES
+    from jaxface.video import IMAGE_SUFFIXES
 
     out = []
     for person in sorted(p for p in root.iterdir() if p.is_dir()):

@@ -11,7 +11,8 @@ from pathlib import Path
 
 import numpy as np
 
-FRAME_SUFFIXES = (".jpg", ".jpeg", ".png", ".bmp", ".webp", ".tif", ".tiff", ".ppm", ".pgm")
+IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".bmp", ".webp", ".tif", ".tiff", ".pgm", ".ppm")  # images and frames
+
 VIDEO_SUFFIXES = (".mp4", ".avi", ".mov", ".mkv", ".webm", ".m4v", ".mpg", ".mpeg", ".h264", ".h265", ".hevc", ".ts")
 
 
@@ -86,9 +87,9 @@ class FrameFolderSource(FrameSource):
     def __init__(self, path: Path, name: str, fps: float | None = None):
         if not path.is_dir():
             raise SourceError(f"{path}: not a folder")
-        files = sorted((p for p in path.iterdir() if p.is_file() and p.suffix.lower() in FRAME_SUFFIXES), key=natural_key)
+        files = sorted((p for p in path.iterdir() if p.is_file() and p.suffix.lower() in IMAGE_SUFFIXES), key=natural_key)
         if not files:
-            raise SourceError(f"{path}: folder holds no frames ({', '.join(FRAME_SUFFIXES)})")
+            raise SourceError(f"{path}: folder holds no frames ({', '.join(IMAGE_SUFFIXES)})")
         self.files = files
         first = None
         for f in files[:10]:
@@ -138,16 +139,13 @@ def natural_key(path: Path):
 
 
 def _imread(path: Path):
-    import cv2
+    """A frame as BGR uint8, or None when it cannot be read (the caller reports it and goes on)."""
+    from jaxface.detector import ImageError, read_image
 
     try:
-        data = np.fromfile(path, dtype=np.uint8)
-    except OSError:
+        return read_image(path)[0]
+    except (ImageError, OSError):
         return None
-    if data.size == 0:
-        return None
-    image = cv2.imdecode(data, cv2.IMREAD_COLOR)
-    return image
 
 
 def camera_names(paths: list[str]) -> list[str]:

@@ -4,10 +4,7 @@ import json
 import sys
 from pathlib import Path
 
-from jaxface.commands.common import add_weights_argument, weights_dir
-
-IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".bmp", ".webp", ".tif", ".tiff", ".pgm", ".ppm")
-
+from jaxface.commands.common import add_weights_argument, expand_inputs, weights_dir
 
 def add_parser(sub) -> None:
     p = sub.add_parser("detect", help="detect faces in images (box, score, five landmarks)")
@@ -19,20 +16,6 @@ def add_parser(sub) -> None:
     p.add_argument("--draw", type=Path, default=None, metavar="OUTDIR", help="save annotated copies of the images")
     p.add_argument("--batch-size", type=int, default=4, help="images per compiled batch (default: 4)")
     p.set_defaults(run=run)
-
-
-def expand_inputs(inputs: list[Path], suffixes=IMAGE_SUFFIXES) -> tuple[list[Path], list[tuple[str, str]]]:
-    """Files as given, folders expanded to their images in name order; missing paths and empty folders are errors."""
-    files, errors = [], []
-    for path in inputs:
-        if path.is_dir():
-            found = sorted(p for p in path.iterdir() if p.is_file() and p.suffix.lower() in suffixes)
-            if not found:
-                errors.append((str(path), f"{path}: folder holds no images ({', '.join(suffixes)})"))
-            files.extend(found)
-        else:
-            files.append(path)  # missing or unreadable files are reported when read
-    return files, errors
 
 
 def draw_detections(image, det, min_score: float = 0.0):

@@ -25,8 +25,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from jaxface.commands.common import add_weights_argument, weights_dir
-
-IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".bmp", ".webp", ".tif", ".tiff", ".pgm", ".ppm")
+from jaxface.video import IMAGE_SUFFIXES
 
 
 def add_parser(sub) -> None:

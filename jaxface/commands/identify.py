@@ -12,7 +12,7 @@ import json
 import sys
 from pathlib import Path
 
-from jaxface.commands.common import add_weights_argument, weights_dir
+from jaxface.commands.common import add_weights_argument, expand_inputs, weights_dir
 
 
 def add_parser(sub) -> None:
@@ -55,7 +55,6 @@ def identify_images(images, sources, detector, recognizer, gallery, threshold=No
 
 
 def run(args) -> int:
-    from jaxface.commands.enroll import IMAGE_SUFFIXES
     from jaxface.detector import DetectorConfig, FaceDetector, ImageError, read_image
     from jaxface.gallery import Gallery, GalleryError
     from jaxface.recognizer import CLI_BUCKETS, Recognizer
@@ -74,15 +73,8 @@ def run(args) -> int:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     threshold = gallery.threshold if args.threshold is None else float(args.threshold)
-    files, errors = [], []
-    for path in args.inputs:
-        if path.is_dir():
-            found = sorted(p for p in path.iterdir() if p.is_file() and p.suffix.lower() in IMAGE_SUFFIXES)
-            if not found:
-                errors.append(f"{path}: folder holds no images")
-            files.extend(found)
-        else:
-            files.append(path)
+    files, folder_errors = expand_inputs(args.inputs)
+    errors = [message for _, message in folder_errors]
     images, sources = [], []
     for path in files:
         try:
