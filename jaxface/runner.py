@@ -15,6 +15,7 @@ Output folder layout (documented in the README):
 
 import json
 import os
+import shutil
 import sys
 import time
 from pathlib import Path
@@ -157,6 +158,9 @@ class DirectorySink:
         self.meta = meta
         self.started = time.time()
         restored = None
+        if not resume and self.ckpt_dir.exists():
+            # a fresh run replaces the folder's outputs: a checkpoint of an earlier run must not be resumed into them
+            shutil.rmtree(self.ckpt_dir)
         if resume:
             restored = self.load_checkpoint()
             if restored is None:

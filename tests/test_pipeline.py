@@ -236,6 +236,20 @@ def test_interrupted_run_resumes_to_the_same_result(weights_dir, ytf_setup, tmp_
     assert json.loads((tmp_path / "part" / "summary.json").read_text())["status"] == "complete"
 
 
+def test_fresh_run_discards_an_earlier_runs_checkpoint(tmp_path):
+    from jaxface.runner import CHECKPOINT_DIR, DirectorySink
+    from jaxface.video import SourceInfo
+
+    stale = tmp_path / CHECKPOINT_DIR
+    stale.mkdir()
+    (stale / "checkpoint.json").write_text("{}")
+    sink = DirectorySink(tmp_path)
+    info = SourceInfo("cam", "cam.mp4", "video", 25.0, 10, 4, 4)
+    assert sink.begin([info], {}, resume=False) is None
+    assert not stale.exists()  # an interrupted fresh run can never be resumed from the older checkpoint
+    sink.finish("complete", {})
+
+
 def test_bad_inputs_are_reported_and_the_rest_continue(weights_dir, ytf_setup, tmp_path):
     gallery_path, _, clips = ytf_setup
     corrupt = tmp_path / "corrupt.mp4"
