@@ -53,3 +53,22 @@ def write_results(name: str, payload: dict) -> Path:
     path = RESULTS / f"{name}.json"
     path.write_text(json.dumps(payload, indent=2))
     return path
+
+
+def hamilton_frames(count: int | None = None) -> list:
+    """Up to ``count`` BGR frames (all when None) of the 640x360 hamilton clip in ../shared; [] when it is absent."""
+    import cv2
+
+    from jaxface._shared import shared_path
+
+    video = shared_path("data", "videos", "fr_short_hamilton_clip.mp4")
+    frames = []
+    if video is not None:
+        cap = cv2.VideoCapture(str(video))
+        while count is None or len(frames) < count:
+            ok, f = cap.read()
+            if not ok:
+                break
+            frames.append(f)
+        cap.release()
+    return frames

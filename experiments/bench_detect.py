@@ -14,25 +14,15 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _bench_common import machine, median, peak_rss_mb, run_worker, write_results  # noqa: E402
+from _bench_common import hamilton_frames, machine, median, peak_rss_mb, run_worker, write_results  # noqa: E402
 
 
 def _frames(height: int, width: int, count: int):
+    """``count`` clip frames resized to the benchmark size (random frames if the clip is shorter or absent)."""
     import cv2
-
-    from jaxface._shared import shared_path
-
-    video = shared_path("data", "videos", "fr_short_hamilton_clip.mp4")
-    frames = []
-    if video is not None:
-        cap = cv2.VideoCapture(str(video))
-        while len(frames) < count:
-            ok, f = cap.read()
-            if not ok:
-                break
-            frames.append(cv2.resize(f, (width, height), interpolation=cv2.INTER_AREA))
     import numpy as np
 
+    frames = [cv2.resize(f, (width, height), interpolation=cv2.INTER_AREA) for f in hamilton_frames(count)]
     rng = np.random.default_rng(0)
     while len(frames) < count:
         frames.append(rng.integers(0, 255, (height, width, 3), dtype=np.uint8))

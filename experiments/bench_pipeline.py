@@ -17,24 +17,9 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _bench_common import machine, median, peak_rss_mb, run_worker, write_results  # noqa: E402
+from _bench_common import hamilton_frames, machine, median, peak_rss_mb, run_worker, write_results  # noqa: E402
 
 ENROL = ("lin_manuel_miranda", "alex_lacamoire", "obama")
-
-
-def _clip_frames(count: int):
-    import cv2
-
-    from jaxface._shared import shared_path
-
-    cap = cv2.VideoCapture(str(shared_path("data", "videos", "fr_short_hamilton_clip.mp4")))
-    frames = []
-    while True:
-        ok, f = cap.read()
-        if not ok:
-            break
-        frames.append(f)
-    return frames
 
 
 def _gallery(pipe, path):
@@ -76,7 +61,7 @@ def worker(cameras: int, steps: int, repeats: int, weights, memory_steps: int) -
     from jaxface.pipeline import FacePipeline, PipelineConfig
     from jaxface.runner import MemorySink, run_job
 
-    frames = _clip_frames(275)
+    frames = hamilton_frames()
     tmp = tempfile.mkdtemp()
     base = FacePipeline(None, weights)
     gallery = _gallery(base, Path(tmp) / "g.db")
@@ -102,7 +87,7 @@ def worker(cameras: int, steps: int, repeats: int, weights, memory_steps: int) -
 
     t0 = time.perf_counter()
     warm = run(5, 12)
-    warm1 = run(1, 12)
+    run(1, 12)  # compiles the embedding buckets that every-frame recognition uses
     compile_s = time.perf_counter() - t0
     if memory_steps:
         return {"cameras": cameras, "memory": run(5, memory_steps, record_rss=True), "peak_rss_mb": peak_rss_mb()}
