@@ -42,7 +42,9 @@ def machine() -> dict:
 def run_worker(script: str, args: list[str]) -> dict:
     """Run ``script --worker ARGS`` in a fresh process (own compile cache, own peak memory); returns its JSON."""
     env = {**os.environ, **MALLOC_ENV}
-    out = subprocess.run([sys.executable, script, "--worker", *args], env=env, capture_output=True, text=True)
+    out = subprocess.run(
+        [sys.executable, script, "--worker", *args], env=env, capture_output=True, text=True
+    )
     if out.returncode != 0:
         raise RuntimeError(f"worker {args} failed:\n{out.stderr[-3000:]}")
     return json.loads(out.stdout.strip().splitlines()[-1])

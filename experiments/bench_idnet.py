@@ -43,29 +43,64 @@ def timeit(fn, repeats: int, warmup: int = 1) -> dict:
         t = time.perf_counter()
         fn()
         times.append(time.perf_counter() - t)
-    return {"compile_and_first_s": round(compile_s, 3), "median_s": float(np.median(times)),
-            "min_s": float(np.min(times)), "max_s": float(np.max(times)), "repeats": repeats}
+    return {
+        "compile_and_first_s": round(compile_s, 3),
+        "median_s": float(np.median(times)),
+        "min_s": float(np.min(times)),
+        "max_s": float(np.max(times)),
+        "repeats": repeats,
+    }
 
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description="Identity-network benchmark.")
     p.add_argument("--out", default=str(HERE / "results" / "bench_idnet.json"), help="result JSON")
-    p.add_argument("--cameras", type=int, nargs="+", default=[1, 4, 8], help="camera counts (default 1 4 8)")
-    p.add_argument("--hw", type=int, nargs=2, default=[360, 640], metavar=("H", "W"),
-                   help="frame size in pixels (default 360 640)")
+    p.add_argument(
+        "--cameras", type=int, nargs="+", default=[1, 4, 8], help="camera counts (default 1 4 8)"
+    )
+    p.add_argument(
+        "--hw",
+        type=int,
+        nargs=2,
+        default=[360, 640],
+        metavar=("H", "W"),
+        help="frame size in pixels (default 360 640)",
+    )
     p.add_argument("--boxes", type=int, default=32, help="box slots per camera (default 32)")
-    p.add_argument("--repeats", type=int, default=7, help="timed calls per measurement and round (default 7)")
-    p.add_argument("--rounds", type=int, default=3, help="interleaved rounds of the whole sweep (default 3)")
-    p.add_argument("--train-batch", type=int, nargs=2, default=[12, 4], metavar=("P", "K"),
-                   help="training batch: identities x samples (default 12 4)")
-    p.add_argument("--window", type=int, nargs=2, default=[128, 64], metavar=("H", "W"),
-                   help="training window (default 128 64)")
+    p.add_argument(
+        "--repeats", type=int, default=7, help="timed calls per measurement and round (default 7)"
+    )
+    p.add_argument(
+        "--rounds", type=int, default=3, help="interleaved rounds of the whole sweep (default 3)"
+    )
+    p.add_argument(
+        "--train-batch",
+        type=int,
+        nargs=2,
+        default=[12, 4],
+        metavar=("P", "K"),
+        help="training batch: identities x samples (default 12 4)",
+    )
+    p.add_argument(
+        "--window",
+        type=int,
+        nargs=2,
+        default=[128, 64],
+        metavar=("H", "W"),
+        help="training window (default 128 64)",
+    )
     args = p.parse_args(argv)
 
     import jax
     import jax.numpy as jnp
 
-    from jaxface.idnet_train import TrainConfig, TrackData, TripletBatchSampler, init_train_state, make_train_step
+    from jaxface.idnet_train import (
+        TrackData,
+        TrainConfig,
+        TripletBatchSampler,
+        init_train_state,
+        make_train_step,
+    )
     from jaxface.models.idnet import IdentityNet, IdNetConfig, idnet_embed, init_idnet
     from jaxface.ops.idparse import parse_identities_cameras
     from jaxface.ops.partmaps import grid_hw
@@ -89,51 +124,93 @@ def main(argv: list[str] | None = None) -> int:
         parts = jnp.zeros((c, gh, gw, cfg.part_map_channels), jnp.float32)
         mask = jnp.ones((c, gh, gw, 1), jnp.float32)
         idmaps = jnp.asarray(rng.normal(size=(c, gh, gw, cfg.id_channels)).astype(np.float32))
-        calls.append(("embed", c, lambda f=frames, b=boxes, v=valid: idnet_embed(params, cfg, f, b, v)))
-        if c > 1:  # the CPU default loops over cameras inside the jit; the one-batch variant side by side
-            calls.append(("embed_one_batch", c, lambda f=frames, b=boxes, v=valid: idnet_embed(
-                params, cfg, f, b, v, camera_loop=False)))
+        calls.append(
+            ("embed", c, lambda f=frames, b=boxes, v=valid: idnet_embed(params, cfg, f, b, v))
+        )
+        if (
+            c > 1
+        ):  # the CPU default loops over cameras inside the jit; the one-batch variant side by side
+            calls.append(
+                (
+                    "embed_one_batch",
+                    c,
+                    lambda f=frames, b=boxes, v=valid: idnet_embed(
+                        params, cfg, f, b, v, camera_loop=False
+                    ),
+                )
+            )
         calls.append(("network", c, lambda x=images, m=parts, k=mask: net(params, x, m, k)))
-        calls.append(("parse", c, lambda i=idmaps, b=boxes, v=valid: parse_identities_cameras(i, b, v, (h, w))))
+        calls.append(
+            (
+                "parse",
+                c,
+                lambda i=idmaps, b=boxes, v=valid: parse_identities_cameras(i, b, v, (h, w)),
+            )
+        )
     f240 = jnp.asarray(rng.integers(0, 256, size=(1, 240, 320, 3), dtype=np.uint8))
-    b240 = jnp.asarray(np.tile(np.asarray([[[100.0, 40.0, 140.0, 200.0]]], np.float32), (1, args.boxes, 1)))
+    b240 = jnp.asarray(
+        np.tile(np.asarray([[[100.0, 40.0, 140.0, 200.0]]], np.float32), (1, args.boxes, 1))
+    )
     v240 = jnp.ones((1, args.boxes), bool)
     calls.append(("embed_240x320", 1, lambda: idnet_embed(params, cfg, f240, b240, v240)))
     rounds: dict[tuple[str, int], list[dict]] = {}
     for rnd in range(args.rounds):
         for name, c, fn in calls:
-            r = timeit(lambda fn=fn: fn().block_until_ready(), args.repeats, warmup=1 if rnd == 0 else 0)
+            r = timeit(
+                lambda fn=fn: fn().block_until_ready(), args.repeats, warmup=1 if rnd == 0 else 0
+            )
             rounds.setdefault((name, c), []).append(r)
-        print(f"round {rnd + 1}: " + ", ".join(
-            f"{name} x{c} {c / rounds[(name, c)][-1]['median_s']:.1f}/s" for name, c, _ in calls if name == "embed"),
-            flush=True)
+        print(
+            f"round {rnd + 1}: "
+            + ", ".join(
+                f"{name} x{c} {c / rounds[(name, c)][-1]['median_s']:.1f}/s"
+                for name, c, _ in calls
+                if name == "embed"
+            ),
+            flush=True,
+        )
     results: dict = {}
     for (name, c), rs in rounds.items():
         medians = [r["median_s"] for r in rs]
-        entry = {"compile_and_first_s": rs[0]["compile_and_first_s"], "round_medians_s": medians,
-                 "median_s": float(np.median(medians)), "min_s": float(min(r["min_s"] for r in rs)),
-                 "max_s": float(max(r["max_s"] for r in rs)), "repeats_per_round": args.repeats}
+        entry = {
+            "compile_and_first_s": rs[0]["compile_and_first_s"],
+            "round_medians_s": medians,
+            "median_s": float(np.median(medians)),
+            "min_s": float(min(r["min_s"] for r in rs)),
+            "max_s": float(max(r["max_s"] for r in rs)),
+            "repeats_per_round": args.repeats,
+        }
         entry["frames_per_s"] = c / entry["median_s"]
         entry["frames_per_s_per_round"] = [round(c / m, 2) for m in medians]
         results.setdefault(name, {})[str(c)] = entry
     for c in args.cameras:
-        print(f"{c} cameras: embed {results['embed'][str(c)]['frames_per_s']:.2f} frames/s "
-              f"(rounds {results['embed'][str(c)]['frames_per_s_per_round']}), network "
-              f"{results['network'][str(c)]['frames_per_s']:.2f} frames/s, parse "
-              f"{results['parse'][str(c)]['median_s'] * 1e3:.2f} ms", flush=True)
+        print(
+            f"{c} cameras: embed {results['embed'][str(c)]['frames_per_s']:.2f} frames/s "
+            f"(rounds {results['embed'][str(c)]['frames_per_s_per_round']}), network "
+            f"{results['network'][str(c)]['frames_per_s']:.2f} frames/s, parse "
+            f"{results['parse'][str(c)]['median_s'] * 1e3:.2f} ms",
+            flush=True,
+        )
 
     # training
-    tcfg = TrainConfig(ids_per_batch=args.train_batch[0], samples_per_id=args.train_batch[1],
-                       window_hw=tuple(args.window))
+    tcfg = TrainConfig(
+        ids_per_batch=args.train_batch[0],
+        samples_per_id=args.train_batch[1],
+        window_hw=tuple(args.window),
+    )
     n_ids, per_id = max(16, tcfg.ids_per_batch), 6
     m = n_ids * per_id
     frames = rng.integers(0, 256, size=(m, 270, 480, 3), dtype=np.uint8)
     xy = rng.uniform([20, 20], [400, 150], size=(m, 2))
     data = TrackData(
-        frames=(frames,), row_group=np.zeros(m, np.int64), row_frame=np.arange(m),
+        frames=(frames,),
+        row_group=np.zeros(m, np.int64),
+        row_frame=np.arange(m),
         row_box_xyxy=np.concatenate([xy, xy + [25, 80]], -1).astype(np.float32),
-        row_identity=np.repeat(np.arange(n_ids), per_id), row_anchor_ok=np.ones(m, bool),
-        row_landmarks5=np.zeros((m, 5, 2), np.float32), row_has_landmarks=np.zeros(m, bool),
+        row_identity=np.repeat(np.arange(n_ids), per_id),
+        row_anchor_ok=np.ones(m, bool),
+        row_landmarks5=np.zeros((m, 5, 2), np.float32),
+        row_has_landmarks=np.zeros(m, bool),
     )
     sampler = TripletBatchSampler(data, tcfg)
     batch = sampler.batch(0)
@@ -157,14 +234,21 @@ def main(argv: list[str] | None = None) -> int:
     r = timeit(one_batch, args.repeats)
     r["examples_per_s"] = tcfg.batch_size / r["median_s"]
     results["sampler"] = r
-    print(f"training: {results['train_step']['examples_per_s']:.1f} examples/s (step), sampler "
-          f"{results['sampler']['examples_per_s']:.0f} examples/s", flush=True)
+    print(
+        f"training: {results['train_step']['examples_per_s']:.1f} examples/s (step), sampler "
+        f"{results['sampler']['examples_per_s']:.0f} examples/s",
+        flush=True,
+    )
 
     record = {
         "config": cfg.to_dict(),
         "frame_hw": [h, w],
         "boxes_per_camera": args.boxes,
-        "train_batch": {"P": tcfg.ids_per_batch, "K": tcfg.samples_per_id, "window_hw": list(tcfg.window_hw)},
+        "train_batch": {
+            "P": tcfg.ids_per_batch,
+            "K": tcfg.samples_per_id,
+            "window_hw": list(tcfg.window_hw),
+        },
         "results": results,
         "load_average_before": load_before,
         "load_average_after": os.getloadavg(),
@@ -172,8 +256,11 @@ def main(argv: list[str] | None = None) -> int:
         "platform": platform.platform(),
         "jax_version": jax.__version__,
         "device": str(jax.devices()[0]),
-        "malloc_env": {k: os.environ.get(k) for k in ("MALLOC_MMAP_THRESHOLD_", "MALLOC_TRIM_THRESHOLD_")},
-        "command": "python experiments/bench_idnet.py " + " ".join(argv if argv is not None else sys.argv[1:]),
+        "malloc_env": {
+            k: os.environ.get(k) for k in ("MALLOC_MMAP_THRESHOLD_", "MALLOC_TRIM_THRESHOLD_")
+        },
+        "command": "python experiments/bench_idnet.py "
+        + " ".join(argv if argv is not None else sys.argv[1:]),
     }
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text(json.dumps(record, indent=2))

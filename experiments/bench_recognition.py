@@ -35,8 +35,8 @@ def worker(args) -> dict:
     import jax
     import jax.numpy as jnp
     import numpy as np
-
     from _bench_common import median
+
     from jaxface._shared import shared_path
     from jaxface.recognizer import Recognizer, compiled_functions
 
@@ -64,19 +64,37 @@ def worker(args) -> dict:
         jax.block_until_ready(call())
         times.append(time.perf_counter() - t)
     med = median(times)
-    return {"variant": args.variant, "model": rec.config.name, "part": args.part, "batch": n,
-            "chunk_size": rec.chunk_size, "compile_plus_first_call_s": round(compile_s, 3),
-            "median_s": round(med, 4), "min_s": round(min(times), 4), "faces_per_s": round(n / med, 1),
-            "repeats": args.repeats, "load_avg_1m": round(os.getloadavg()[0], 2)}
+    return {
+        "variant": args.variant,
+        "model": rec.config.name,
+        "part": args.part,
+        "batch": n,
+        "chunk_size": rec.chunk_size,
+        "compile_plus_first_call_s": round(compile_s, 3),
+        "median_s": round(med, 4),
+        "min_s": round(min(times), 4),
+        "faces_per_s": round(n / med, 1),
+        "repeats": args.repeats,
+        "load_avg_1m": round(os.getloadavg()[0], 2),
+    }
 
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--weights", type=Path, default=None, help="weights directory (default: the per-user one)")
-    parser.add_argument("--variants", nargs="+", default=["mobilefacenet", "mobilefacenet_xiaoccer"])
+    parser.add_argument(
+        "--weights", type=Path, default=None, help="weights directory (default: the per-user one)"
+    )
+    parser.add_argument(
+        "--variants", nargs="+", default=["mobilefacenet", "mobilefacenet_xiaoccer"]
+    )
     parser.add_argument("--repeats", type=int, default=7)
-    parser.add_argument("--chunks", nargs="+", type=int, default=[0, 1, 2, 4, 8, 16, 32],
-                        help="chunk sizes swept at batch 128 (0: no chunking)")
+    parser.add_argument(
+        "--chunks",
+        nargs="+",
+        type=int,
+        default=[0, 1, 2, 4, 8, 16, 32],
+        help="chunk sizes swept at batch 128 (0: no chunking)",
+    )
     parser.add_argument("--out", type=Path, default=HERE / "results" / "bench_recognition.json")
     parser.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
     parser.add_argument("--variant", default="mobilefacenet", help=argparse.SUPPRESS)
@@ -101,12 +119,27 @@ def main(argv=None) -> int:
     rows = []
 
     def run(variant, batch, part, chunk):
-        row = run_worker(script, [*common, "--variant", variant, "--batch", str(batch), "--part", part,
-                                  "--chunk", str(chunk)])
+        row = run_worker(
+            script,
+            [
+                *common,
+                "--variant",
+                variant,
+                "--batch",
+                str(batch),
+                "--part",
+                part,
+                "--chunk",
+                str(chunk),
+            ],
+        )
         rows.append(row)
-        print(f"{row['model']:22s} {part:12s} batch {batch:4d} chunk {str(row['chunk_size']):4s} "
-              f"compile {row['compile_plus_first_call_s']:6.2f} s  median {1000 * row['median_s']:8.1f} ms  "
-              f"{row['faces_per_s']:7.1f} faces/s  (load {row['load_avg_1m']})", flush=True)
+        print(
+            f"{row['model']:22s} {part:12s} batch {batch:4d} chunk {str(row['chunk_size']):4s} "
+            f"compile {row['compile_plus_first_call_s']:6.2f} s  median {1000 * row['median_s']:8.1f} ms  "
+            f"{row['faces_per_s']:7.1f} faces/s  (load {row['load_avg_1m']})",
+            flush=True,
+        )
 
     for chunk in args.chunks:  # the chunking sweep, network only, batch 128
         run(args.variants[0], 128, "network", chunk)
@@ -115,10 +148,18 @@ def main(argv=None) -> int:
             run(variant, batch, "end_to_end", default_chunk)
     for batch in BATCHES:
         run(args.variants[0], batch, "align", default_chunk)
-    payload = {"machine": machine(), "default_chunk_size": default_chunk, "torch_reference_faces_per_s":
-               TORCH_FACES_PER_S, "target": "128 aligned faces embedded in under 1 s", "rows": rows}
-    path = write_results("bench_recognition", payload) if args.out == HERE / "results" / "bench_recognition.json" \
+    payload = {
+        "machine": machine(),
+        "default_chunk_size": default_chunk,
+        "torch_reference_faces_per_s": TORCH_FACES_PER_S,
+        "target": "128 aligned faces embedded in under 1 s",
+        "rows": rows,
+    }
+    path = (
+        write_results("bench_recognition", payload)
+        if args.out == HERE / "results" / "bench_recognition.json"
         else (args.out.write_text(json.dumps(payload, indent=2)) and args.out)
+    )
     print(f"wrote {path}")
     return 0
 

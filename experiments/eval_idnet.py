@@ -37,12 +37,17 @@ sys.path.insert(0, str(HERE))
 import idnet_data  # noqa: E402
 
 
-def select_samples(gt: dict, test_ids: np.ndarray, frames: np.ndarray, min_visibility: float,
-                   min_height: float) -> np.ndarray:
+def select_samples(
+    gt: dict, test_ids: np.ndarray, frames: np.ndarray, min_visibility: float, min_height: float
+) -> np.ndarray:
     """Indices of gt rows that are evaluation samples."""
     height = gt["box_xyxy"][:, 3] - gt["box_xyxy"][:, 1]
-    return np.flatnonzero(np.isin(gt["identity"], test_ids) & np.isin(gt["frame"], frames)
-                          & (gt["visibility"] >= min_visibility) & (height >= min_height))
+    return np.flatnonzero(
+        np.isin(gt["identity"], test_ids)
+        & np.isin(gt["frame"], frames)
+        & (gt["visibility"] >= min_visibility)
+        & (height >= min_height)
+    )
 
 
 def split_gallery_query(frames: np.ndarray, identity: np.ndarray, min_each: int = 2):
@@ -56,12 +61,19 @@ def split_gallery_query(frames: np.ndarray, identity: np.ndarray, min_each: int 
         if len(g) >= min_each and len(q) >= min_each:
             gallery.append(g)
             query.append(q)
-    return (np.concatenate(gallery) if gallery else np.zeros(0, int),
-            np.concatenate(query) if query else np.zeros(0, int))
+    return (
+        np.concatenate(gallery) if gallery else np.zeros(0, int),
+        np.concatenate(query) if query else np.zeros(0, int),
+    )
 
 
-def cmc(embeddings: np.ndarray, identity: np.ndarray, gallery: np.ndarray, query: np.ndarray,
-        ranks=(1, 5, 10)) -> dict:
+def cmc(
+    embeddings: np.ndarray,
+    identity: np.ndarray,
+    gallery: np.ndarray,
+    query: np.ndarray,
+    ranks=(1, 5, 10),
+) -> dict:
     """Rank-k accuracies of the queries against the gallery identities (min distance over each identity's samples)."""
     g_ids = np.unique(identity[gallery])
     q = embeddings[query]
@@ -73,7 +85,13 @@ def cmc(embeddings: np.ndarray, identity: np.ndarray, gallery: np.ndarray, query
     rank = (per_id < true_d[:, None]).sum(axis=1)  # 0 = first
     out = {f"rank{k}": float(np.mean(rank < k)) for k in ranks}
     out.update({f"chance_rank{k}": min(1.0, k / len(g_ids)) for k in ranks})
-    out.update({"queries": int(len(query)), "gallery_samples": int(len(gallery)), "identities": int(len(g_ids))})
+    out.update(
+        {
+            "queries": int(len(query)),
+            "gallery_samples": int(len(gallery)),
+            "identities": int(len(g_ids)),
+        }
+    )
     return out
 
 
@@ -85,15 +103,23 @@ def colour_histograms(frames_by_index: dict, frame: np.ndarray, boxes: np.ndarra
         img = frames_by_index[int(f)]
         x1, y1 = max(int(b[0]), 0), max(int(b[1]), 0)
         x2, y2 = min(int(np.ceil(b[2])), img.shape[1]), min(int(np.ceil(b[3])), img.shape[0])
-        crop = img[y1:max(y2, y1 + 1), x1:max(x2, x1 + 1)]
+        crop = img[y1 : max(y2, y1 + 1), x1 : max(x2, x1 + 1)]
         hsv = cv2.cvtColor(crop, cv2.COLOR_BGR2HSV)
         h = cv2.calcHist([hsv], [0, 1, 2], None, [8, 8, 8], [0, 180, 0, 256, 0, 256]).reshape(-1)
         out[i] = h / max(np.linalg.norm(h), 1e-12)
     return out
 
 
-def embed_frames(params, config, video: np.ndarray, gt: dict, frames: np.ndarray, scale: float, batch: int,
-                 max_boxes: int) -> tuple[dict, float]:
+def embed_frames(
+    params,
+    config,
+    video: np.ndarray,
+    gt: dict,
+    frames: np.ndarray,
+    scale: float,
+    batch: int,
+    max_boxes: int,
+) -> tuple[dict, float]:
     """Embeddings of every pedestrian box of the given frames: {gt row index: (D,)}, and the network seconds."""
     import cv2
     import jax.numpy as jnp
@@ -105,7 +131,7 @@ def embed_frames(params, config, video: np.ndarray, gt: dict, frames: np.ndarray
     out = {}
     seconds = 0.0
     for start in range(0, len(frames), batch):
-        chunk = frames[start:start + batch]
+        chunk = frames[start : start + batch]
         imgs = np.zeros((batch, size[1], size[0], 3), np.uint8)
         boxes = np.zeros((batch, max_boxes, 4), np.float32)
         valid = np.zeros((batch, max_boxes), bool)
@@ -118,7 +144,9 @@ def embed_frames(params, config, video: np.ndarray, gt: dict, frames: np.ndarray
             valid[c, : len(r)] = True
             rows.append(r)
         t = time.perf_counter()
-        emb = np.asarray(idnet_embed(params, config, jnp.asarray(imgs), jnp.asarray(boxes), jnp.asarray(valid)))
+        emb = np.asarray(
+            idnet_embed(params, config, jnp.asarray(imgs), jnp.asarray(boxes), jnp.asarray(valid))
+        )
         seconds += time.perf_counter() - t
         for c, r in enumerate(rows):
             for k, row in enumerate(r):
@@ -127,16 +155,42 @@ def embed_frames(params, config, video: np.ndarray, gt: dict, frames: np.ndarray
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(description="Rank-k re-identification on held-out MOT17-13 identities.")
-    p.add_argument("--weights", default="/work/weights/idnet/run1", help="trained run or export folder")
+    p = argparse.ArgumentParser(
+        description="Rank-k re-identification on held-out MOT17-13 identities."
+    )
+    p.add_argument(
+        "--weights", default="/work/weights/idnet/run1", help="trained run or export folder"
+    )
     p.add_argument("--out", default=str(HERE / "results" / "idnet_eval.json"), help="result JSON")
-    p.add_argument("--frame-step", type=int, default=3, help="evaluate every n-th frame (default 3)")
-    p.add_argument("--scales", type=float, nargs="+", default=[1.0, 2 / 3],
-                   help="frame scales relative to 960x540 (default 1.0 and 0.667 = 640x360)")
-    p.add_argument("--min-visibility", type=float, default=0.5, help="sample visibility threshold (default 0.5)")
-    p.add_argument("--min-height", type=float, default=20.0, help="sample height in 960x540 pixels (default 20)")
+    p.add_argument(
+        "--frame-step", type=int, default=3, help="evaluate every n-th frame (default 3)"
+    )
+    p.add_argument(
+        "--scales",
+        type=float,
+        nargs="+",
+        default=[1.0, 2 / 3],
+        help="frame scales relative to 960x540 (default 1.0 and 0.667 = 640x360)",
+    )
+    p.add_argument(
+        "--min-visibility",
+        type=float,
+        default=0.5,
+        help="sample visibility threshold (default 0.5)",
+    )
+    p.add_argument(
+        "--min-height",
+        type=float,
+        default=20.0,
+        help="sample height in 960x540 pixels (default 20)",
+    )
     p.add_argument("--batch", type=int, default=4, help="frames per network call (default 4)")
-    p.add_argument("--max-boxes", type=int, default=40, help="box slots per frame (default 40; MOT17-13 has <= 32)")
+    p.add_argument(
+        "--max-boxes",
+        type=int,
+        default=40,
+        help="box slots per frame (default 40; MOT17-13 has <= 32)",
+    )
     args = p.parse_args(argv)
 
     import jax
@@ -159,8 +213,11 @@ def main(argv: list[str] | None = None) -> int:
     frames = np.unique(gt["frame"][samples])
     gallery, query = split_gallery_query(gt["frame"][samples], gt["identity"][samples])
     ident = gt["identity"][samples]
-    print(f"{len(samples)} samples of {len(np.unique(ident))} test identities in {len(frames)} frames; "
-          f"{len(gallery)} gallery / {len(query)} query", flush=True)
+    print(
+        f"{len(samples)} samples of {len(np.unique(ident))} test identities in {len(frames)} frames; "
+        f"{len(gallery)} gallery / {len(query)} query",
+        flush=True,
+    )
 
     networks = {"trained": params, "untrained": init_idnet(config, jax.random.key(0))}
     results = {}
@@ -169,16 +226,23 @@ def main(argv: list[str] | None = None) -> int:
         results[key] = {}
         for name, prm in networks.items():
             t = time.perf_counter()
-            emb_by_row, net_s = embed_frames(prm, config, video, gt, frames, scale, args.batch, args.max_boxes)
+            emb_by_row, net_s = embed_frames(
+                prm, config, video, gt, frames, scale, args.batch, args.max_boxes
+            )
             emb = np.stack([emb_by_row[int(r)] for r in samples])
             res = cmc(emb, ident, gallery, query)
             res["network_seconds"] = round(net_s, 1)
             res["wall_seconds"] = round(time.perf_counter() - t, 1)
             results[key][name] = res
             print(key, name, {k: res[k] for k in ("rank1", "rank5", "rank10")}, flush=True)
-    hist = colour_histograms({int(f): video[f] for f in frames}, gt["frame"][samples], gt["box_xyxy"][samples])
+    hist = colour_histograms(
+        {int(f): video[f] for f in frames}, gt["frame"][samples], gt["box_xyxy"][samples]
+    )
     results["colour_histogram_960x540"] = cmc(hist, ident, gallery, query)
-    print("colour histogram", {k: results["colour_histogram_960x540"][k] for k in ("rank1", "rank5", "rank10")})
+    print(
+        "colour histogram",
+        {k: results["colour_histogram_960x540"][k] for k in ("rank1", "rank5", "rank10")},
+    )
 
     record = {
         "weights": str(Path(args.weights).absolute()),
@@ -198,7 +262,8 @@ def main(argv: list[str] | None = None) -> int:
         },
         "results": results,
         "thesis_reference": {"rank1": 0.608, "dataset": "PRW, 134 test identities (thesis table)"},
-        "command": "python experiments/eval_idnet.py " + " ".join(argv if argv is not None else sys.argv[1:]),
+        "command": "python experiments/eval_idnet.py "
+        + " ".join(argv if argv is not None else sys.argv[1:]),
         "jax_version": jax.__version__,
         "device": str(jax.devices()[0]),
     }

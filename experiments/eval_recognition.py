@@ -59,8 +59,12 @@ def list_video_frames(root: Path, per_clip: int) -> list[tuple[str, Path, tuple[
     out = []
     for person in sorted(p for p in root.iterdir() if p.is_dir()):
         for labels in sorted(person.glob("*.labeled_faces.txt")):
-            rows = [line.strip().split(",") for line in labels.read_text().splitlines() if line.strip()]
-            for row in [rows[i] for i in np.linspace(0, len(rows) - 1, per_clip).round().astype(int)]:
+            rows = [
+                line.strip().split(",") for line in labels.read_text().splitlines() if line.strip()
+            ]
+            for row in [
+                rows[i] for i in np.linspace(0, len(rows) - 1, per_clip).round().astype(int)
+            ]:
                 rel = Path(*row[0].replace("\\", "/").split("/")[1:])
                 out.append((person.name, person / rel, (float(row[2]), float(row[3]))))
     return out
@@ -73,7 +77,7 @@ def detect_main_faces(detector, photos, min_score: float = 0.5, centres=None):
     images = [read_image(path)[0] for _, path in photos]
     results = []
     for start in range(0, len(images), detector.batch_size):
-        chunk = images[start:start + detector.batch_size]
+        chunk = images[start : start + detector.batch_size]
         canvas = np.zeros((detector.batch_size, CANVAS, CANVAS, 3), np.uint8)
         sizes = np.zeros((detector.batch_size, 2), np.int32)
         scales = []
@@ -81,13 +85,22 @@ def detect_main_faces(detector, photos, min_score: float = 0.5, centres=None):
 
         for i, image in enumerate(chunk + [chunk[-1]] * (detector.batch_size - len(chunk))):
             scale = min(1.0, CANVAS / max(image.shape[:2]))
-            small = image if scale == 1.0 else cv2.resize(
-                image, (round(image.shape[1] * scale), round(image.shape[0] * scale)), interpolation=cv2.INTER_AREA)
+            small = (
+                image
+                if scale == 1.0
+                else cv2.resize(
+                    image,
+                    (round(image.shape[1] * scale), round(image.shape[0] * scale)),
+                    interpolation=cv2.INTER_AREA,
+                )
+            )
             canvas[i, : small.shape[0], : small.shape[1]] = small
             sizes[i] = small.shape[:2]
             scales.append(small.shape[1] / image.shape[1])
         out = detector.detect_arrays(canvas, sizes, min_score)
-        boxes, scores, lms, valid = (np.asarray(v) for v in (out.boxes, out.scores, out.landmarks, out.valid))
+        boxes, scores, lms, valid = (
+            np.asarray(v) for v in (out.boxes, out.scores, out.landmarks, out.valid)
+        )
         for i, image in enumerate(chunk):
             v = valid[i]
             if not v.any():
@@ -98,7 +111,11 @@ def detect_main_faces(detector, photos, min_score: float = 0.5, centres=None):
                 j = int(np.argmax((b[:, 2] - b[:, 0]) * (b[:, 3] - b[:, 1])))
             else:  # the face nearest the labelled centre
                 cx, cy = centres[start + i]
-                j = int(np.argmin(np.hypot(0.5 * (b[:, 0] + b[:, 2]) - cx, 0.5 * (b[:, 1] + b[:, 3]) - cy)))
+                j = int(
+                    np.argmin(
+                        np.hypot(0.5 * (b[:, 0] + b[:, 2]) - cx, 0.5 * (b[:, 1] + b[:, 3]) - cy)
+                    )
+                )
             results.append((image, lm[j], b[j], float(s[j]), int(v.sum())))
     return results
 
@@ -114,10 +131,12 @@ def roc_auc(genuine, impostor) -> float:
         j = i
         while j + 1 < len(scores) and sorted_scores[j + 1] == sorted_scores[i]:
             j += 1
-        ranks[order[i:j + 1]] = 0.5 * (i + j) + 1.0
+        ranks[order[i : j + 1]] = 0.5 * (i + j) + 1.0
         i = j + 1
     rank_sum = ranks[: len(genuine)].sum()
-    return float((rank_sum - len(genuine) * (len(genuine) + 1) / 2) / (len(genuine) * len(impostor)))
+    return float(
+        (rank_sum - len(genuine) * (len(genuine) + 1) / 2) / (len(genuine) * len(impostor))
+    )
 
 
 def tar_at_far(genuine, impostor, far: float):
@@ -148,12 +167,17 @@ def verification(emb, labels):
     tar01, t01 = tar_at_far(genuine, impostor, 0.001)
     eer, eer_t = equal_error_rate(genuine, impostor)
     return {
-        "pairs_genuine": int(len(genuine)), "pairs_impostor": int(len(impostor)),
+        "pairs_genuine": int(len(genuine)),
+        "pairs_impostor": int(len(impostor)),
         "auc": round(roc_auc(genuine, impostor), 5),
-        "tar_at_far_1pct": round(tar1, 4), "threshold_at_far_1pct": round(t1, 4),
-        "tar_at_far_0.1pct": round(tar01, 4), "threshold_at_far_0.1pct": round(t01, 4),
-        "eer": round(eer, 4), "eer_threshold": eer_t,
-        "genuine_mean": round(float(genuine.mean()), 4), "impostor_mean": round(float(impostor.mean()), 4),
+        "tar_at_far_1pct": round(tar1, 4),
+        "threshold_at_far_1pct": round(t1, 4),
+        "tar_at_far_0.1pct": round(tar01, 4),
+        "threshold_at_far_0.1pct": round(t01, 4),
+        "eer": round(eer, 4),
+        "eer_threshold": eer_t,
+        "genuine_mean": round(float(genuine.mean()), 4),
+        "impostor_mean": round(float(impostor.mean()), 4),
         "genuine_scores": [round(float(x), 4) for x in genuine],
         "impostor_scores": [round(float(x), 4) for x in impostor],
     }
@@ -195,20 +219,34 @@ def open_set(emb, labels, splits: int, seed: int = 0, extra_unknown=None):
         if extra_unknown is not None and len(extra_unknown):
             best_video = (extra_unknown @ g_emb.T).max(axis=1)
             video_fa.append((best_video[:, None] >= THRESHOLDS[None, :]).mean(axis=0))
-    acc_known, far_unknown, acc_open = (np.mean(x, axis=0) for x in (acc_known, far_unknown, acc_open))
+    acc_known, far_unknown, acc_open = (
+        np.mean(x, axis=0) for x in (acc_known, far_unknown, acc_open)
+    )
     video = np.mean(video_fa, axis=0) if video_fa else np.full(len(THRESHOLDS), np.nan)
     best = acc_open.max()
     plateau = np.flatnonzero(acc_open >= best - 1e-9)
-    if video_fa:  # within the best plateau, prefer thresholds that also reject the video strangers best
+    if (
+        video_fa
+    ):  # within the best plateau, prefer thresholds that also reject the video strangers best
         low = video[plateau].min()
         plateau = plateau[video[plateau] <= low + 1e-9]
     chosen = int(plateau[len(plateau) // 2])
-    table = [{"threshold": float(t), "known_accuracy": round(float(k), 4), "unknown_false_accept": round(float(f), 4),
-              "open_set_accuracy": round(float(o), 4), "video_stranger_false_accept": round(float(v), 4)}
-             for t, k, f, o, v in zip(THRESHOLDS, acc_known, far_unknown, acc_open, video)]
+    table = [
+        {
+            "threshold": float(t),
+            "known_accuracy": round(float(k), 4),
+            "unknown_false_accept": round(float(f), 4),
+            "open_set_accuracy": round(float(o), 4),
+            "video_stranger_false_accept": round(float(v), 4),
+        }
+        for t, k, f, o, v in zip(THRESHOLDS, acc_known, far_unknown, acc_open, video)
+    ]
     return {
-        "splits": splits, "seed": seed, "known_probes_per_split": int(len(probes)),
-        "unknown_probes": int(len(unknown_idx)), "enrolled_per_split": int(len(gallery)),
+        "splits": splits,
+        "seed": seed,
+        "known_probes_per_split": int(len(probes)),
+        "unknown_probes": int(len(unknown_idx)),
+        "enrolled_per_split": int(len(gallery)),
         "rank1_accuracy_no_threshold": round(float(np.mean(rank1)), 4),
         "best_threshold": float(THRESHOLDS[chosen]),
         "best_plateau": [float(THRESHOLDS[plateau[0]]), float(THRESHOLDS[plateau[-1]])],
@@ -220,13 +258,27 @@ def open_set(emb, labels, splits: int, seed: int = 0, extra_unknown=None):
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--weights", type=Path, default=None, help="weights directory (default: the per-user one)")
-    parser.add_argument("--data", type=Path, default=None,
-                        help="identities folder (default: ../shared/data/identities)")
-    parser.add_argument("--variants", nargs="+", default=list(DEFAULT_VARIANTS), help="converted recognisers")
-    parser.add_argument("--splits", type=int, default=50, help="random enrol/probe splits (default: 50)")
-    parser.add_argument("--video-frames", type=int, default=8,
-                        help="frames per YouTube Faces clip used as extra strangers (0: none; default: 8)")
+    parser.add_argument(
+        "--weights", type=Path, default=None, help="weights directory (default: the per-user one)"
+    )
+    parser.add_argument(
+        "--data",
+        type=Path,
+        default=None,
+        help="identities folder (default: ../shared/data/identities)",
+    )
+    parser.add_argument(
+        "--variants", nargs="+", default=list(DEFAULT_VARIANTS), help="converted recognisers"
+    )
+    parser.add_argument(
+        "--splits", type=int, default=50, help="random enrol/probe splits (default: 50)"
+    )
+    parser.add_argument(
+        "--video-frames",
+        type=int,
+        default=8,
+        help="frames per YouTube Faces clip used as extra strangers (0: none; default: 8)",
+    )
     parser.add_argument("--out", type=Path, default=HERE / "results" / "recognition_eval.json")
     args = parser.parse_args(argv)
 
@@ -240,7 +292,10 @@ def main(argv=None) -> int:
     weights = args.weights or default_weights_dir()
     data = args.data or shared_path("data", "identities")
     if data is None or not Path(data).is_dir():
-        print("error: identities folder not found (set JAXFACE_SHARED or pass --data)", file=sys.stderr)
+        print(
+            "error: identities folder not found (set JAXFACE_SHARED or pass --data)",
+            file=sys.stderr,
+        )
         return 2
     t0 = time.time()
     photos = list_photos(Path(data))
@@ -248,50 +303,85 @@ def main(argv=None) -> int:
     faces = detect_main_faces(detector, photos)
     t_detect = time.time() - t0
     kept = [(name, path, f) for (name, path), f in zip(photos, faces) if f is not None]
-    photo_records = [{"person": name, "photo": path.name, "faces": f[4] if f else 0,
-                      "box": [round(float(v), 1) for v in f[2]] if f else None,
-                      "score": round(f[3], 4) if f else None} for (name, path), f in zip(photos, faces)]
+    photo_records = [
+        {
+            "person": name,
+            "photo": path.name,
+            "faces": f[4] if f else 0,
+            "box": [round(float(v), 1) for v in f[2]] if f else None,
+            "score": round(f[3], 4) if f else None,
+        }
+        for (name, path), f in zip(photos, faces)
+    ]
     labels = np.array([name for name, _, _ in kept])
     video_root = shared_path("data", "youtube_faces")
     video = []
     if args.video_frames and video_root is not None:
         frames = list_video_frames(Path(video_root), args.video_frames)
-        found = detect_main_faces(detector, [(n, p) for n, p, _ in frames], centres=[c for _, _, c in frames])
+        found = detect_main_faces(
+            detector, [(n, p) for n, p, _ in frames], centres=[c for _, _, c in frames]
+        )
         video = [(n, p, f) for (n, p, _), f in zip(frames, found) if f is not None]
-        print(f"{len(frames)} video frames of {len({n for n, _, _ in frames})} other people, {len(video)} with a "
-              "face", flush=True)
+        print(
+            f"{len(frames)} video frames of {len({n for n, _, _ in frames})} other people, {len(video)} with a "
+            "face",
+            flush=True,
+        )
     video_labels = np.array([f"video:{n}" for n, _, _ in video])
-    print(f"{len(photos)} photos, {len(kept)} with a face ({sum(1 for f in faces if f and f[4] > 1)} with several: "
-          f"largest taken), detection {t_detect:.0f} s", flush=True)
-    results = {"machine": machine(), "data": str(data), "detector": "retinaface (min score 0.5, canvas 640)",
-               "face_choice": "largest detected face per photo", "photos": photo_records,
-               "num_named_photos": int((labels != "unknown").sum()),
-               "num_unknown_photos": int((labels == "unknown").sum()),
-               "num_people": int(len(set(labels) - {"unknown"})),
-               "video_strangers": {"source": "youtube_faces (320x240 frames)", "frames_per_clip": args.video_frames,
-                                   "faces": int(len(video)), "people": sorted({n for n, _, _ in video})},
-               "variants": {}}
+    print(
+        f"{len(photos)} photos, {len(kept)} with a face ({sum(1 for f in faces if f and f[4] > 1)} with several: "
+        f"largest taken), detection {t_detect:.0f} s",
+        flush=True,
+    )
+    results = {
+        "machine": machine(),
+        "data": str(data),
+        "detector": "retinaface (min score 0.5, canvas 640)",
+        "face_choice": "largest detected face per photo",
+        "photos": photo_records,
+        "num_named_photos": int((labels != "unknown").sum()),
+        "num_unknown_photos": int((labels == "unknown").sum()),
+        "num_people": int(len(set(labels) - {"unknown"})),
+        "video_strangers": {
+            "source": "youtube_faces (320x240 frames)",
+            "frames_per_clip": args.video_frames,
+            "faces": int(len(video)),
+            "people": sorted({n for n, _, _ in video}),
+        },
+        "variants": {},
+    }
     for variant in args.variants:
         rec = Recognizer(weights, variant)
         crops = np.stack([rec.align_image(f[0], f[1][None])[0] for _, _, f in kept])
         emb = rec.embed_aligned(crops)
-        video_emb = rec.embed_aligned(np.stack([rec.align_image(f[0], f[1][None])[0] for _, _, f in video])) \
-            if video else np.zeros((0, emb.shape[1]), np.float32)
+        video_emb = (
+            rec.embed_aligned(np.stack([rec.align_image(f[0], f[1][None])[0] for _, _, f in video]))
+            if video
+            else np.zeros((0, emb.shape[1]), np.float32)
+        )
         ver = verification(emb, labels)
-        ver_video = verification(np.concatenate([emb, video_emb]), np.concatenate([labels, video_labels]))
+        ver_video = verification(
+            np.concatenate([emb, video_emb]), np.concatenate([labels, video_labels])
+        )
         for key in ("genuine_scores", "impostor_scores"):
             ver_video.pop(key)
         ident = open_set(emb, labels, args.splits, extra_unknown=video_emb)
         results["variants"][variant] = {
-            "model": rec.config.name, "weights_sha256": rec.identity["weights_sha256"],
+            "model": rec.config.name,
+            "weights_sha256": rec.identity["weights_sha256"],
             "note": CONTROL.get(variant, "published trained weights"),
-            "verification": ver, "verification_with_video_frames": ver_video, "open_set": ident,
+            "verification": ver,
+            "verification_with_video_frames": ver_video,
+            "open_set": ident,
         }
-        print(f"{variant:24s} AUC {ver['auc']:.4f}  TAR@FAR1% {ver['tar_at_far_1pct']:.3f} "
-              f"(t={ver['threshold_at_far_1pct']:.3f})  EER {ver['eer']:.3f}  rank-1 "
-              f"{ident['rank1_accuracy_no_threshold']:.3f}  best t {ident['best_threshold']:.2f}: known acc "
-              f"{ident['at_best']['known_accuracy']:.3f}, unknown FA {ident['at_best']['unknown_false_accept']:.3f}, "
-              f"open-set acc {ident['at_best']['open_set_accuracy']:.3f}", flush=True)
+        print(
+            f"{variant:24s} AUC {ver['auc']:.4f}  TAR@FAR1% {ver['tar_at_far_1pct']:.3f} "
+            f"(t={ver['threshold_at_far_1pct']:.3f})  EER {ver['eer']:.3f}  rank-1 "
+            f"{ident['rank1_accuracy_no_threshold']:.3f}  best t {ident['best_threshold']:.2f}: known acc "
+            f"{ident['at_best']['known_accuracy']:.3f}, unknown FA {ident['at_best']['unknown_false_accept']:.3f}, "
+            f"open-set acc {ident['at_best']['open_set_accuracy']:.3f}",
+            flush=True,
+        )
     results["seconds"] = round(time.time() - t0, 1)
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(results, indent=1))

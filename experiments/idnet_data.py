@@ -36,14 +36,23 @@ DEFAULT_SPLIT_SEED = 13
 # ArcFace's 112x112 five-point template (insightface), as fractions of the crop: used to place approximate landmarks
 # in the YouTube Faces boxes.
 ARCFACE_TEMPLATE_112 = np.asarray(
-    [[38.2946, 51.6963], [73.5318, 51.5014], [56.0252, 71.7366], [41.5493, 92.3655], [70.7299, 92.2041]], np.float32
+    [
+        [38.2946, 51.6963],
+        [73.5318, 51.5014],
+        [56.0252, 71.7366],
+        [41.5493, 92.3655],
+        [70.7299, 92.2041],
+    ],
+    np.float32,
 )
 
 
 def _require(parts: tuple[str, ...]) -> Path:
     path = shared_path(*parts)
     if path is None:
-        raise FileNotFoundError(f"expected {'/'.join(parts)} in the shared folder (JAXFACE_SHARED or ../shared)")
+        raise FileNotFoundError(
+            f"expected {'/'.join(parts)} in the shared folder (JAXFACE_SHARED or ../shared)"
+        )
     return path
 
 
@@ -89,7 +98,9 @@ def read_mot17_gt(path: Path | None = None) -> dict[str, np.ndarray]:
 
 
 def split_identities(
-    identities: np.ndarray, test_fraction: float = DEFAULT_TEST_FRACTION, seed: int = DEFAULT_SPLIT_SEED
+    identities: np.ndarray,
+    test_fraction: float = DEFAULT_TEST_FRACTION,
+    seed: int = DEFAULT_SPLIT_SEED,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Seeded split of the unique identities into (train, test), both sorted."""
     if not 0 < test_fraction < 1:
@@ -113,7 +124,9 @@ def read_youtube_faces(root: Path | None = None) -> list[dict]:
                 fields = line.strip().split(",")
                 if len(fields) < 6:
                     continue
-                rel = fields[0].replace("\\", "/").split("/", 1)[1]  # "<person>\<clip>\<file>" -> "<clip>/<file>"
+                rel = (
+                    fields[0].replace("\\", "/").split("/", 1)[1]
+                )  # "<person>\<clip>\<file>" -> "<clip>/<file>"
                 image = cv2.imread(str(person_dir / rel))
                 if image is None:
                     continue
@@ -121,8 +134,14 @@ def read_youtube_faces(root: Path | None = None) -> list[dict]:
                 frames.append(image)
                 boxes.append([cx - w / 2, cy - h / 2, cx + w / 2, cy + h / 2])
             if frames:
-                clips.append({"name": person_dir.name, "clip": label_file.name.split(".")[0],
-                              "frames": np.stack(frames), "face_xyxy": np.asarray(boxes, np.float32)})
+                clips.append(
+                    {
+                        "name": person_dir.name,
+                        "clip": label_file.name.split(".")[0],
+                        "frames": np.stack(frames),
+                        "face_xyxy": np.asarray(boxes, np.float32),
+                    }
+                )
     return clips
 
 
@@ -133,14 +152,20 @@ def template_landmarks(face_xyxy: np.ndarray) -> np.ndarray:
     return (face_xyxy[:, None, :2] + rel[None] * wh).astype(np.float32)
 
 
-def face_to_body_np(face_xyxy: np.ndarray, frame_hw: tuple[int, int], width_factor: float = 3.0,
-                    height_factor: float = 7.0) -> np.ndarray:
+def face_to_body_np(
+    face_xyxy: np.ndarray,
+    frame_hw: tuple[int, int],
+    width_factor: float = 3.0,
+    height_factor: float = 7.0,
+) -> np.ndarray:
     """numpy twin of :func:`jaxface.ops.partmaps.face_to_body_boxes`, clipped to the frame."""
     cx = 0.5 * (face_xyxy[:, 0] + face_xyxy[:, 2])
     w = face_xyxy[:, 2] - face_xyxy[:, 0]
     h = face_xyxy[:, 3] - face_xyxy[:, 1]
     top = face_xyxy[:, 1]
-    body = np.stack([cx - 0.5 * width_factor * w, top, cx + 0.5 * width_factor * w, top + height_factor * h], -1)
+    body = np.stack(
+        [cx - 0.5 * width_factor * w, top, cx + 0.5 * width_factor * w, top + height_factor * h], -1
+    )
     body[:, [0, 2]] = np.clip(body[:, [0, 2]], 0, frame_hw[1])
     body[:, [1, 3]] = np.clip(body[:, [1, 3]], 0, frame_hw[0])
     return body.astype(np.float32)
@@ -211,8 +236,9 @@ def build_track_data(
                 row_ok.append(np.ones(n, bool))
                 row_lmk.append(template_landmarks(clip["face_xyxy"]))
                 row_has.append(np.ones(n, bool))
-                info["youtube_faces"].append({"label": label, "name": clip["name"], "clip": clip["clip"],
-                                              "frames": n})
+                info["youtube_faces"].append(
+                    {"label": label, "name": clip["name"], "clip": clip["clip"], "frames": n}
+                )
                 offset += n
             groups.append(np.concatenate(stack))
     data = TrackData(
@@ -230,19 +256,34 @@ def build_track_data(
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(description="Build identity-network training data from MOT17-13 and YouTube Faces.")
+    p = argparse.ArgumentParser(
+        description="Build identity-network training data from MOT17-13 and YouTube Faces."
+    )
     p.add_argument("--out", required=True, help="the .npz to write (outside the repository)")
     p.add_argument("--no-youtube-faces", action="store_true", help="MOT17-13 only")
-    p.add_argument("--test-fraction", type=float, default=DEFAULT_TEST_FRACTION,
-                   help=f"fraction of MOT17-13 identities held out (default {DEFAULT_TEST_FRACTION:.3f})")
-    p.add_argument("--split-seed", type=int, default=DEFAULT_SPLIT_SEED,
-                   help=f"identity split seed (default {DEFAULT_SPLIT_SEED})")
+    p.add_argument(
+        "--test-fraction",
+        type=float,
+        default=DEFAULT_TEST_FRACTION,
+        help=f"fraction of MOT17-13 identities held out (default {DEFAULT_TEST_FRACTION:.3f})",
+    )
+    p.add_argument(
+        "--split-seed",
+        type=int,
+        default=DEFAULT_SPLIT_SEED,
+        help=f"identity split seed (default {DEFAULT_SPLIT_SEED})",
+    )
     args = p.parse_args(argv)
-    data, info = build_track_data(test_fraction=args.test_fraction, split_seed=args.split_seed,
-                                  youtube_faces=not args.no_youtube_faces)
+    data, info = build_track_data(
+        test_fraction=args.test_fraction,
+        split_seed=args.split_seed,
+        youtube_faces=not args.no_youtube_faces,
+    )
     path = save_track_data(args.out, data)
-    print(f"wrote {path}: {info['mot17_train_samples']} MOT17 samples of {len(info['train_ids'])} identities, "
-          f"{len(info['test_ids'])} held out; {len(info['youtube_faces'])} YouTube Faces clips")
+    print(
+        f"wrote {path}: {info['mot17_train_samples']} MOT17 samples of {len(info['train_ids'])} identities, "
+        f"{len(info['test_ids'])} held out; {len(info['youtube_faces'])} YouTube Faces clips"
+    )
     return 0
 
 

@@ -30,29 +30,70 @@ from jaxface.models.idnet import IdNetConfig  # noqa: E402
 def main(argv: list[str] | None = None) -> int:
     d = TrainConfig()
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--out", default="/work/weights/idnet/run1", help="run folder (default /work/weights/idnet/run1)")
-    p.add_argument("--steps", type=int, default=3000,
-                   help="total steps (default 3000; --max-minutes usually stops first)")
-    p.add_argument("--max-minutes", type=float, default=22.0, help="wall-time limit in minutes (default 22)")
+    p.add_argument(
+        "--out",
+        default="/work/weights/idnet/run1",
+        help="run folder (default /work/weights/idnet/run1)",
+    )
+    p.add_argument(
+        "--steps",
+        type=int,
+        default=3000,
+        help="total steps (default 3000; --max-minutes usually stops first)",
+    )
+    p.add_argument(
+        "--max-minutes", type=float, default=22.0, help="wall-time limit in minutes (default 22)"
+    )
     p.add_argument("--lr", type=float, default=1e-3, help="Adam learning rate (default 1e-3)")
-    p.add_argument("--margin", type=float, default=d.margin, help=f"triplet margin (default {d.margin})")
-    p.add_argument("--ids-per-batch", type=int, default=d.ids_per_batch, help=f"P (default {d.ids_per_batch})")
-    p.add_argument("--samples-per-id", type=int, default=d.samples_per_id, help=f"K (default {d.samples_per_id})")
-    p.add_argument("--window", type=int, nargs=2, default=d.window_hw, metavar=("H", "W"),
-                   help=f"training window in pixels (default {d.window_hw[0]} {d.window_hw[1]})")
-    p.add_argument("--preset", choices=("thesis", "tiny"), default="thesis", help="network preset (default thesis)")
+    p.add_argument(
+        "--margin", type=float, default=d.margin, help=f"triplet margin (default {d.margin})"
+    )
+    p.add_argument(
+        "--ids-per-batch", type=int, default=d.ids_per_batch, help=f"P (default {d.ids_per_batch})"
+    )
+    p.add_argument(
+        "--samples-per-id",
+        type=int,
+        default=d.samples_per_id,
+        help=f"K (default {d.samples_per_id})",
+    )
+    p.add_argument(
+        "--window",
+        type=int,
+        nargs=2,
+        default=d.window_hw,
+        metavar=("H", "W"),
+        help=f"training window in pixels (default {d.window_hw[0]} {d.window_hw[1]})",
+    )
+    p.add_argument(
+        "--preset",
+        choices=("thesis", "tiny"),
+        default="thesis",
+        help="network preset (default thesis)",
+    )
     p.add_argument("--no-youtube-faces", action="store_true", help="train on MOT17-13 only")
     p.add_argument("--fresh", action="store_true", help="start over instead of resuming")
-    p.add_argument("--summary", default=str(HERE / "results" / "idnet_train.json"),
-                   help="where to write the run summary (default experiments/results/idnet_train.json)")
+    p.add_argument(
+        "--summary",
+        default=str(HERE / "results" / "idnet_train.json"),
+        help="where to write the run summary (default experiments/results/idnet_train.json)",
+    )
     args = p.parse_args(argv)
 
     t0 = time.perf_counter()
     data, info = idnet_data.build_track_data(youtube_faces=not args.no_youtube_faces)
-    print(f"data built in {time.perf_counter() - t0:.1f} s: {info['mot17_train_samples']} MOT17 samples, "
-          f"{len(info['train_ids'])} train / {len(info['test_ids'])} test identities", flush=True)
-    tcfg = TrainConfig(learning_rate=args.lr, margin=args.margin, ids_per_batch=args.ids_per_batch,
-                       samples_per_id=args.samples_per_id, window_hw=tuple(args.window))
+    print(
+        f"data built in {time.perf_counter() - t0:.1f} s: {info['mot17_train_samples']} MOT17 samples, "
+        f"{len(info['train_ids'])} train / {len(info['test_ids'])} test identities",
+        flush=True,
+    )
+    tcfg = TrainConfig(
+        learning_rate=args.lr,
+        margin=args.margin,
+        ids_per_batch=args.ids_per_batch,
+        samples_per_id=args.samples_per_id,
+        window_hw=tuple(args.window),
+    )
     icfg = IdNetConfig.thesis() if args.preset == "thesis" else IdNetConfig.tiny()
     log_lines = []
 
@@ -61,8 +102,17 @@ def main(argv: list[str] | None = None) -> int:
         print(line, flush=True)
 
     t1 = time.perf_counter()
-    state = train(data, args.out, idnet_config=icfg, train_config=tcfg, steps=args.steps,
-                  max_minutes=args.max_minutes, meta={"data": info}, log=log, fresh=args.fresh)
+    state = train(
+        data,
+        args.out,
+        idnet_config=icfg,
+        train_config=tcfg,
+        steps=args.steps,
+        max_minutes=args.max_minutes,
+        meta={"data": info},
+        log=log,
+        fresh=args.fresh,
+    )
     wall = time.perf_counter() - t1
     records = [json.loads(s) for s in log_lines if s.startswith("{")]
     summary = {
@@ -76,11 +126,15 @@ def main(argv: list[str] | None = None) -> int:
         "first_log": records[0] if records else None,
         "last_log": records[-1] if records else None,
         "log": records,
-        "command": "python experiments/train_idnet.py " + " ".join(argv if argv is not None else sys.argv[1:]),
+        "command": "python experiments/train_idnet.py "
+        + " ".join(argv if argv is not None else sys.argv[1:]),
     }
     Path(args.summary).parent.mkdir(parents=True, exist_ok=True)
     Path(args.summary).write_text(json.dumps(summary, indent=2))
-    print(f"done: {summary['steps']} steps in {wall / 60:.1f} min; params in {args.out}/idnet", flush=True)
+    print(
+        f"done: {summary['steps']} steps in {wall / 60:.1f} min; params in {args.out}/idnet",
+        flush=True,
+    )
     return 0
 
 

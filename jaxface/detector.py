@@ -29,7 +29,9 @@ class DetectorConfig:
     nms_iou: float = 0.4  # upstream detect.py
     pre_nms_topk: int = 512
     max_faces: int = 64
-    canvas_multiple: int = 128  # canvas sizes are rounded up to this, so photos of nearby sizes share one compile
+    canvas_multiple: int = (
+        128  # canvas sizes are rounded up to this, so photos of nearby sizes share one compile
+    )
 
     def __post_init__(self):
         if not 0.0 <= self.min_score <= 1.0:
@@ -41,12 +43,22 @@ class DetectorConfig:
                 f"need 1 <= max_faces <= pre_nms_topk, got max_faces={self.max_faces}, pre_nms_topk={self.pre_nms_topk}"
             )
         if self.canvas_multiple < 1 or self.canvas_multiple % 32:
-            raise ValueError(f"canvas_multiple must be a positive multiple of 32, got {self.canvas_multiple}")
+            raise ValueError(
+                f"canvas_multiple must be a positive multiple of 32, got {self.canvas_multiple}"
+            )
 
     @classmethod
     def reference(cls, **override) -> "DetectorConfig":
         """The upstream detect.py post-processing (score > 0.02, NMS 0.4), with capacities large enough for crowds."""
-        return cls(**{"min_score": 0.02, "nms_iou": 0.4, "pre_nms_topk": 2048, "max_faces": 750, **override})
+        return cls(
+            **{
+                "min_score": 0.02,
+                "nms_iou": 0.4,
+                "pre_nms_topk": 2048,
+                "max_faces": 750,
+                **override,
+            }
+        )
 
 
 class FaceDetections(NamedTuple):
@@ -54,13 +66,30 @@ class FaceDetections(NamedTuple):
 
     boxes: jax.Array  # (N, K, 4) float32, x1 y1 x2 y2 in pixels of the original frame
     scores: jax.Array  # (N, K) float32
-    landmarks: jax.Array  # (N, K, 5, 2) float32 pixels: left eye, right eye, nose, left mouth, right mouth
+    landmarks: (
+        jax.Array
+    )  # (N, K, 5, 2) float32 pixels: left eye, right eye, nose, left mouth, right mouth
     valid: jax.Array  # (N, K) bool
-    num_candidates: jax.Array  # (N,) int32 anchors above min_score (more than pre_nms_topk means truncation)
+    num_candidates: (
+        jax.Array
+    )  # (N,) int32 anchors above min_score (more than pre_nms_topk means truncation)
     num_kept: jax.Array  # (N,) int32 boxes after NMS (more than max_faces means truncation)
 
 
-def _postprocess_one(loc, conf, landms, priors, canvas_wh, image_hw, min_score, nms_iou, *, variances, pre_nms_topk, max_faces):
+def _postprocess_one(
+    loc,
+    conf,
+    landms,
+    priors,
+    canvas_wh,
+    image_hw,
+    min_score,
+    nms_iou,
+    *,
+    variances,
+    pre_nms_topk,
+    max_faces,
+):
     scores = conf[:, 1]
     candidate = scores > min_score
     masked = jnp.where(candidate, scores, -1.0)
@@ -87,8 +116,17 @@ def _postprocess_one(loc, conf, landms, priors, canvas_wh, image_hw, min_score, 
 
 
 @partial(jax.jit, static_argnames=("model_config", "pre_nms_topk", "max_faces"))
-def detect_faces(params, frames_uint8, image_hw, min_score, nms_iou, *, model_config: RetinaFaceConfig,
-                 pre_nms_topk: int = 512, max_faces: int = 64) -> FaceDetections:
+def detect_faces(
+    params,
+    frames_uint8,
+    image_hw,
+    min_score,
+    nms_iou,
+    *,
+    model_config: RetinaFaceConfig,
+    pre_nms_topk: int = 512,
+    max_faces: int = 64,
+) -> FaceDetections:
     """Detect faces in a batch of BGR frames.
 
     Args:
@@ -104,11 +142,20 @@ def detect_faces(params, frames_uint8, image_hw, min_score, nms_iou, *, model_co
     priors = jnp.asarray(prior_boxes(model_config, h, w))
     canvas_wh = jnp.asarray([w, h], jnp.float32)
     post = partial(
-        _postprocess_one, variances=model_config.variances, pre_nms_topk=min(pre_nms_topk, priors.shape[0]),
+        _postprocess_one,
+        variances=model_config.variances,
+        pre_nms_topk=min(pre_nms_topk, priors.shape[0]),
         max_faces=min(max_faces, pre_nms_topk, priors.shape[0]),
     )
     out = jax.vmap(post, in_axes=(0, 0, 0, None, None, 0, None, None))(
-        heads["loc"], heads["conf"], heads["landms"], priors, canvas_wh, image_hw, min_score, nms_iou
+        heads["loc"],
+        heads["conf"],
+        heads["landms"],
+        priors,
+        canvas_wh,
+        image_hw,
+        min_score,
+        nms_iou,
     )
     boxes, scores, lmk, valid, ncand, nkept = out
     pad = max_faces - boxes.shape[1]
@@ -142,8 +189,14 @@ def as_bgr_frame(image, source: str = "image") -> tuple[np.ndarray, str | None]:
     if image.shape[0] < 1 or image.shape[1] < 1:
         raise ImageError(f"{source}: image has zero size {image.shape[:2]}")
     if image.dtype != np.uint8:
-        if np.issubdtype(image.dtype, np.floating) and image.size and float(np.nanmax(image)) <= 1.0:
-            raise ImageError(f"{source}: expected uint8 0-255 pixel values, got {image.dtype} in [0, 1]")
+        if (
+            np.issubdtype(image.dtype, np.floating)
+            and image.size
+            and float(np.nanmax(image)) <= 1.0
+        ):
+            raise ImageError(
+                f"{source}: expected uint8 0-255 pixel values, got {image.dtype} in [0, 1]"
+            )
         image = np.clip(image, 0, 255).astype(np.uint8)
     return np.ascontiguousarray(image), note
 
@@ -184,8 +237,11 @@ class Detections:
 
     def to_json(self) -> dict:
         faces = [
-            {"box": [round(float(v), 2) for v in b], "score": round(float(s), 4),
-             "landmarks": [[round(float(x), 2), round(float(y), 2)] for x, y in lm]}
+            {
+                "box": [round(float(v), 2) for v in b],
+                "score": round(float(s), 4),
+                "landmarks": [[round(float(x), 2), round(float(y), 2)] for x, y in lm],
+            }
             for b, s, lm in zip(self.boxes, self.scores, self.landmarks)
         ]
         out = {"source": self.source, "faces": faces}
@@ -200,7 +256,9 @@ def round_up(value: int, multiple: int) -> int:
     return -(-value // multiple) * multiple
 
 
-def letterbox(frames: list[np.ndarray], canvas_hw: tuple[int, int], mean_bgr) -> tuple[np.ndarray, np.ndarray]:
+def letterbox(
+    frames: list[np.ndarray], canvas_hw: tuple[int, int], mean_bgr
+) -> tuple[np.ndarray, np.ndarray]:
     """Place frames top-left on mean-filled canvases: (N, H, W, 3) uint8 and their real sizes (N, 2)."""
     h, w = canvas_hw
     canvas = np.empty((len(frames), h, w, 3), np.uint8)
@@ -219,11 +277,18 @@ class FaceDetector:
     >>> faces = det.detect([cv2.imread("group.jpg")])[0]       # doctest: +SKIP
     """
 
-    def __init__(self, weights_dir: str | Path | None = None, name: str = "retinaface",
-                 config: DetectorConfig = DetectorConfig(), batch_size: int = 4):
+    def __init__(
+        self,
+        weights_dir: str | Path | None = None,
+        name: str = "retinaface",
+        config: DetectorConfig = DetectorConfig(),
+        batch_size: int = 4,
+    ):
         from jaxface.weights import default_weights_dir, load_model
 
-        weights_dir = Path(weights_dir).expanduser() if weights_dir is not None else default_weights_dir()
+        weights_dir = (
+            Path(weights_dir).expanduser() if weights_dir is not None else default_weights_dir()
+        )
         params, meta = load_model(weights_dir, name, "retinaface")
         self.model_config = RetinaFaceConfig.from_dict(meta["config"])
         self.params = jax.tree_util.tree_map(jnp.asarray, params)
@@ -237,15 +302,24 @@ class FaceDetector:
         m = self.config.canvas_multiple
         return round_up(max(s[0] for s in shapes), m), round_up(max(s[1] for s in shapes), m)
 
-    def detect_arrays(self, canvas: np.ndarray, sizes: np.ndarray, min_score: float | None = None) -> FaceDetections:
+    def detect_arrays(
+        self, canvas: np.ndarray, sizes: np.ndarray, min_score: float | None = None
+    ) -> FaceDetections:
         """Run the compiled detector on prepared canvases (N, H, W, 3) uint8 with real sizes (N, 2)."""
         return detect_faces(
-            self.params, jnp.asarray(canvas), jnp.asarray(sizes),
-            jnp.float32(self.config.min_score if min_score is None else min_score), jnp.float32(self.config.nms_iou),
-            model_config=self.model_config, pre_nms_topk=self.config.pre_nms_topk, max_faces=self.config.max_faces,
+            self.params,
+            jnp.asarray(canvas),
+            jnp.asarray(sizes),
+            jnp.float32(self.config.min_score if min_score is None else min_score),
+            jnp.float32(self.config.nms_iou),
+            model_config=self.model_config,
+            pre_nms_topk=self.config.pre_nms_topk,
+            max_faces=self.config.max_faces,
         )
 
-    def detect(self, images: list, sources: list[str] | None = None, min_score: float | None = None) -> list[Detections]:
+    def detect(
+        self, images: list, sources: list[str] | None = None, min_score: float | None = None
+    ) -> list[Detections]:
         """Detect faces in each image (BGR arrays of any sizes). Images are batched ``batch_size`` at a time on a
         shared canvas; a short last batch is padded so the compiled shape stays the same.
 
@@ -263,12 +337,19 @@ class FaceDetector:
             out = jax.device_get(self.detect_arrays(canvas, sizes, min_score))
             for i, (_, note) in enumerate(chunk):
                 v = out.valid[i]
-                results.append(Detections(
-                    boxes=out.boxes[i][v], scores=out.scores[i][v], landmarks=out.landmarks[i][v],
-                    source=sources[start + i], note=note,
-                    truncated=bool(out.num_kept[i] > self.config.max_faces
-                                   or out.num_candidates[i] > self.config.pre_nms_topk),
-                ))
+                results.append(
+                    Detections(
+                        boxes=out.boxes[i][v],
+                        scores=out.scores[i][v],
+                        landmarks=out.landmarks[i][v],
+                        source=sources[start + i],
+                        note=note,
+                        truncated=bool(
+                            out.num_kept[i] > self.config.max_faces
+                            or out.num_candidates[i] > self.config.pre_nms_topk
+                        ),
+                    )
+                )
         return results
 
     def detect_files(self, paths: list[str | Path], min_score: float | None = None):

@@ -85,12 +85,14 @@ class MatchResult:
     person_index: np.ndarray  # (M,) int, -1 for unknown
     similarity: np.ndarray  # (M,) best cosine similarity, also for unknowns
     known: np.ndarray  # (M,) bool
-    best_names: list[str]  # the closest person even when below the threshold ('' for an empty gallery)
+    best_names: list[
+        str
+    ]  # the closest person even when below the threshold ('' for an empty gallery)
     threshold: float
 
 
 def _now() -> str:
-    return datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")
+    return datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds")
 
 
 _SCHEMA = """
@@ -139,7 +141,9 @@ class Gallery:
             raise GalleryError(f"{path} already exists; open it with Gallery.open")
         missing = [k for k in IDENTITY_KEYS if k not in identity]
         if missing:
-            raise GalleryError(f"recogniser identity lacks {missing}; expected keys {list(IDENTITY_KEYS)}")
+            raise GalleryError(
+                f"recogniser identity lacks {missing}; expected keys {list(IDENTITY_KEYS)}"
+            )
         if path.parent and not path.parent.exists():
             raise GalleryError(f"folder {path.parent} does not exist")
         from jaxface import __version__
@@ -167,29 +171,45 @@ class Gallery:
         naming both)."""
         path = Path(path)
         if not path.is_file():
-            raise GalleryError(f"gallery {path} does not exist (create it with `jaxface enroll PEOPLE_DIR --gallery "
-                               f"{path}`)")
+            raise GalleryError(
+                f"gallery {path} does not exist (create it with `jaxface enroll PEOPLE_DIR --gallery "
+                f"{path}`)"
+            )
         try:
             db = sqlite3.connect(f"file:{path}?mode=rw", uri=True)
-            tables = {r[0] for r in db.execute("SELECT name FROM sqlite_master WHERE type = 'table'")}
+            tables = {
+                r[0] for r in db.execute("SELECT name FROM sqlite_master WHERE type = 'table'")
+            }
         except sqlite3.DatabaseError as exc:
-            raise GalleryError(f"{path} is not a jaxface gallery (not an SQLite database: {exc})") from exc
+            raise GalleryError(
+                f"{path} is not a jaxface gallery (not an SQLite database: {exc})"
+            ) from exc
         if not {"meta", "people", "photos"} <= tables:
             db.close()
-            raise GalleryError(f"{path} is not a jaxface gallery: expected tables meta, people, photos; found "
-                               f"{sorted(tables) or 'none'}")
+            raise GalleryError(
+                f"{path} is not a jaxface gallery: expected tables meta, people, photos; found "
+                f"{sorted(tables) or 'none'}"
+            )
         gallery = cls(path, db)
         version = gallery.meta.get("format_version")
         if version != str(FORMAT_VERSION):
             db.close()
-            raise GalleryError(f"{path}: gallery format version {version}, this jaxface reads {FORMAT_VERSION}")
+            raise GalleryError(
+                f"{path}: gallery format version {version}, this jaxface reads {FORMAT_VERSION}"
+            )
         if identity is not None:
             gallery.check_compatible(identity)
         return gallery
 
     @classmethod
-    def open_or_create(cls, path: str | Path, identity: dict, threshold: float | None = None) -> "Gallery":
-        return cls.open(path, identity) if Path(path).exists() else cls.create(path, identity, threshold)
+    def open_or_create(
+        cls, path: str | Path, identity: dict, threshold: float | None = None
+    ) -> "Gallery":
+        return (
+            cls.open(path, identity)
+            if Path(path).exists()
+            else cls.create(path, identity, threshold)
+        )
 
     def close(self) -> None:
         self._db.close()
@@ -232,8 +252,10 @@ class Gallery:
             if threshold is None:
                 self._db.execute("DELETE FROM meta WHERE key = 'threshold'")
             else:
-                self._db.execute("INSERT OR REPLACE INTO meta(key, value) VALUES ('threshold', ?)",
-                                 (repr(float(threshold)),))
+                self._db.execute(
+                    "INSERT OR REPLACE INTO meta(key, value) VALUES ('threshold', ?)",
+                    (repr(float(threshold)),),
+                )
 
     def check_compatible(self, identity: dict) -> None:
         """Raise GalleryError unless ``identity`` has this gallery's variant, embedding size and weights."""
@@ -241,8 +263,10 @@ class Gallery:
 
         def describe(d):
             sha = str(d.get("weights_sha256", ""))[:12] or "?"
-            return (f"recogniser {d.get('recognizer')!r}, variant {d.get('variant')}, "
-                    f"{d.get('embedding_size')}-d embeddings, weights sha256 {sha}")
+            return (
+                f"recogniser {d.get('recognizer')!r}, variant {d.get('variant')}, "
+                f"{d.get('embedding_size')}-d embeddings, weights sha256 {sha}"
+            )
 
         problems = []
         if str(identity.get("variant")) != mine["variant"]:
@@ -276,23 +300,38 @@ class Gallery:
 
     def find_photo(self, sha256: str) -> list[tuple[str, str]]:
         """(person name, source) of every enrolled photo with this content hash."""
-        return list(self._db.execute(
-            "SELECT people.name, photos.source FROM photos JOIN people ON people.id = photos.person_id "
-            "WHERE photos.sha256 = ?", (sha256,)))
+        return list(
+            self._db.execute(
+                "SELECT people.name, photos.source FROM photos JOIN people ON people.id = photos.person_id "
+                "WHERE photos.sha256 = ?",
+                (sha256,),
+            )
+        )
 
-    def add_photo(self, name: str, embedding, source: str, sha256: str = "", box=None,
-                  det_score: float | None = None) -> bool:
+    def add_photo(
+        self,
+        name: str,
+        embedding,
+        source: str,
+        sha256: str = "",
+        box=None,
+        det_score: float | None = None,
+    ) -> bool:
         """Enrol one embedding (D,) of ``name``; False (nothing written) when that photo (same sha256) is already
         enrolled for this person."""
         name = name.strip()
         if not name:
             raise GalleryError("person name is empty")
         if name.lower() == UNKNOWN:
-            raise GalleryError(f"{UNKNOWN!r} is reserved for faces below the threshold; rename that person")
+            raise GalleryError(
+                f"{UNKNOWN!r} is reserved for faces below the threshold; rename that person"
+            )
         emb = np.asarray(embedding, np.float32).reshape(-1)
         if emb.shape[0] != self.embedding_size:
-            raise GalleryError(f"embedding has {emb.shape[0]} values, this gallery holds {self.embedding_size}-d "
-                               f"embeddings ({self.identity['variant']})")
+            raise GalleryError(
+                f"embedding has {emb.shape[0]} values, this gallery holds {self.embedding_size}-d "
+                f"embeddings ({self.identity['variant']})"
+            )
         if not np.all(np.isfinite(emb)):
             raise GalleryError(f"embedding of {source} is not finite")
         emb = emb / max(float(np.linalg.norm(emb)), 1e-12)
@@ -302,9 +341,15 @@ class Gallery:
                 self._db.execute(
                     "INSERT INTO photos(person_id, source, sha256, embedding, box, det_score, added_at) "
                     "VALUES (?, ?, ?, ?, ?, ?, ?)",
-                    (pid, str(source), sha256 or f"source:{source}", emb.astype("<f4").tobytes(),
-                     None if box is None else json.dumps([round(float(v), 2) for v in box]),
-                     None if det_score is None else float(det_score), _now()),
+                    (
+                        pid,
+                        str(source),
+                        sha256 or f"source:{source}",
+                        emb.astype("<f4").tobytes(),
+                        None if box is None else json.dumps([round(float(v), 2) for v in box]),
+                        None if det_score is None else float(det_score),
+                        _now(),
+                    ),
                 )
             except sqlite3.IntegrityError:
                 return False
@@ -317,7 +362,9 @@ class Gallery:
             pid = self._person_id(name, create=False)
             if pid is None:
                 return 0
-            n = self._db.execute("SELECT COUNT(*) FROM photos WHERE person_id = ?", (pid,)).fetchone()[0]
+            n = self._db.execute(
+                "SELECT COUNT(*) FROM photos WHERE person_id = ?", (pid,)
+            ).fetchone()[0]
             self._db.execute("DELETE FROM photos WHERE person_id = ?", (pid,))
             self._db.execute("DELETE FROM people WHERE id = ?", (pid,))
         self._cache = None
@@ -325,21 +372,36 @@ class Gallery:
 
     def people(self) -> list[tuple[str, int]]:
         """(name, number of photos) for every person, by name."""
-        return [(r[0], int(r[1])) for r in self._db.execute(
-            "SELECT people.name, COUNT(photos.id) FROM people LEFT JOIN photos ON photos.person_id = people.id "
-            "GROUP BY people.id ORDER BY people.name COLLATE NOCASE")]
+        return [
+            (r[0], int(r[1]))
+            for r in self._db.execute(
+                "SELECT people.name, COUNT(photos.id) FROM people LEFT JOIN photos ON photos.person_id = people.id "
+                "GROUP BY people.id ORDER BY people.name COLLATE NOCASE"
+            )
+        ]
 
     def photos(self, name: str | None = None) -> list[dict]:
         """Every enrolled photo (optionally of one person): name, source, sha256, box, det_score, added_at."""
-        query = ("SELECT people.name, source, sha256, box, det_score, added_at FROM photos JOIN people ON "
-                 "people.id = photos.person_id")
+        query = (
+            "SELECT people.name, source, sha256, box, det_score, added_at FROM photos JOIN people ON "
+            "people.id = photos.person_id"
+        )
         args: tuple = ()
         if name is not None:
             query += " WHERE people.name = ?"
             args = (name,)
         rows = self._db.execute(query + " ORDER BY people.name COLLATE NOCASE, photos.id", args)
-        return [{"name": r[0], "source": r[1], "sha256": r[2], "box": json.loads(r[3]) if r[3] else None,
-                 "det_score": r[4], "added_at": r[5]} for r in rows]
+        return [
+            {
+                "name": r[0],
+                "source": r[1],
+                "sha256": r[2],
+                "box": json.loads(r[3]) if r[3] else None,
+                "det_score": r[4],
+                "added_at": r[5],
+            }
+            for r in rows
+        ]
 
     def embeddings(self) -> tuple[np.ndarray, np.ndarray, list[str]]:
         """All enrolled embeddings (N, D) float32, their owner index (N,) into ``names``, and the names."""
@@ -353,7 +415,9 @@ class Gallery:
             for i, (pid, blob) in enumerate(rows):
                 vec = np.frombuffer(blob, "<f4")
                 if vec.shape[0] != d:
-                    raise GalleryError(f"{self.path}: a stored embedding has {vec.shape[0]} values, expected {d}")
+                    raise GalleryError(
+                        f"{self.path}: a stored embedding has {vec.shape[0]} values, expected {d}"
+                    )
                 emb[i] = vec
                 owners[i] = index[pid]
             self._cache = (emb, owners, [name for _, name in people])
@@ -363,13 +427,22 @@ class Gallery:
         """Match (M, D) embeddings: best person by best cosine over their photos, 'unknown' below ``threshold``
         (default: :attr:`threshold`)."""
         threshold = self.threshold if threshold is None else float(threshold)
-        queries = np.asarray(embeddings, np.float32).reshape(-1, self.embedding_size) if np.size(embeddings) else \
-            np.zeros((0, self.embedding_size), np.float32)
+        queries = (
+            np.asarray(embeddings, np.float32).reshape(-1, self.embedding_size)
+            if np.size(embeddings)
+            else np.zeros((0, self.embedding_size), np.float32)
+        )
         m = queries.shape[0]
         emb, owners, names = self.embeddings()
         if m == 0 or emb.shape[0] == 0:
-            return MatchResult([UNKNOWN] * m, np.full((m,), -1, np.int32), np.full((m,), -1.0, np.float32),
-                               np.zeros((m,), bool), [""] * m, threshold)
+            return MatchResult(
+                [UNKNOWN] * m,
+                np.full((m,), -1, np.int32),
+                np.full((m,), -1.0, np.float32),
+                np.zeros((m,), bool),
+                [""] * m,
+                threshold,
+            )
         # Host-side numpy (the same maths as the jittable match_embeddings): galleries are small.
         q = queries / np.maximum(np.linalg.norm(queries, axis=1, keepdims=True), 1e-12)
         sims = q @ emb.T
@@ -380,13 +453,21 @@ class Gallery:
         person = np.where(known, owner, -1).astype(np.int32)
         return MatchResult(
             names=[names[p] if p >= 0 else UNKNOWN for p in person],
-            person_index=person, similarity=similarity.astype(np.float32), known=known,
-            best_names=[names[o] for o in owner], threshold=threshold,
+            person_index=person,
+            similarity=similarity.astype(np.float32),
+            known=known,
+            best_names=[names[o] for o in owner],
+            threshold=threshold,
         )
 
     def summary(self) -> dict:
         """Everything needed to inspect the gallery: metadata, people with photo counts, totals."""
         people = self.people()
-        return {"path": str(self.path), **self.meta, "threshold_in_use": self.threshold,
-                "people": [{"name": n, "photos": c} for n, c in people],
-                "num_people": len(people), "num_photos": sum(c for _, c in people)}
+        return {
+            "path": str(self.path),
+            **self.meta,
+            "threshold_in_use": self.threshold,
+            "people": [{"name": n, "photos": c} for n, c in people],
+            "num_people": len(people),
+            "num_photos": sum(c for _, c in people),
+        }

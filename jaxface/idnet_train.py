@@ -87,7 +87,9 @@ def mine_negatives(
     available = jnp.sum(ok, axis=1)  # (N,)
     n = dists.shape[0]
     u = jax.random.uniform(key, (n, n))
-    pick = jnp.minimum(jnp.floor(u * available[:, None]).astype(jnp.int32), jnp.maximum(available[:, None] - 1, 0))
+    pick = jnp.minimum(
+        jnp.floor(u * available[:, None]).astype(jnp.int32), jnp.maximum(available[:, None] - 1, 0)
+    )
     negative = jnp.take_along_axis(index, pick, axis=1)
     eye = jnp.eye(n, dtype=bool)
     pair_ok = (labels[:, None] == labels[None, :]) & valid[:, None] & valid[None, :] & ~eye
@@ -174,16 +176,22 @@ def validate_track_data(data: TrackData) -> None:
             problems.append(f"{name}: expected shape {shape}, received {got}")
     for g, frames in enumerate(data.frames):
         if frames.ndim != 4 or frames.shape[-1] != 3 or frames.dtype != np.uint8:
-            problems.append(f"frames[{g}]: expected uint8 (N, H, W, 3), received {frames.dtype} {frames.shape}")
+            problems.append(
+                f"frames[{g}]: expected uint8 (N, H, W, 3), received {frames.dtype} {frames.shape}"
+            )
     if m and not problems:
         if data.row_group.min() < 0 or data.row_group.max() >= len(data.frames):
-            problems.append(f"row_group: expected values in [0, {len(data.frames)}), received "
-                            f"[{data.row_group.min()}, {data.row_group.max()}]")
+            problems.append(
+                f"row_group: expected values in [0, {len(data.frames)}), received "
+                f"[{data.row_group.min()}, {data.row_group.max()}]"
+            )
         else:
             sizes = np.asarray([len(f) for f in data.frames])
             bad = (data.row_frame < 0) | (data.row_frame >= sizes[data.row_group])
             if bad.any():
-                problems.append(f"row_frame: {int(bad.sum())} rows point past the end of their frame group")
+                problems.append(
+                    f"row_frame: {int(bad.sum())} rows point past the end of their frame group"
+                )
         if (data.row_anchor_ok & (data.row_identity < 0)).any():
             problems.append("row_anchor_ok: rows with identity -1 cannot be training samples")
     if problems:
@@ -204,11 +212,15 @@ def save_track_data(path: str | Path, data: TrackData) -> Path:
 def load_track_data(path: str | Path) -> TrackData:
     """Read a file written by :func:`save_track_data`."""
     with np.load(path, allow_pickle=False) as z:
-        groups = sorted((k for k in z.files if k.startswith("frames_")), key=lambda k: int(k.split("_")[1]))
+        groups = sorted(
+            (k for k in z.files if k.startswith("frames_")), key=lambda k: int(k.split("_")[1])
+        )
         missing = [n for n in TrackData._fields if n != "frames" and n not in z.files]
         if missing or not groups:
-            raise ValueError(f"{path}: expected frames_<g> and {list(TrackData._fields[1:])}, missing "
-                             f"{missing or ['frames_0']}")
+            raise ValueError(
+                f"{path}: expected frames_<g> and {list(TrackData._fields[1:])}, missing "
+                f"{missing or ['frames_0']}"
+            )
         data = TrackData(tuple(z[g] for g in groups), *(z[n] for n in TrackData._fields[1:]))
     validate_track_data(data)
     return data
@@ -243,8 +255,15 @@ def transform_points(m: np.ndarray, points_xy: np.ndarray) -> np.ndarray:
 def transform_boxes(m: np.ndarray, boxes_xyxy: np.ndarray) -> np.ndarray:
     """The axis-aligned bounds of each (..., 4) box's four corners after the 2x3 affine ``m``."""
     x1, y1, x2, y2 = np.moveaxis(boxes_xyxy, -1, 0)
-    corners = np.stack([np.stack([x1, y1], -1), np.stack([x2, y1], -1), np.stack([x1, y2], -1),
-                        np.stack([x2, y2], -1)], axis=-2)
+    corners = np.stack(
+        [
+            np.stack([x1, y1], -1),
+            np.stack([x2, y1], -1),
+            np.stack([x1, y2], -1),
+            np.stack([x2, y2], -1),
+        ],
+        axis=-2,
+    )
     moved = transform_points(m, corners)
     return np.concatenate([moved.min(axis=-2), moved.max(axis=-2)], axis=-1)
 
@@ -289,16 +308,22 @@ class TrainConfig:
         if self.num_hardest < 1:
             problems.append(f"num_hardest: expected >= 1, received {self.num_hardest}")
         if self.ids_per_batch < 2 or self.samples_per_id < 2:
-            problems.append(f"ids_per_batch, samples_per_id: expected >= 2 each (triplets need a positive and a "
-                            f"negative), received {self.ids_per_batch}, {self.samples_per_id}")
+            problems.append(
+                f"ids_per_batch, samples_per_id: expected >= 2 each (triplets need a positive and a "
+                f"negative), received {self.ids_per_batch}, {self.samples_per_id}"
+            )
         if len(self.window_hw) != 2 or min(self.window_hw) < 16:
             problems.append(f"window_hw: expected (H, W) >= 16 pixels, received {self.window_hw}")
         if self.max_boxes < 1:
             problems.append(f"max_boxes: expected >= 1, received {self.max_boxes}")
         if not 0 <= self.max_rotation_deg <= 90:
-            problems.append(f"max_rotation_deg: expected in [0, 90], received {self.max_rotation_deg}")
+            problems.append(
+                f"max_rotation_deg: expected in [0, 90], received {self.max_rotation_deg}"
+            )
         if not 0 <= self.max_scale_change < 1:
-            problems.append(f"max_scale_change: expected in [0, 1), received {self.max_scale_change}")
+            problems.append(
+                f"max_scale_change: expected in [0, 1), received {self.max_scale_change}"
+            )
         if problems:
             raise ValueError("invalid TrainConfig: " + "; ".join(problems))
 
@@ -336,7 +361,9 @@ class TripletBatchSampler:
     def rows_of_frame(self, group: int, frame: int) -> np.ndarray:
         return self._frame_rows.get(int(group) * (1 << 32) + int(frame), np.zeros(0, np.int64))
 
-    def window(self, rng: np.random.Generator, row: int, augment: bool = True) -> dict[str, np.ndarray]:
+    def window(
+        self, rng: np.random.Generator, row: int, augment: bool = True
+    ) -> dict[str, np.ndarray]:
         """One training window around box ``row``: image, boxes (target in slot 0), validity, landmarks."""
         import cv2
 
@@ -345,17 +372,32 @@ class TripletBatchSampler:
         box = d.row_box_xyxy[row]
         centre = 0.5 * (box[:2] + box[2:])
         if augment:
-            m = random_similarity(rng, centre, cfg.window_hw, cfg.max_rotation_deg, cfg.max_scale_change,
-                                  cfg.centre_jitter)
+            m = random_similarity(
+                rng,
+                centre,
+                cfg.window_hw,
+                cfg.max_rotation_deg,
+                cfg.max_scale_change,
+                cfg.centre_jitter,
+            )
         else:
             m = random_similarity(rng, centre, cfg.window_hw, 0.0, 0.0, 0.0)
         frame = d.frames[d.row_group[row]][d.row_frame[row]]
-        image = cv2.warpAffine(frame, m, (w, h), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT_101)
+        image = cv2.warpAffine(
+            frame, m, (w, h), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT_101
+        )
         rows = self.rows_of_frame(d.row_group[row], d.row_frame[row])
         rows = np.concatenate([[row], rows[rows != row]])
         boxes = transform_boxes(m, d.row_box_xyxy[rows])
-        clipped = np.stack([np.clip(boxes[:, 0], 0, w), np.clip(boxes[:, 1], 0, h), np.clip(boxes[:, 2], 0, w),
-                            np.clip(boxes[:, 3], 0, h)], axis=-1)
+        clipped = np.stack(
+            [
+                np.clip(boxes[:, 0], 0, w),
+                np.clip(boxes[:, 1], 0, h),
+                np.clip(boxes[:, 2], 0, w),
+                np.clip(boxes[:, 3], 0, h),
+            ],
+            axis=-1,
+        )
         area = np.prod(np.maximum(boxes[:, 2:] - boxes[:, :2], 1e-6), axis=-1)
         kept = np.prod(np.maximum(clipped[:, 2:] - clipped[:, :2], 0.0), axis=-1)
         keep = kept >= cfg.min_box_fraction * area
@@ -375,8 +417,13 @@ class TripletBatchSampler:
         src = rows[near]
         out_lmk[:n] = transform_points(m, d.row_landmarks5[src])
         out_lmk_valid[:n] = d.row_has_landmarks[src]
-        return {"images": image, "boxes": out_boxes, "valid": out_valid, "landmarks": out_lmk,
-                "landmarks_valid": out_lmk_valid}
+        return {
+            "images": image,
+            "boxes": out_boxes,
+            "valid": out_valid,
+            "landmarks": out_lmk,
+            "landmarks_valid": out_lmk_valid,
+        }
 
     def batch(self, index: int) -> dict[str, np.ndarray]:
         """Batch number ``index``: images (B, h, w, 3) uint8, boxes (B, max_boxes, 4), valid, landmarks (B, max_boxes,
@@ -387,7 +434,9 @@ class TripletBatchSampler:
         rows, labels = [], []
         for ident in chosen:
             pool = self.by_identity[int(ident)]
-            rows.extend(rng.choice(pool, size=cfg.samples_per_id, replace=len(pool) < cfg.samples_per_id))
+            rows.extend(
+                rng.choice(pool, size=cfg.samples_per_id, replace=len(pool) < cfg.samples_per_id)
+            )
             labels.extend([int(ident)] * cfg.samples_per_id)
         windows = [self.window(rng, int(r)) for r in rows]
         out = {key: np.stack([wd[key] for wd in windows]) for key in windows[0]}
@@ -431,11 +480,23 @@ def batch_loss(
 ) -> tuple[Float[Array, ""], dict]:
     """Triplet loss of one batch: the target (slot 0) embedding of every window."""
     emb, _ = embed_boxes(
-        params, idnet_config, batch["images"], batch["boxes"], batch["valid"], batch["landmarks"],
-        batch["landmarks_valid"], camera_loop=False,
+        params,
+        idnet_config,
+        batch["images"],
+        batch["boxes"],
+        batch["valid"],
+        batch["landmarks"],
+        batch["landmarks_valid"],
+        camera_loop=False,
     )
-    return triplet_loss(emb[:, 0], batch["labels"], batch["valid"][:, 0], key, margin=train_config.margin,
-                        num_hardest=train_config.num_hardest)
+    return triplet_loss(
+        emb[:, 0],
+        batch["labels"],
+        batch["valid"][:, 0],
+        key,
+        margin=train_config.margin,
+        num_hardest=train_config.num_hardest,
+    )
 
 
 @functools.lru_cache(maxsize=8)
@@ -489,7 +550,9 @@ def latest_checkpoint_step(directory: str | Path) -> int | None:
     return step
 
 
-def restore_checkpoint(directory: str | Path, like: TrainState, step: int | None = None) -> TrainState:
+def restore_checkpoint(
+    directory: str | Path, like: TrainState, step: int | None = None
+) -> TrainState:
     """Restore the checkpoint at ``step`` (default the latest) into the structure of ``like``."""
     import orbax.checkpoint as ocp
 
@@ -497,7 +560,9 @@ def restore_checkpoint(directory: str | Path, like: TrainState, step: int | None
     step = mgr.latest_step() if step is None else step
     if step is None:
         mgr.close()
-        raise FileNotFoundError(f"restore_checkpoint: expected a checkpoint in {directory}, found none")
+        raise FileNotFoundError(
+            f"restore_checkpoint: expected a checkpoint in {directory}, found none"
+        )
     abstract = jax.tree_util.tree_map(
         lambda x: jax.ShapeDtypeStruct(np.shape(x), x.dtype), like._asdict()
     )
@@ -543,7 +608,10 @@ def train(
     out_dir = Path(out_dir).absolute()
     ckpt_dir = out_dir / "ckpt"
     out_dir.mkdir(parents=True, exist_ok=True)
-    run_record = {"idnet_config": idnet_config.to_dict(), "train_config": dataclasses.asdict(train_config)}
+    run_record = {
+        "idnet_config": idnet_config.to_dict(),
+        "train_config": dataclasses.asdict(train_config),
+    }
     run_path = out_dir / "run.json"
     sampler = TripletBatchSampler(data, train_config)
     state = init_train_state(idnet_config, train_config)
@@ -581,9 +649,16 @@ def train(
         elapsed = time.perf_counter() - t0
         if step % log_every == 0 or step == steps:
             m = {k: float(v) for k, v in jax.device_get(metrics).items()}
-            log(json.dumps({"step": step, "elapsed_s": round(elapsed, 1),
-                            "examples_per_s": round(seen / max(elapsed, 1e-9), 2),
-                            **{k: round(v, 5) for k, v in m.items()}}))
+            log(
+                json.dumps(
+                    {
+                        "step": step,
+                        "elapsed_s": round(elapsed, 1),
+                        "examples_per_s": round(seen / max(elapsed, 1e-9), 2),
+                        **{k: round(v, 5) for k, v in m.items()},
+                    }
+                )
+            )
         out_of_time = max_minutes is not None and elapsed > 60.0 * max_minutes
         if step % checkpoint_every == 0 or step == steps or out_of_time:
             save_checkpoint(ckpt_dir, state)
@@ -604,21 +679,60 @@ def build_parser() -> argparse.ArgumentParser:
         prog="python -m jaxface.idnet_train",
         description="Train the identity network with a triplet loss; resumes from DIR/ckpt when present.",
     )
-    p.add_argument("--dataset", required=True, help="TrackData .npz (built by experiments/idnet_data.py --out FILE)")
-    p.add_argument("--out", required=True, help="run folder: ckpt/ (orbax), idnet/ (exported params), run.json")
-    p.add_argument("--steps", type=int, default=1000, help="total optimisation steps (default 1000)")
-    p.add_argument("--max-minutes", type=float, default=None, help="wall-time limit in minutes (default none)")
-    p.add_argument("--preset", choices=("thesis", "tiny"), default="thesis", help="network preset (default thesis)")
-    p.add_argument("--lr", type=float, default=d.learning_rate, help=f"Adam learning rate (default {d.learning_rate})")
-    p.add_argument("--margin", type=float, default=d.margin, help=f"triplet margin (default {d.margin})")
-    p.add_argument("--ids-per-batch", type=int, default=d.ids_per_batch, help=f"P (default {d.ids_per_batch})")
-    p.add_argument("--samples-per-id", type=int, default=d.samples_per_id, help=f"K (default {d.samples_per_id})")
-    p.add_argument("--window", type=int, nargs=2, default=d.window_hw, metavar=("H", "W"),
-                   help=f"training window in pixels (default {d.window_hw[0]} {d.window_hw[1]})")
+    p.add_argument(
+        "--dataset",
+        required=True,
+        help="TrackData .npz (built by experiments/idnet_data.py --out FILE)",
+    )
+    p.add_argument(
+        "--out", required=True, help="run folder: ckpt/ (orbax), idnet/ (exported params), run.json"
+    )
+    p.add_argument(
+        "--steps", type=int, default=1000, help="total optimisation steps (default 1000)"
+    )
+    p.add_argument(
+        "--max-minutes", type=float, default=None, help="wall-time limit in minutes (default none)"
+    )
+    p.add_argument(
+        "--preset",
+        choices=("thesis", "tiny"),
+        default="thesis",
+        help="network preset (default thesis)",
+    )
+    p.add_argument(
+        "--lr",
+        type=float,
+        default=d.learning_rate,
+        help=f"Adam learning rate (default {d.learning_rate})",
+    )
+    p.add_argument(
+        "--margin", type=float, default=d.margin, help=f"triplet margin (default {d.margin})"
+    )
+    p.add_argument(
+        "--ids-per-batch", type=int, default=d.ids_per_batch, help=f"P (default {d.ids_per_batch})"
+    )
+    p.add_argument(
+        "--samples-per-id",
+        type=int,
+        default=d.samples_per_id,
+        help=f"K (default {d.samples_per_id})",
+    )
+    p.add_argument(
+        "--window",
+        type=int,
+        nargs=2,
+        default=d.window_hw,
+        metavar=("H", "W"),
+        help=f"training window in pixels (default {d.window_hw[0]} {d.window_hw[1]})",
+    )
     p.add_argument("--seed", type=int, default=d.seed, help=f"seed (default {d.seed})")
-    p.add_argument("--checkpoint-every", type=int, default=50, help="steps between checkpoints (default 50)")
+    p.add_argument(
+        "--checkpoint-every", type=int, default=50, help="steps between checkpoints (default 50)"
+    )
     p.add_argument("--log-every", type=int, default=10, help="steps between log lines (default 10)")
-    p.add_argument("--fresh", action="store_true", help="ignore (and delete) existing checkpoints in --out")
+    p.add_argument(
+        "--fresh", action="store_true", help="ignore (and delete) existing checkpoints in --out"
+    )
     return p
 
 
@@ -626,12 +740,28 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         data = load_track_data(args.dataset)
-        tcfg = TrainConfig(learning_rate=args.lr, margin=args.margin, ids_per_batch=args.ids_per_batch,
-                           samples_per_id=args.samples_per_id, window_hw=tuple(args.window), seed=args.seed)
+        tcfg = TrainConfig(
+            learning_rate=args.lr,
+            margin=args.margin,
+            ids_per_batch=args.ids_per_batch,
+            samples_per_id=args.samples_per_id,
+            window_hw=tuple(args.window),
+            seed=args.seed,
+        )
         icfg = IdNetConfig.thesis() if args.preset == "thesis" else IdNetConfig.tiny()
-        train(data, args.out, idnet_config=icfg, train_config=tcfg, steps=args.steps, max_minutes=args.max_minutes,
-              checkpoint_every=args.checkpoint_every, log_every=args.log_every, fresh=args.fresh,
-              meta={"dataset": str(args.dataset)}, log=lambda s: print(s, flush=True))
+        train(
+            data,
+            args.out,
+            idnet_config=icfg,
+            train_config=tcfg,
+            steps=args.steps,
+            max_minutes=args.max_minutes,
+            checkpoint_every=args.checkpoint_every,
+            log_every=args.log_every,
+            fresh=args.fresh,
+            meta={"dataset": str(args.dataset)},
+            log=lambda s: print(s, flush=True),
+        )
     except (ValueError, FileNotFoundError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2

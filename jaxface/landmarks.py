@@ -15,16 +15,17 @@ import functools
 from pathlib import Path
 from typing import NamedTuple
 
-import numpy as np
-
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from jaxface.models.pfld import PFLD, PFLDConfig, preprocess
 from jaxface.ops.align import landmarks98_to_5, warp_affine
 
 YAW_SIGMA_DEG = 25.0  # yaw at which the quality score is exp(-1/2) = 0.61
-PITCH_SIGMA_DEG = 20.0  # pitch likewise (faces tolerate less pitch than yaw before recognition degrades)
+PITCH_SIGMA_DEG = (
+    20.0  # pitch likewise (faces tolerate less pitch than yaw before recognition degrades)
+)
 
 
 class LandmarkResult(NamedTuple):
@@ -62,8 +63,16 @@ def frontal_quality(angles, yaw_sigma: float = YAW_SIGMA_DEG, pitch_sigma: float
     return jnp.exp(-0.5 * ((yaw / yaw_sigma) ** 2 + (pitch / pitch_sigma) ** 2))
 
 
-def detect_landmarks(params, frames_uint8, boxes_xyxy, valid, *, config: PFLDConfig,
-                     yaw_sigma: float = YAW_SIGMA_DEG, pitch_sigma: float = PITCH_SIGMA_DEG) -> LandmarkResult:
+def detect_landmarks(
+    params,
+    frames_uint8,
+    boxes_xyxy,
+    valid,
+    *,
+    config: PFLDConfig,
+    yaw_sigma: float = YAW_SIGMA_DEG,
+    pitch_sigma: float = PITCH_SIGMA_DEG,
+) -> LandmarkResult:
     """PFLD on every face box of every camera.
 
     Args:
@@ -95,11 +104,16 @@ def detect_landmarks(params, frames_uint8, boxes_xyxy, valid, *, config: PFLDCon
     mask = ok[..., None, None]
     lm = jnp.where(mask, lm, 0.0)
     lm5 = landmarks98_to_5(lm) if config.num_landmarks == 98 else jnp.zeros((c, k, 5, 2), lm.dtype)
-    return LandmarkResult(lm, jnp.where(mask, lm5, 0.0), jnp.where(ok[..., None], angles, 0.0),
-                          jnp.where(ok, quality, 0.0), ok)
+    return LandmarkResult(
+        lm,
+        jnp.where(mask, lm5, 0.0),
+        jnp.where(ok[..., None], angles, 0.0),
+        jnp.where(ok, quality, 0.0),
+        ok,
+    )
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def compiled_detect(config: PFLDConfig):
     """:func:`detect_landmarks` jitted for one config, shared by every LandmarkDetector of that config."""
     return jax.jit(functools.partial(detect_landmarks, config=config))
@@ -117,7 +131,9 @@ class LandmarkDetector:
     def __init__(self, weights_dir: str | Path | None = None, name: str = "pfld"):
         from jaxface.weights import default_weights_dir, load_model
 
-        weights_dir = Path(weights_dir).expanduser() if weights_dir is not None else default_weights_dir()
+        weights_dir = (
+            Path(weights_dir).expanduser() if weights_dir is not None else default_weights_dir()
+        )
         params, meta = load_model(weights_dir, name, "pfld")
         self.name = name
         self.meta = meta
@@ -131,11 +147,19 @@ class LandmarkDetector:
         boxes = np.asarray(boxes_xyxy, np.float32)
         valid = np.asarray(valid, bool)
         if frames.ndim != 4 or frames.dtype != np.uint8 or frames.shape[-1] != 3:
-            raise ValueError(f"frames must be (C, H, W, 3) uint8 BGR, got {frames.shape} {frames.dtype}")
-        if (boxes.ndim != 3 or boxes.shape[0] != frames.shape[0] or boxes.shape[2] != 4
-                or valid.shape != boxes.shape[:2]):
-            raise ValueError(f"boxes must be (C={frames.shape[0]}, K, 4) with valid (C, K); got {boxes.shape}, "
-                             f"{valid.shape}")
+            raise ValueError(
+                f"frames must be (C, H, W, 3) uint8 BGR, got {frames.shape} {frames.dtype}"
+            )
+        if (
+            boxes.ndim != 3
+            or boxes.shape[0] != frames.shape[0]
+            or boxes.shape[2] != 4
+            or valid.shape != boxes.shape[:2]
+        ):
+            raise ValueError(
+                f"boxes must be (C={frames.shape[0]}, K, 4) with valid (C, K); got {boxes.shape}, "
+                f"{valid.shape}"
+            )
         out = self._detect(self.params, jnp.asarray(frames), jnp.asarray(boxes), jnp.asarray(valid))
         return LandmarkResult(*(np.asarray(v) for v in out))
 

@@ -24,7 +24,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import tracking
-from jaxface.detector import FaceDetections, FaceDetector, DetectorConfig, detect_faces
+from jaxface.detector import DetectorConfig, FaceDetections, FaceDetector, detect_faces
 from jaxface.recognizer import Recognizer, bucket_size
 
 UNKNOWN = "unknown"
@@ -36,7 +36,9 @@ class PipelineConfig:
     """Settings of the multi-camera job (validated here, never inside jit)."""
 
     recognize_every: int = 5  # the framework's full re-recognition period, in frames
-    detect_every: int = 1  # run the detector every N frames; Kalman prediction carries tracks in between
+    detect_every: int = (
+        1  # run the detector every N frames; Kalman prediction carries tracks in between
+    )
     min_face_score: float = 0.5
     nms_iou: float = 0.4
     max_faces: int = 32  # per camera and frame
@@ -46,10 +48,14 @@ class PipelineConfig:
     iou_threshold: float = 0.3
     threshold: float | None = None  # gallery similarity threshold; None: the gallery's own
     retry_unknown: bool = False  # also recognise, on every frame, tracks that are still unknown
-    scale: float = 1.0  # resize camera frames by this factor before processing (outputs stay in input pixels)
+    scale: float = (
+        1.0  # resize camera frames by this factor before processing (outputs stay in input pixels)
+    )
     # identity-network option (off by default): appearance embeddings link a new, still unnamed track to a recently
     # lost named track of the same camera
-    idnet: str | None = None  # folder of trained identity-network weights (jaxface.idnet_train output)
+    idnet: str | None = (
+        None  # folder of trained identity-network weights (jaxface.idnet_train output)
+    )
     idnet_link_threshold: float = 0.9  # cosine similarity of appearance embeddings needed to link
     idnet_memory_frames: int = 125  # how long a lost named track can be linked to (5 s at 25 fps)
 
@@ -59,7 +65,9 @@ class PipelineConfig:
             if not isinstance(value, int) or value < 1:
                 raise ValueError(f"{name} must be an integer >= 1, got {value!r}")
         if not isinstance(self.min_hits, int) or self.min_hits < 0:
-            raise ValueError(f"min_hits must be an integer >= 0 (0 reports tracks from birth), got {self.min_hits!r}")
+            raise ValueError(
+                f"min_hits must be an integer >= 0 (0 reports tracks from birth), got {self.min_hits!r}"
+            )
         if not isinstance(self.max_age, int) or self.max_age < 0:
             raise ValueError(f"max_age must be an integer >= 0, got {self.max_age!r}")
         if not 0.0 <= self.min_face_score <= 1.0:
@@ -67,21 +75,36 @@ class PipelineConfig:
         if not 0.0 < self.iou_threshold < 1.0:
             raise ValueError(f"iou_threshold must be in (0, 1), got {self.iou_threshold}")
         if self.threshold is not None and not -1.0 <= self.threshold <= 1.0:
-            raise ValueError(f"threshold must be a cosine similarity in [-1, 1], got {self.threshold}")
+            raise ValueError(
+                f"threshold must be a cosine similarity in [-1, 1], got {self.threshold}"
+            )
         if not -1.0 <= self.idnet_link_threshold <= 1.0:
-            raise ValueError(f"idnet_link_threshold must be in [-1, 1], got {self.idnet_link_threshold}")
+            raise ValueError(
+                f"idnet_link_threshold must be in [-1, 1], got {self.idnet_link_threshold}"
+            )
         if not isinstance(self.idnet_memory_frames, int) or self.idnet_memory_frames < 0:
-            raise ValueError(f"idnet_memory_frames must be an integer >= 0, got {self.idnet_memory_frames!r}")
+            raise ValueError(
+                f"idnet_memory_frames must be an integer >= 0, got {self.idnet_memory_frames!r}"
+            )
         if not 0.05 <= self.scale <= 4.0:
             raise ValueError(f"scale must be in [0.05, 4], got {self.scale}")
 
     def sort_config(self) -> tracking.SortConfig:
-        return tracking.SortConfig(max_age=self.max_age, min_hits=self.min_hits, iou_threshold=self.iou_threshold,
-                                   max_tracks=self.max_tracks, max_detections=self.max_faces)
+        return tracking.SortConfig(
+            max_age=self.max_age,
+            min_hits=self.min_hits,
+            iou_threshold=self.iou_threshold,
+            max_tracks=self.max_tracks,
+            max_detections=self.max_faces,
+        )
 
     def detector_config(self) -> DetectorConfig:
-        return DetectorConfig(min_score=self.min_face_score, nms_iou=self.nms_iou,
-                              pre_nms_topk=max(256, 4 * self.max_faces), max_faces=self.max_faces)
+        return DetectorConfig(
+            min_score=self.min_face_score,
+            nms_iou=self.nms_iou,
+            pre_nms_topk=max(256, 4 * self.max_faces),
+            max_faces=self.max_faces,
+        )
 
 
 class StepOutputs(NamedTuple):
@@ -90,16 +113,36 @@ class StepOutputs(NamedTuple):
 
 
 @partial(jax.jit, static_argnames=("model_config", "sort_config", "pre_nms_topk", "max_faces"))
-def detect_track_step(det_params, frames_uint8, image_hw, camera_valid, min_score, nms_iou, sort_state, *,
-                      model_config, sort_config, pre_nms_topk, max_faces):
+def detect_track_step(
+    det_params,
+    frames_uint8,
+    image_hw,
+    camera_valid,
+    min_score,
+    nms_iou,
+    sort_state,
+    *,
+    model_config,
+    sort_config,
+    pre_nms_topk,
+    max_faces,
+):
     """One frame of every camera: detect faces, then advance every camera's tracker (pure).
 
     Args:
         frames_uint8: (C, H, W, 3) uint8 BGR canvases; image_hw (C, 2) real sizes; camera_valid (C,) bool (a camera
             that has ended or whose frame was unreadable gets no detections this step).
     """
-    det = detect_faces(det_params, frames_uint8, image_hw, min_score, nms_iou, model_config=model_config,
-                       pre_nms_topk=pre_nms_topk, max_faces=max_faces)
+    det = detect_faces(
+        det_params,
+        frames_uint8,
+        image_hw,
+        min_score,
+        nms_iou,
+        model_config=model_config,
+        pre_nms_topk=pre_nms_topk,
+        max_faces=max_faces,
+    )
     det = det._replace(valid=det.valid & camera_valid[:, None])
     sort_state, tracks = tracking.step(sort_config, sort_state, det.boxes, det.scores, det.valid)
     return sort_state, StepOutputs(det, tracks)
@@ -115,7 +158,9 @@ def _embed_gathered(rec_params, frames_uint8, cams, landmarks5, valid, *, config
     """Align and embed N faces, each from its own camera's frame (frames gathered on the device)."""
     from jaxface.recognizer import embed_faces
 
-    return embed_faces(rec_params, frames_uint8[cams], landmarks5, valid, config=config, chunk_size=chunk_size)
+    return embed_faces(
+        rec_params, frames_uint8[cams], landmarks5, valid, config=config, chunk_size=chunk_size
+    )
 
 
 @dataclass
@@ -125,7 +170,9 @@ class TrackEvidence:
     recognitions: int = 0
     last_similarity: float = -1.0
     appearance: np.ndarray | None = None  # summed identity-network embeddings (option)
-    linked: tuple[str, float] | None = None  # name inherited from a lost track by appearance (option)
+    linked: tuple[str, float] | None = (
+        None  # name inherited from a lost track by appearance (option)
+    )
 
 
 class TrackIdentities:
@@ -137,18 +184,24 @@ class TrackIdentities:
         self.tracks: dict[tuple[int, int], TrackEvidence] = {}
         self.link_threshold = link_threshold
         self.memory_frames = memory_frames
-        self.lost: dict[int, list] = defaultdict(list)  # camera -> [(name, unit appearance, step lost)]
+        self.lost: dict[int, list] = defaultdict(
+            list
+        )  # camera -> [(name, unit appearance, step lost)]
         self.step = 0
 
     def add_appearance(self, camera: int, track_id: int, embedding: np.ndarray) -> None:
         """Accumulate an identity-network embedding; an unnamed track is linked to the most similar recently lost
         named track of its camera when the cosine similarity reaches ``link_threshold``."""
         ev = self.tracks.setdefault((camera, track_id), TrackEvidence())
-        ev.appearance = embedding.astype(np.float64) if ev.appearance is None else ev.appearance + embedding
+        ev.appearance = (
+            embedding.astype(np.float64) if ev.appearance is None else ev.appearance + embedding
+        )
         if ev.votes or not self.lost.get(camera):
             return
         unit = ev.appearance / max(np.linalg.norm(ev.appearance), 1e-12)
-        best = max(((float(unit @ emb), name) for name, emb, _ in self.lost[camera]), default=(-1.0, ""))
+        best = max(
+            ((float(unit @ emb), name) for name, emb, _ in self.lost[camera]), default=(-1.0, "")
+        )
         ev.linked = (best[1], best[0]) if best[0] >= self.link_threshold else None
 
     def add(self, camera: int, track_id: int, name: str, similarity: float, known: bool) -> None:
@@ -187,16 +240,30 @@ class TrackIdentities:
                 unit = ev.appearance / max(np.linalg.norm(ev.appearance), 1e-12)
                 self.lost[camera].append((name, unit, self.step))
         if camera in self.lost:
-            self.lost[camera] = [x for x in self.lost[camera] if self.step - x[2] <= self.memory_frames]
+            self.lost[camera] = [
+                x for x in self.lost[camera] if self.step - x[2] <= self.memory_frames
+            ]
 
     def to_json(self) -> dict:
-        tracks = {f"{c}:{t}": {"votes": dict(e.votes), "counts": dict(e.counts), "recognitions": e.recognitions,
-                               "last_similarity": e.last_similarity, "linked": e.linked,
-                               "appearance": None if e.appearance is None else e.appearance.tolist()}
-                  for (c, t), e in self.tracks.items()}
+        tracks = {
+            f"{c}:{t}": {
+                "votes": dict(e.votes),
+                "counts": dict(e.counts),
+                "recognitions": e.recognitions,
+                "last_similarity": e.last_similarity,
+                "linked": e.linked,
+                "appearance": None if e.appearance is None else e.appearance.tolist(),
+            }
+            for (c, t), e in self.tracks.items()
+        }
         lost = {str(c): [[n, emb.tolist(), s] for n, emb, s in v] for c, v in self.lost.items()}
-        return {"tracks": tracks, "lost": lost, "step": self.step, "link_threshold": self.link_threshold,
-                "memory_frames": self.memory_frames}
+        return {
+            "tracks": tracks,
+            "lost": lost,
+            "step": self.step,
+            "link_threshold": self.link_threshold,
+            "memory_frames": self.memory_frames,
+        }
 
     @classmethod
     def from_json(cls, data: dict) -> "TrackIdentities":
@@ -236,8 +303,14 @@ class FacePipeline:
     >>> pipe.run(["cam0.mp4", "cam1/"], "out/")                        # doctest: +SKIP
     """
 
-    def __init__(self, gallery=None, weights: str | Path | None = None, recognizer: str = "mobilefacenet",
-                 detector: str = "retinaface", config: PipelineConfig = PipelineConfig()):
+    def __init__(
+        self,
+        gallery=None,
+        weights: str | Path | None = None,
+        recognizer: str = "mobilefacenet",
+        detector: str = "retinaface",
+        config: PipelineConfig = PipelineConfig(),
+    ):
         from jaxface.gallery import Gallery
 
         self.config = config
@@ -249,8 +322,11 @@ class FacePipeline:
             self.gallery = Gallery.open(gallery, self.recognizer.identity)
         if self.gallery is not None:
             self.gallery.check_compatible(self.recognizer.identity)
-        self.threshold = config.threshold if config.threshold is not None else (
-            self.gallery.threshold if self.gallery is not None else 1.0)
+        self.threshold = (
+            config.threshold
+            if config.threshold is not None
+            else (self.gallery.threshold if self.gallery is not None else 1.0)
+        )
         self.sort_config = config.sort_config()
         self.timings = defaultdict(float)
         self.idnet = None
@@ -269,35 +345,66 @@ class FacePipeline:
     def _detect_track(self, frames, sizes, cam_valid, state):
         dc = self.detector.config
         return detect_track_step(
-            self.detector.params, frames, sizes, cam_valid, jnp.float32(dc.min_score), jnp.float32(dc.nms_iou), state,
-            model_config=self.detector.model_config, sort_config=self.sort_config, pre_nms_topk=dc.pre_nms_topk,
-            max_faces=dc.max_faces)
+            self.detector.params,
+            frames,
+            sizes,
+            cam_valid,
+            jnp.float32(dc.min_score),
+            jnp.float32(dc.nms_iou),
+            state,
+            model_config=self.detector.model_config,
+            sort_config=self.sort_config,
+            pre_nms_topk=dc.pre_nms_topk,
+            max_faces=dc.max_faces,
+        )
 
     def _embed_gathered(self, frames_device, cams, landmarks, valid) -> np.ndarray:
         """Embeddings of N faces, face j taken from camera ``cams[j]``: (N, 1, D)."""
-        return np.asarray(_embed_gathered(self.recognizer.params, frames_device, jnp.asarray(cams),
-                                          jnp.asarray(landmarks), jnp.asarray(valid), config=self.recognizer.config,
-                                          chunk_size=self.recognizer.chunk_size))
+        return np.asarray(
+            _embed_gathered(
+                self.recognizer.params,
+                frames_device,
+                jnp.asarray(cams),
+                jnp.asarray(landmarks),
+                jnp.asarray(valid),
+                config=self.recognizer.config,
+                chunk_size=self.recognizer.chunk_size,
+            )
+        )
 
     def init_state(self, num_cameras: int):
         return tracking.init_state(self.sort_config, num_cameras)
 
     # ---- one step on the host ------------------------------------------------------------------------------------
-    def recognise(self, frames_device, step_index: int, tracks, detections, identities: TrackIdentities,
-                  camera_valid: np.ndarray, detector_ran: bool) -> int:
+    def recognise(
+        self,
+        frames_device,
+        step_index: int,
+        tracks,
+        detections,
+        identities: TrackIdentities,
+        camera_valid: np.ndarray,
+        detector_ran: bool,
+    ) -> int:
         """Embed and match the faces whose tracks need recognition on this step; returns how many were embedded."""
         if not detector_ran or self.gallery is None:
             return 0
         full = step_index % self.config.recognize_every == 0
         num_cams = tracks.ids.shape[0]
-        wanted: list[list[tuple[int, int]]] = [[] for _ in range(num_cams)]  # per camera (slot, det index)
+        wanted: list[list[tuple[int, int]]] = [
+            [] for _ in range(num_cams)
+        ]  # per camera (slot, det index)
         for c in range(num_cams):
             if not camera_valid[c]:
                 continue
             for slot in np.nonzero(tracks.alive[c] & (tracks.det_index[c] >= 0))[0]:
                 tid = int(tracks.ids[c, slot])
-                if full or tracks.is_new[c, slot] or not identities.has(c, tid) or (
-                        self.config.retry_unknown and not identities.is_known(c, tid)):
+                if (
+                    full
+                    or tracks.is_new[c, slot]
+                    or not identities.has(c, tid)
+                    or (self.config.retry_unknown and not identities.is_known(c, tid))
+                ):
                     wanted[c].append((int(slot), int(tracks.det_index[c, slot])))
         flat = [(c, slot, d) for c, items in enumerate(wanted) for slot, d in items]
         if not flat:
@@ -313,11 +420,19 @@ class FacePipeline:
         emb = self._embed_gathered(frames_device, cams, lmk, valid)[:, 0]
         self.timings["embed_s"] += time.perf_counter() - t0
         result = self.gallery.match(emb[: len(flat)], self.threshold)
-        for (c, slot, _), name, sim, known in zip(flat, result.names, result.similarity, result.known):
+        for (c, slot, _), name, sim, known in zip(
+            flat, result.names, result.similarity, result.known
+        ):
             identities.add(c, int(tracks.ids[c, slot]), name, float(sim), bool(known))
         if self.idnet is not None:
-            self._add_appearance(frames_device, wanted, bucket_size(max(len(w) for w in wanted), EMBED_BUCKETS),
-                                 detections, tracks, identities)
+            self._add_appearance(
+                frames_device,
+                wanted,
+                bucket_size(max(len(w) for w in wanted), EMBED_BUCKETS),
+                detections,
+                tracks,
+                identities,
+            )
         return len(flat)
 
     def _add_appearance(self, frames_device, wanted, width, detections, tracks, identities) -> None:
@@ -330,18 +445,38 @@ class FacePipeline:
         valid = np.zeros((num_cams, width), bool)
         for c, items in enumerate(wanted):
             for j, (_, d) in enumerate(items[:width]):
-                boxes[c, j], lmk[c, j], valid[c, j] = detections.boxes[c, d], detections.landmarks[c, d], True
+                boxes[c, j], lmk[c, j], valid[c, j] = (
+                    detections.boxes[c, d],
+                    detections.landmarks[c, d],
+                    True,
+                )
         params, config = self.idnet
         t0 = time.perf_counter()
-        app = np.asarray(idnet_embed(params, config, frames_device, jnp.asarray(boxes), jnp.asarray(valid),
-                                     jnp.asarray(lmk), face_boxes=True))
+        app = np.asarray(
+            idnet_embed(
+                params,
+                config,
+                frames_device,
+                jnp.asarray(boxes),
+                jnp.asarray(valid),
+                jnp.asarray(lmk),
+                face_boxes=True,
+            )
+        )
         self.timings["idnet_s"] += time.perf_counter() - t0
         for c, items in enumerate(wanted):
             for j, (slot, _) in enumerate(items[:width]):
                 identities.add_appearance(c, int(tracks.ids[c, slot]), app[c, j])
 
-    def rows_for_step(self, tracks, detections, identities: TrackIdentities, frame_numbers, camera_valid,
-                      scale_back: np.ndarray) -> list[list[TrackRow]]:
+    def rows_for_step(
+        self,
+        tracks,
+        detections,
+        identities: TrackIdentities,
+        frame_numbers,
+        camera_valid,
+        scale_back: np.ndarray,
+    ) -> list[list[TrackRow]]:
         """The reported rows of every camera for this step (boxes mapped back to input pixels)."""
         out = []
         for c in range(tracks.ids.shape[0]):
@@ -352,8 +487,16 @@ class FacePipeline:
                     name, sim = identities.identity(c, tid)
                     d = int(tracks.det_index[c, slot])
                     box = tuple(float(v) for v in tracks.boxes_xyxy[c, slot] * scale_back[c])
-                    score = float(detections.scores[c, d]) if (detections is not None and d >= 0) else -1.0
-                    lmk = detections.landmarks[c, d] * scale_back[c][:2] if (detections is not None and d >= 0) else None
+                    score = (
+                        float(detections.scores[c, d])
+                        if (detections is not None and d >= 0)
+                        else -1.0
+                    )
+                    lmk = (
+                        detections.landmarks[c, d] * scale_back[c][:2]
+                        if (detections is not None and d >= 0)
+                        else None
+                    )
                     rows.append(TrackRow(int(frame_numbers[c]), tid, box, score, name, sim, lmk))
             out.append(rows)
             identities.forget_dead(c, {int(i) for i in tracks.ids[c][tracks.alive[c]]})
@@ -366,7 +509,14 @@ class FacePipeline:
         from jaxface.runner import MemorySink, run_job
 
         sink = MemorySink()
-        run_job(self, cameras, sink, names=[f"camera{i}" for i in range(len(cameras))], fps=fps, progress=False)
+        run_job(
+            self,
+            cameras,
+            sink,
+            names=[f"camera{i}" for i in range(len(cameras))],
+            fps=fps,
+            progress=False,
+        )
         return sink.rows
 
     def run(self, inputs: list, out_dir: str | Path, **kwargs):
@@ -380,8 +530,11 @@ def pipeline_metadata(pipe: FacePipeline) -> dict:
     return {
         "config": asdict(pipe.config),
         "threshold": pipe.threshold,
-        "detector": {"name": pipe.detector.meta.get("name"), "source": pipe.detector.meta.get("source_checkpoint"),
-                     "sha256": pipe.detector.meta.get("source_sha256")},
+        "detector": {
+            "name": pipe.detector.meta.get("name"),
+            "source": pipe.detector.meta.get("source_checkpoint"),
+            "sha256": pipe.detector.meta.get("source_sha256"),
+        },
         "recognizer": pipe.recognizer.identity,
         "gallery": None if pipe.gallery is None else str(pipe.gallery.path),
     }

@@ -14,12 +14,16 @@ input shape (face counts are padded to a few buckets so that varying numbers of 
 import functools
 from pathlib import Path
 
-import numpy as np
-
 import jax
 import jax.numpy as jnp
+import numpy as np
 
-from jaxface.models.mobilefacenet import MobileFaceNet, MobileFaceNetConfig, l2_normalize, preprocess
+from jaxface.models.mobilefacenet import (
+    MobileFaceNet,
+    MobileFaceNetConfig,
+    l2_normalize,
+    preprocess,
+)
 from jaxface.ops.align import align_faces, template_for
 
 DEFAULT_RECOGNIZER = "mobilefacenet"
@@ -65,8 +69,15 @@ def embed_aligned(params, crops_bgr, *, config: MobileFaceNetConfig, chunk_size:
     return l2_normalize(_network(params, preprocess(crops_bgr, config), config, chunk_size))
 
 
-def embed_faces(params, frames_uint8, landmarks5, valid, *, config: MobileFaceNetConfig,
-                chunk_size: int | None = None):
+def embed_faces(
+    params,
+    frames_uint8,
+    landmarks5,
+    valid,
+    *,
+    config: MobileFaceNetConfig,
+    chunk_size: int | None = None,
+):
     """Align, preprocess, embed and L2-normalise every face of every camera.
 
     Args:
@@ -83,13 +94,17 @@ def embed_faces(params, frames_uint8, landmarks5, valid, *, config: MobileFaceNe
     """
     c, k = landmarks5.shape[:2]
     crop_hw = tuple(config.input_size)
-    crops, _, ok = align_faces(frames_uint8, landmarks5, valid, crop_hw=crop_hw, template=template_for(crop_hw))
+    crops, _, ok = align_faces(
+        frames_uint8, landmarks5, valid, crop_hw=crop_hw, template=template_for(crop_hw)
+    )
     flat = crops.reshape(c * k, *crop_hw, 3)
-    emb = l2_normalize(_network(params, preprocess(flat, config), config, chunk_size)).reshape(c, k, -1)
+    emb = l2_normalize(_network(params, preprocess(flat, config), config, chunk_size)).reshape(
+        c, k, -1
+    )
     return jnp.where(ok[..., None], emb, 0.0)
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def compiled_functions(config: MobileFaceNetConfig, chunk_size: int | None):
     """(embed_aligned, embed_faces, align) jitted for one config; shared by every Recognizer of that config, so a
     second instance (or a second CLI command in one process) reuses the compiled code."""
@@ -130,11 +145,19 @@ class Recognizer:
         meta: the ``model.json`` record (source checkpoint, sha256...).
     """
 
-    def __init__(self, weights_dir: str | Path | None = None, name: str = DEFAULT_RECOGNIZER, *,
-                 chunk_size: int | None = 4, buckets: tuple[int, ...] = BATCH_BUCKETS):
+    def __init__(
+        self,
+        weights_dir: str | Path | None = None,
+        name: str = DEFAULT_RECOGNIZER,
+        *,
+        chunk_size: int | None = 4,
+        buckets: tuple[int, ...] = BATCH_BUCKETS,
+    ):
         from jaxface.weights import default_weights_dir, load_model
 
-        weights_dir = Path(weights_dir).expanduser() if weights_dir is not None else default_weights_dir()
+        weights_dir = (
+            Path(weights_dir).expanduser() if weights_dir is not None else default_weights_dir()
+        )
         params, meta = load_model(weights_dir, name, "mobilefacenet")
         self.weights_dir = weights_dir
         self.name = name
@@ -145,7 +168,9 @@ class Recognizer:
         if not buckets or any(b < 1 for b in buckets) or list(buckets) != sorted(buckets):
             raise ValueError(f"buckets must be increasing positive face counts, got {buckets}")
         self.buckets = tuple(int(b) for b in buckets)
-        self._embed_aligned, self._embed_faces, self._align = compiled_functions(self.config, chunk_size)
+        self._embed_aligned, self._embed_faces, self._align = compiled_functions(
+            self.config, chunk_size
+        )
 
     @property
     def embedding_size(self) -> int:
@@ -180,11 +205,13 @@ class Recognizer:
         out = []
         top = self.buckets[-1]
         for start in range(0, n, top):
-            part = crops[start:start + top]
+            part = crops[start : start + top]
             size = bucket_size(len(part), self.buckets)
             padded = np.zeros((size, *part.shape[1:]), part.dtype)
             padded[: len(part)] = part
-            out.append(np.asarray(self._embed_aligned(self.params, jnp.asarray(padded)))[: len(part)])
+            out.append(
+                np.asarray(self._embed_aligned(self.params, jnp.asarray(padded)))[: len(part)]
+            )
         return np.concatenate(out, axis=0)
 
     def embed(self, frames_bgr, landmarks5, valid) -> np.ndarray:
@@ -194,13 +221,24 @@ class Recognizer:
         landmarks5 = np.asarray(landmarks5, np.float32)
         valid = np.asarray(valid, bool)
         if frames.ndim != 4 or frames.shape[-1] != 3 or frames.dtype != np.uint8:
-            raise ValueError(f"frames must be (C, H, W, 3) uint8 BGR, got {frames.shape} {frames.dtype}")
-        if landmarks5.ndim != 4 or landmarks5.shape[0] != frames.shape[0] or landmarks5.shape[2:] != (5, 2):
-            raise ValueError(f"landmarks5 must be (C={frames.shape[0]}, K, 5, 2), got {landmarks5.shape}")
+            raise ValueError(
+                f"frames must be (C, H, W, 3) uint8 BGR, got {frames.shape} {frames.dtype}"
+            )
+        if (
+            landmarks5.ndim != 4
+            or landmarks5.shape[0] != frames.shape[0]
+            or landmarks5.shape[2:] != (5, 2)
+        ):
+            raise ValueError(
+                f"landmarks5 must be (C={frames.shape[0]}, K, 5, 2), got {landmarks5.shape}"
+            )
         if valid.shape != landmarks5.shape[:2]:
             raise ValueError(f"valid must be (C, K) = {landmarks5.shape[:2]}, got {valid.shape}")
-        return np.asarray(self._embed_faces(self.params, jnp.asarray(frames), jnp.asarray(landmarks5),
-                                            jnp.asarray(valid)))
+        return np.asarray(
+            self._embed_faces(
+                self.params, jnp.asarray(frames), jnp.asarray(landmarks5), jnp.asarray(valid)
+            )
+        )
 
     def align_image(self, image_bgr, landmarks5) -> np.ndarray:
         """The aligned uint8 crops (F, h, w, 3) of the F faces (F, 5, 2) of one BGR image of any size.

@@ -41,8 +41,16 @@ class SummaryBuilder:
 
     def add(self, camera: str, fps: float, row: TrackRow) -> None:
         ident = self.data.setdefault(row.identity, {})
-        cam = ident.setdefault(camera, {"frames": 0, "first_frame": row.frame, "last_frame": row.frame,
-                                        "segments": [], "tracks": []})
+        cam = ident.setdefault(
+            camera,
+            {
+                "frames": 0,
+                "first_frame": row.frame,
+                "last_frame": row.frame,
+                "segments": [],
+                "tracks": [],
+            },
+        )
         # frames counts distinct frames where this identity is on this camera
         if cam.get("_last_counted") != row.frame:
             cam["frames"] += 1
@@ -65,10 +73,14 @@ class SummaryBuilder:
             for cam, d in sorted(cams.items()):
                 fps = fps_by_camera.get(cam, 25.0)
                 entry["cameras"][cam] = {
-                    "frames": d["frames"], "first_frame": d["first_frame"], "last_frame": d["last_frame"],
+                    "frames": d["frames"],
+                    "first_frame": d["first_frame"],
+                    "last_frame": d["last_frame"],
                     "first_time_s": round((d["first_frame"] - 1) / fps, 3),
                     "last_time_s": round((d["last_frame"] - 1) / fps, 3),
-                    "time_ranges_s": [[round(a, 3), round(b + 1 / fps, 3)] for a, b in d["segments"]],
+                    "time_ranges_s": [
+                        [round(a, 3), round(b + 1 / fps, 3)] for a, b in d["segments"]
+                    ],
                     "track_ids": sorted(d["tracks"]),
                 }
                 entry["total_frames"] += d["frames"]
@@ -114,8 +126,10 @@ class MemorySink:
 def format_row(r: TrackRow) -> str:
     x1, y1, x2, y2 = r.box_xyxy
     name = r.identity.replace(",", "_")
-    return (f"{r.frame},{r.track_id},{x1:.2f},{y1:.2f},{x2 - x1:.2f},{y2 - y1:.2f},{r.score:.4f},-1,-1,-1,"
-            f"{name},{r.similarity:.4f}\n")
+    return (
+        f"{r.frame},{r.track_id},{x1:.2f},{y1:.2f},{x2 - x1:.2f},{y2 - y1:.2f},{r.score:.4f},-1,-1,-1,"
+        f"{name},{r.similarity:.4f}\n"
+    )
 
 
 class DirectorySink:
@@ -137,7 +151,9 @@ class DirectorySink:
             probe.write_text("ok")
             probe.unlink()
         except OSError as exc:
-            raise OutputError(f"cannot write to output folder {self.out_dir}: {exc.strerror or exc}") from exc
+            raise OutputError(
+                f"cannot write to output folder {self.out_dir}: {exc.strerror or exc}"
+            ) from exc
 
     # -- checkpoint files --
     @property
@@ -164,12 +180,16 @@ class DirectorySink:
         if resume:
             restored = self.load_checkpoint()
             if restored is None:
-                print(f"note: no checkpoint in {self.out_dir}; starting from the beginning", file=sys.stderr)
+                print(
+                    f"note: no checkpoint in {self.out_dir}; starting from the beginning",
+                    file=sys.stderr,
+                )
             else:
                 ck, _ = restored
                 if ck["cameras"] != [i.path for i in infos]:
                     raise OutputError(
-                        f"--resume: {self.out_dir} was made from cameras {ck['cameras']}, not {[i.path for i in infos]}")
+                        f"--resume: {self.out_dir} was made from cameras {ck['cameras']}, not {[i.path for i in infos]}"
+                    )
                 self.summary.restore(ck["summary"])
                 self.errors = ck.get("errors", [])
         self._files = []
@@ -178,7 +198,9 @@ class DirectorySink:
             if restored is not None:
                 offset = restored[0]["csv_offsets"][c]
                 with open(path, "ab") as f:
-                    f.truncate(offset)  # drop rows written after the last checkpoint: they are recomputed
+                    f.truncate(
+                        offset
+                    )  # drop rows written after the last checkpoint: they are recomputed
                 self._files.append(open(path, "a", encoding="utf-8"))
             else:
                 self._files.append(open(path, "w", encoding="utf-8"))
@@ -189,9 +211,13 @@ class DirectorySink:
     def _video_writer(self, c: int, frame, fps: float):
         import cv2
 
-        suffix = "" if not (self.ckpt_dir / "checkpoint.json").exists() else f".from{int(time.time())}"
+        suffix = (
+            "" if not (self.ckpt_dir / "checkpoint.json").exists() else f".from{int(time.time())}"
+        )
         path = self.out_dir / f"{self.infos[c].name}{suffix}.mp4"
-        writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), fps, (frame.shape[1], frame.shape[0]))
+        writer = cv2.VideoWriter(
+            str(path), cv2.VideoWriter_fourcc(*"mp4v"), fps, (frame.shape[1], frame.shape[0])
+        )
         if not writer.isOpened():
             raise OutputError(f"cannot open video writer for {path}")
         return writer
@@ -219,8 +245,14 @@ class DirectorySink:
         arrays = {k: np.asarray(v) for k, v in state._asdict().items()}
         tmp = self.ckpt_dir / "tracker.tmp.npz"
         np.savez(tmp, **arrays)
-        meta = {"step": step, "cameras": [i.path for i in self.infos], "csv_offsets": offsets,
-                "identities": identities.to_json(), "summary": self.summary.state(), "errors": self.errors}
+        meta = {
+            "step": step,
+            "cameras": [i.path for i in self.infos],
+            "csv_offsets": offsets,
+            "identities": identities.to_json(),
+            "summary": self.summary.state(),
+            "errors": self.errors,
+        }
         tmp_meta = self.ckpt_dir / "checkpoint.tmp.json"
         tmp_meta.write_text(json.dumps(meta))
         os.replace(tmp, self.ckpt_dir / "tracker.npz")
@@ -230,8 +262,17 @@ class DirectorySink:
     def _write_summary(self, status: str, report: dict | None = None):
         payload = {
             "status": status,
-            "cameras": {i.name: {"path": i.path, "kind": i.kind, "fps": i.fps, "frames_expected": i.num_frames,
-                                 "size": [i.width, i.height], "csv": f"{i.name}.csv"} for i in self.infos},
+            "cameras": {
+                i.name: {
+                    "path": i.path,
+                    "kind": i.kind,
+                    "fps": i.fps,
+                    "frames_expected": i.num_frames,
+                    "size": [i.width, i.height],
+                    "csv": f"{i.name}.csv",
+                }
+                for i in self.infos
+            },
             "identities": self.summary.to_json({i.name: i.fps for i in self.infos}),
             "errors": self.errors,
             "run": {**self.meta, **(report or {})},
@@ -245,7 +286,9 @@ class DirectorySink:
             try:
                 f.close()
             except OSError as exc:
-                self.errors.append({"camera": "*", "error": f"closing {f.name}: {exc}", "fatal": True})
+                self.errors.append(
+                    {"camera": "*", "error": f"closing {f.name}: {exc}", "fatal": True}
+                )
         for w in self._writers:
             if w is not None:
                 w.release()
@@ -261,7 +304,9 @@ def annotate(frame, rows: list[TrackRow], scale: float = 1.0):
         colour = (0, 200, 0) if r.identity != "unknown" else (0, 165, 255)
         cv2.rectangle(out, (x1, y1), (x2, y2), colour, 2)
         label = f"#{r.track_id} {r.identity} {r.similarity:.2f}"
-        cv2.putText(out, label, (x1, max(12, y1 - 5)), cv2.FONT_HERSHEY_SIMPLEX, 0.5, colour, 1, cv2.LINE_AA)
+        cv2.putText(
+            out, label, (x1, max(12, y1 - 5)), cv2.FONT_HERSHEY_SIMPLEX, 0.5, colour, 1, cv2.LINE_AA
+        )
     return out
 
 
@@ -281,7 +326,11 @@ class Progress:
         self.last = now
         elapsed = max(now - self.start, 1e-9)
         fps = camera_frames / elapsed
-        text = f"\rframes {done}" + (f"/{self.total}" if self.total else "") + f"  {fps:.1f} camera-frames/s"
+        text = (
+            f"\rframes {done}"
+            + (f"/{self.total}" if self.total else "")
+            + f"  {fps:.1f} camera-frames/s"
+        )
         if self.total and done:
             eta = (self.total - done) * elapsed / done
             text += f"  ETA {int(eta // 60)}:{int(eta % 60):02d}"
@@ -293,8 +342,16 @@ class Progress:
             sys.stderr.write("\n")
 
 
-def run_job(pipe: FacePipeline, inputs: list, sink, names: list[str] | None = None, fps: float | None = None,
-            progress: bool | None = None, resume: bool = False, max_frames: int | None = None) -> dict:
+def run_job(
+    pipe: FacePipeline,
+    inputs: list,
+    sink,
+    names: list[str] | None = None,
+    fps: float | None = None,
+    progress: bool | None = None,
+    resume: bool = False,
+    max_frames: int | None = None,
+) -> dict:
     """Process all cameras together, one frame of each per step. Returns a report dict (frames, errors, timings).
 
     Cameras that cannot be opened are reported and left out; the others run. A camera that fails mid-way or a bad
@@ -304,13 +361,15 @@ def run_job(pipe: FacePipeline, inputs: list, sink, names: list[str] | None = No
     import jax
     import jax.numpy as jnp
 
+    import tracking
     from jaxface import __version__
     from jaxface.detector import letterbox
     from jaxface.pipeline import predict_track_step
-    import tracking
 
     cfg = pipe.config
-    names = names or camera_names([str(i) if isinstance(i, (str, Path)) else f"camera{k}" for k, i in enumerate(inputs)])
+    names = names or camera_names(
+        [str(i) if isinstance(i, (str, Path)) else f"camera{k}" for k, i in enumerate(inputs)]
+    )
     sources = []
     open_errors = []
     for item, name in zip(inputs, names):
@@ -319,8 +378,13 @@ def run_job(pipe: FacePipeline, inputs: list, sink, names: list[str] | None = No
         except SourceError as exc:
             open_errors.append((name, str(exc)))
     infos = [s.info for s in sources]
-    meta = {"jaxface": __version__, "jax": jax.__version__, "backend": jax.default_backend(),
-            **pipeline_metadata(pipe), "started": time.strftime("%Y-%m-%dT%H:%M:%S")}
+    meta = {
+        "jaxface": __version__,
+        "jax": jax.__version__,
+        "backend": jax.default_backend(),
+        **pipeline_metadata(pipe),
+        "started": time.strftime("%Y-%m-%dT%H:%M:%S"),
+    }
     restored = sink.begin(infos, meta, resume)
     for name, message in open_errors:
         print(f"error: {message}", file=sys.stderr)
@@ -332,7 +396,10 @@ def run_job(pipe: FacePipeline, inputs: list, sink, names: list[str] | None = No
     num = len(sources)
     scale = cfg.scale
     proc_hw = [(max(1, round(i.height * scale)), max(1, round(i.width * scale))) for i in infos]
-    canvas_hw = (max(h for h, _ in proc_hw), max(w for _, w in proc_hw))  # exact: fixed for the whole run
+    canvas_hw = (
+        max(h for h, _ in proc_hw),
+        max(w for _, w in proc_hw),
+    )  # exact: fixed for the whole run
     mean = pipe.detector.model_config.mean_bgr
 
     def resizer(hw):
@@ -348,10 +415,17 @@ def run_job(pipe: FacePipeline, inputs: list, sink, names: list[str] | None = No
         start = int(ck["step"])
         state = tracking.SortState(**{k: jnp.asarray(arrays[k]) for k in state._fields})
         identities = TrackIdentities.from_json(ck["identities"])
-    readers = [CameraReader(s, start=start, transform=resizer(hw)) for s, hw in zip(sources, proc_hw)]
+    readers = [
+        CameraReader(s, start=start, transform=resizer(hw)) for s, hw in zip(sources, proc_hw)
+    ]
     # boxes are computed on resized frames; outputs go back to input pixels
-    scale_back = np.array([[i.width / w, i.height / h, i.width / w, i.height / h] for i, (h, w) in zip(infos, proc_hw)],
-                          np.float32)
+    scale_back = np.array(
+        [
+            [i.width / w, i.height / h, i.width / w, i.height / h]
+            for i, (h, w) in zip(infos, proc_hw)
+        ],
+        np.float32,
+    )
     active = [True] * num
     failed_cameras = set()
     total = max((i.num_frames or 0) for i in infos) or None
@@ -401,7 +475,9 @@ def run_job(pipe: FacePipeline, inputs: list, sink, names: list[str] | None = No
             frames_device = jnp.asarray(canvas)
             detector_ran = step % cfg.detect_every == 0
             if detector_ran:
-                state, out = pipe._detect_track(frames_device, jnp.asarray(sizes), jnp.asarray(valid), state)
+                state, out = pipe._detect_track(
+                    frames_device, jnp.asarray(sizes), jnp.asarray(valid), state
+                )
                 tracks_dev, det_dev = out.tracks, out.detections
             else:
                 state, tracks_dev = predict_track_step(state, sort_config=pipe.sort_config)
@@ -411,7 +487,9 @@ def run_job(pipe: FacePipeline, inputs: list, sink, names: list[str] | None = No
             dets = jax.device_get(det_dev) if det_dev is not None else None
             pipe.timings["detect_track_s"] += time.perf_counter() - t0
             identities.step = step
-            recognised += pipe.recognise(frames_device, step, tracks, dets, identities, valid, detector_ran)
+            recognised += pipe.recognise(
+                frames_device, step, tracks, dets, identities, valid, detector_ran
+            )
             rows = pipe.rows_for_step(tracks, dets, identities, numbers, valid, scale_back)
             for c in range(num):
                 if valid[c]:
@@ -421,7 +499,7 @@ def run_job(pipe: FacePipeline, inputs: list, sink, names: list[str] | None = No
                 first_step_s = time.perf_counter() - t_start
             step += 1
             bar.update(step, camera_frames)
-            if step % getattr(sink, "checkpoint_every", 10 ** 12) == 0:
+            if step % getattr(sink, "checkpoint_every", 10**12) == 0:
                 sink.checkpoint(step, state, identities)
     except KeyboardInterrupt:
         status = "interrupted"
@@ -430,7 +508,9 @@ def run_job(pipe: FacePipeline, inputs: list, sink, names: list[str] | None = No
         message = f"writing outputs failed: {exc}"
         print(f"error: {message}", file=sys.stderr)
         sink.error("*", message, True)
-    except Exception as exc:  # keep what was written and say what happened, then let the caller see it
+    except (
+        Exception
+    ) as exc:  # keep what was written and say what happened, then let the caller see it
         status = "failed"
         message = f"processing failed at step {step}: {type(exc).__name__}: {exc}"
         print(f"error: {message}", file=sys.stderr)
@@ -449,13 +529,20 @@ def run_job(pipe: FacePipeline, inputs: list, sink, names: list[str] | None = No
             sink.error("*", f"writing the checkpoint failed: {exc}", True)
     steady = elapsed - (first_step_s or 0.0)
     report = {
-        "status": status, "steps": step, "camera_frames": camera_frames, "faces_embedded": recognised,
-        "elapsed_s": round(elapsed, 3), "first_step_s": round(first_step_s or 0.0, 3),
+        "status": status,
+        "steps": step,
+        "camera_frames": camera_frames,
+        "faces_embedded": recognised,
+        "elapsed_s": round(elapsed, 3),
+        "first_step_s": round(first_step_s or 0.0, 3),
         "camera_frames_per_s": round(camera_frames / elapsed, 2) if elapsed > 0 else None,
-        "steady_camera_frames_per_s": round((camera_frames - num) / steady, 2) if steady > 0 and camera_frames > num else None,
+        "steady_camera_frames_per_s": round((camera_frames - num) / steady, 2)
+        if steady > 0 and camera_frames > num
+        else None,
         "timings_s": {k: round(v, 3) for k, v in pipe.timings.items()},
         "errors": len(getattr(sink, "errors", [])),
-        "failed_cameras": sorted(infos[c].name for c in failed_cameras) + [n for n, _ in open_errors],
+        "failed_cameras": sorted(infos[c].name for c in failed_cameras)
+        + [n for n, _ in open_errors],
         "tracker_dropped_detections": int(np.asarray(state.dropped_detections).sum()),
         "ended": time.strftime("%Y-%m-%dT%H:%M:%S"),
     }
@@ -467,8 +554,19 @@ def run_job(pipe: FacePipeline, inputs: list, sink, names: list[str] | None = No
     return report
 
 
-def run_to_directory(pipe: FacePipeline, inputs: list, out_dir, *, video: bool = False, resume: bool = False,
-                     progress: bool | None = None, fps: float | None = None, checkpoint_every: int = 100,
-                     max_frames: int | None = None) -> dict:
+def run_to_directory(
+    pipe: FacePipeline,
+    inputs: list,
+    out_dir,
+    *,
+    video: bool = False,
+    resume: bool = False,
+    progress: bool | None = None,
+    fps: float | None = None,
+    checkpoint_every: int = 100,
+    max_frames: int | None = None,
+) -> dict:
     sink = DirectorySink(out_dir, video=video, checkpoint_every=checkpoint_every)
-    return run_job(pipe, inputs, sink, fps=fps, progress=progress, resume=resume, max_frames=max_frames)
+    return run_job(
+        pipe, inputs, sink, fps=fps, progress=progress, resume=resume, max_frames=max_frames
+    )

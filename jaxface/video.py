@@ -11,9 +11,32 @@ from pathlib import Path
 
 import numpy as np
 
-IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".bmp", ".webp", ".tif", ".tiff", ".pgm", ".ppm")  # images and frames
+IMAGE_SUFFIXES = (
+    ".jpg",
+    ".jpeg",
+    ".png",
+    ".bmp",
+    ".webp",
+    ".tif",
+    ".tiff",
+    ".pgm",
+    ".ppm",
+)  # images and frames
 
-VIDEO_SUFFIXES = (".mp4", ".avi", ".mov", ".mkv", ".webm", ".m4v", ".mpg", ".mpeg", ".h264", ".h265", ".hevc", ".ts")
+VIDEO_SUFFIXES = (
+    ".mp4",
+    ".avi",
+    ".mov",
+    ".mkv",
+    ".webm",
+    ".m4v",
+    ".mpg",
+    ".mpeg",
+    ".h264",
+    ".h265",
+    ".hevc",
+    ".ts",
+)
 
 
 class SourceError(ValueError):
@@ -54,7 +77,9 @@ class VideoSource(FrameSource):
             raise SourceError(f"{path}: video file is empty")
         cap = cv2.VideoCapture(str(path))
         if not cap.isOpened():
-            raise SourceError(f"{path}: cannot be opened as a video (unknown format or corrupt file)")
+            raise SourceError(
+                f"{path}: cannot be opened as a video (unknown format or corrupt file)"
+            )
         ok, first = cap.read()
         if not ok or first is None:
             cap.release()
@@ -63,7 +88,9 @@ class VideoSource(FrameSource):
         count = int(cap.get(cv2.CAP_PROP_FRAME_COUNT) or 0) or None
         cap.release()
         self.path = path
-        self.info = SourceInfo(name, str(path), "video", float(fps), count, first.shape[0], first.shape[1])
+        self.info = SourceInfo(
+            name, str(path), "video", float(fps), count, first.shape[0], first.shape[1]
+        )
 
     def frames(self, start: int = 0):
         cap = self._cv2.VideoCapture(str(self.path))
@@ -73,8 +100,14 @@ class VideoSource(FrameSource):
                 ok, frame = cap.read()
                 if not ok or frame is None:
                     if self.info.num_frames is not None and index < self.info.num_frames - 1:
-                        yield index, None, (f"{self.path}: decoding stopped at frame {index + 1} of "
-                                            f"{self.info.num_frames} (truncated or corrupt stream)")
+                        yield (
+                            index,
+                            None,
+                            (
+                                f"{self.path}: decoding stopped at frame {index + 1} of "
+                                f"{self.info.num_frames} (truncated or corrupt stream)"
+                            ),
+                        )
                     return
                 if index >= start:
                     yield index, frame, None
@@ -87,7 +120,10 @@ class FrameFolderSource(FrameSource):
     def __init__(self, path: Path, name: str, fps: float | None = None):
         if not path.is_dir():
             raise SourceError(f"{path}: not a folder")
-        files = sorted((p for p in path.iterdir() if p.is_file() and p.suffix.lower() in IMAGE_SUFFIXES), key=natural_key)
+        files = sorted(
+            (p for p in path.iterdir() if p.is_file() and p.suffix.lower() in IMAGE_SUFFIXES),
+            key=natural_key,
+        )
         if not files:
             raise SourceError(f"{path}: folder holds no frames ({', '.join(IMAGE_SUFFIXES)})")
         self.files = files
@@ -98,7 +134,15 @@ class FrameFolderSource(FrameSource):
                 break
         if first is None:
             raise SourceError(f"{path}: none of the first frames can be read as an image")
-        self.info = SourceInfo(name, str(path), "frames", float(fps or 25.0), len(files), first.shape[0], first.shape[1])
+        self.info = SourceInfo(
+            name,
+            str(path),
+            "frames",
+            float(fps or 25.0),
+            len(files),
+            first.shape[0],
+            first.shape[1],
+        )
 
     def frames(self, start: int = 0):
         for index in range(start, len(self.files)):
@@ -120,13 +164,19 @@ class ArraySource(FrameSource):
         first = np.asarray(frames[0])
         if first.ndim != 3 or first.shape[2] != 3:
             raise SourceError(f"{name}: frames must be (H, W, 3) BGR, got {first.shape}")
-        self.info = SourceInfo(name, name, "array", float(fps), len(frames), first.shape[0], first.shape[1])
+        self.info = SourceInfo(
+            name, name, "array", float(fps), len(frames), first.shape[0], first.shape[1]
+        )
 
     def frames(self, start: int = 0):
         for index in range(start, len(self._frames)):
             frame = np.asarray(self._frames[index])
             if frame.ndim != 3 or frame.shape[2] != 3 or frame.dtype != np.uint8:
-                yield index, None, f"{self.info.name}: frame {index + 1} is {frame.shape} {frame.dtype}, expected (H, W, 3) uint8"
+                yield (
+                    index,
+                    None,
+                    f"{self.info.name}: frame {index + 1} is {frame.shape} {frame.dtype}, expected (H, W, 3) uint8",
+                )
             else:
                 yield index, frame, None
 
@@ -187,8 +237,9 @@ class CameraReader:
         self._queue: queue.Queue = queue.Queue(maxsize=queue_size)
         self._stop = threading.Event()
         self._transform = transform
-        self._thread = threading.Thread(target=self._run, args=(start,), daemon=True,
-                                        name=f"reader-{source.info.name}")
+        self._thread = threading.Thread(
+            target=self._run, args=(start,), daemon=True, name=f"reader-{source.info.name}"
+        )
         self._thread.start()
         self.finished = False
 

@@ -52,7 +52,9 @@ def unflatten_params(flat: dict[str, Any]) -> dict:
     return tree
 
 
-def save_model(weights_dir: str | Path, name: str, kind: str, params: dict, config: dict, meta: dict) -> Path:
+def save_model(
+    weights_dir: str | Path, name: str, kind: str, params: dict, config: dict, meta: dict
+) -> Path:
     """Write ``weights_dir/name`` atomically (a temporary sibling renamed into place)."""
     weights_dir = Path(weights_dir)
     if weights_dir.exists() and not weights_dir.is_dir():
@@ -61,8 +63,17 @@ def save_model(weights_dir: str | Path, name: str, kind: str, params: dict, conf
     target = weights_dir / name
     tmp = Path(tempfile.mkdtemp(prefix=f".{name}.", dir=weights_dir))
     try:
-        np.savez(tmp / "params.npz", **{k: v.astype(np.float32) for k, v in flatten_params(params).items()})
-        record = {"format_version": FORMAT_VERSION, "kind": kind, "name": name, "config": config, **meta}
+        np.savez(
+            tmp / "params.npz",
+            **{k: v.astype(np.float32) for k, v in flatten_params(params).items()},
+        )
+        record = {
+            "format_version": FORMAT_VERSION,
+            "kind": kind,
+            "name": name,
+            "config": config,
+            **meta,
+        }
         (tmp / "model.json").write_text(json.dumps(record, indent=2, sort_keys=True))
         if target.exists():
             shutil.rmtree(target)
@@ -88,7 +99,9 @@ def list_models(weights_dir: str | Path) -> dict[str, str]:
     return out
 
 
-def load_model(weights_dir: str | Path, name: str, kind: str | tuple[str, ...] | None = None) -> tuple[dict, dict]:
+def load_model(
+    weights_dir: str | Path, name: str, kind: str | tuple[str, ...] | None = None
+) -> tuple[dict, dict]:
     """Read ``weights_dir/name``: (params as a nested dict of numpy arrays, the model.json record)."""
     weights_dir = Path(weights_dir)
     kinds = (kind,) if isinstance(kind, str) else kind
@@ -110,7 +123,9 @@ def load_model(weights_dir: str | Path, name: str, kind: str | tuple[str, ...] |
     except ValueError as exc:
         raise WeightsError(f"{meta_path}: unreadable model record ({exc})") from exc
     if kinds and meta.get("kind") not in kinds:
-        raise WeightsError(f"{folder} holds a {meta.get('kind')!r} model, expected {' or '.join(kinds)}")
+        raise WeightsError(
+            f"{folder} holds a {meta.get('kind')!r} model, expected {' or '.join(kinds)}"
+        )
     try:
         with np.load(params_path, allow_pickle=False) as data:
             flat = {k: data[k] for k in data.files}

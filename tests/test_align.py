@@ -48,7 +48,9 @@ _warp_112x96 = jax.jit(lambda img, m: warp_affine(img, m, (112, 96)))
 def test_recovers_an_exact_similarity():
     rng = np.random.default_rng(0)
     for _ in range(10):
-        m = _similarity(rng.uniform(0.2, 3.0), rng.uniform(-np.pi, np.pi), *rng.uniform(-200, 200, 2))
+        m = _similarity(
+            rng.uniform(0.2, 3.0), rng.uniform(-np.pi, np.pi), *rng.uniform(-200, 200, 2)
+        )
         src = rng.uniform(0, 500, (5, 2)).astype(np.float32)
         dst = src @ m[:, :2].T + m[:, 2]
         est, ok = _similarity_transform(src, dst)
@@ -75,12 +77,18 @@ def test_degenerate_points_are_flagged():
 
 def test_invert_affine_matches_opencv():
     m = _similarity(1.7, 0.4, 300.0, -20.0)
-    np.testing.assert_allclose(np.asarray(jax.jit(invert_affine)(jnp.asarray(m))), cv2.invertAffineTransform(m),
-                               rtol=1e-5, atol=1e-4)
+    np.testing.assert_allclose(
+        np.asarray(jax.jit(invert_affine)(jnp.asarray(m))),
+        cv2.invertAffineTransform(m),
+        rtol=1e-5,
+        atol=1e-4,
+    )
 
 
 def test_templates(align_fixture):
-    np.testing.assert_allclose(ARCFACE_TEMPLATE_112x112, align_fixture["template_112x112"], atol=1e-5)
+    np.testing.assert_allclose(
+        ARCFACE_TEMPLATE_112x112, align_fixture["template_112x112"], atol=1e-5
+    )
     np.testing.assert_allclose(ARCFACE_TEMPLATE_112x96, align_fixture["template_112x96"], atol=1e-5)
     assert template_for((112, 96)) is ARCFACE_TEMPLATE_112x96
     with pytest.raises(ValueError, match=r"\(112, 112\) or \(112, 96\)"):
@@ -105,7 +113,8 @@ def test_crops_match_opencv(align_fixture, crowd_frame, size):
     hw = (112, 112) if size == "112x112" else (112, 96)
     lm = align_fixture["landmarks5"][None]  # (1, 12, 5, 2)
     crops, matrices, valid = jax.jit(lambda f, l, v: align_faces(f, l, v, crop_hw=hw))(
-        jnp.asarray(crowd_frame[None]), jnp.asarray(lm), jnp.ones(lm.shape[:2], bool))
+        jnp.asarray(crowd_frame[None]), jnp.asarray(lm), jnp.ones(lm.shape[:2], bool)
+    )
     assert bool(np.all(valid))
     want = align_fixture[f"crops_{size}_bgr"].astype(np.float32)
     diff = np.abs(np.asarray(crops[0]) - want)
@@ -114,10 +123,20 @@ def test_crops_match_opencv(align_fixture, crowd_frame, size):
     assert per_crop.mean() < 0.05, per_crop
     # and against OpenCV run here, on the fixture's own matrices
     for i in range(0, len(want), 5):
-        cv = cv2.warpAffine(crowd_frame, align_fixture[f"matrix_{size}"][i], (hw[1], hw[0]), flags=cv2.INTER_LINEAR,
-                            borderValue=0)
+        cv = cv2.warpAffine(
+            crowd_frame,
+            align_fixture[f"matrix_{size}"][i],
+            (hw[1], hw[0]),
+            flags=cv2.INTER_LINEAR,
+            borderValue=0,
+        )
         warp = _warp_112x112 if size == "112x112" else _warp_112x96
-        ours = np.asarray(warp(jnp.asarray(crowd_frame), jnp.asarray(align_fixture[f"matrix_{size}"][i], jnp.float32)))
+        ours = np.asarray(
+            warp(
+                jnp.asarray(crowd_frame),
+                jnp.asarray(align_fixture[f"matrix_{size}"][i], jnp.float32),
+            )
+        )
         assert np.abs(ours - cv).mean() < 0.05
 
 
@@ -149,7 +168,9 @@ def test_batched_alignment_masks_and_does_not_retrace(align_fixture, crowd_frame
         valid = np.zeros((2, 8), bool)
         landmarks[0, :count] = lm[:count]
         valid[0, :count] = True
-        landmarks[1, :2] = lm[:2] * np.array([-1, 1]) + np.array([1023, 0])  # mirrored frame, mirrored points
+        landmarks[1, :2] = lm[:2] * np.array([-1, 1]) + np.array(
+            [1023, 0]
+        )  # mirrored frame, mirrored points
         valid[1, :2] = True
         crops, matrices, ok = step(frames, jnp.asarray(landmarks), jnp.asarray(valid))
         crops = np.asarray(crops)
@@ -158,7 +179,9 @@ def test_batched_alignment_masks_and_does_not_retrace(align_fixture, crowd_frame
         assert np.all(np.isfinite(crops))
         assert np.all(crops[~valid] == 0)
         if count:
-            np.testing.assert_allclose(crops[0, :count], align_fixture["crops_112x112_bgr"][:count], atol=1.0)
+            np.testing.assert_allclose(
+                crops[0, :count], align_fixture["crops_112x112_bgr"][:count], atol=1.0
+            )
 
 
 def test_transform_points_puts_landmarks_on_the_template(align_fixture):
@@ -178,6 +201,8 @@ def test_landmarks98_to_5():
     lm[:, 76] = [15.0, 60.0]
     lm[:, 82] = [45.0, 61.0]
     five = np.asarray(jax.jit(landmarks98_to_5)(jnp.asarray(lm)))
-    np.testing.assert_allclose(five[0], [[10, 20], [50, 21], [30, 40], [15, 60], [45, 61]], atol=1e-6)
+    np.testing.assert_allclose(
+        five[0], [[10, 20], [50, 21], [30, 40], [15, 60], [45, 61]], atol=1e-6
+    )
     with pytest.raises(ValueError, match="98, 2"):
         landmarks98_to_5(jnp.zeros((68, 2)))

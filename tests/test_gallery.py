@@ -14,8 +14,12 @@ from jaxface.gallery import (
     match_embeddings,
 )
 
-IDENTITY = {"recognizer": "mobilefacenet", "variant": "foamliu-112x112-128d", "embedding_size": 8,
-            "weights_sha256": "90a00ba1" + "0" * 56}
+IDENTITY = {
+    "recognizer": "mobilefacenet",
+    "variant": "foamliu-112x112-128d",
+    "embedding_size": 8,
+    "weights_sha256": "90a00ba1" + "0" * 56,
+}
 
 
 def unit(v):
@@ -39,7 +43,9 @@ def test_create_reopen_update_inspect(gallery_path):
         assert g.add_photo("Alice", basis(0), "a/1.jpg", "h1", box=[1, 2, 30, 40], det_score=0.99)
         assert g.add_photo("Alice", basis(1), "a/2.jpg", "h2")
         assert g.add_photo("Bob", basis(2), "b/1.jpg", "h3")
-        assert not g.add_photo("alice", basis(0), "a/1-copy.jpg", "h1")  # same photo, same person (any case)
+        assert not g.add_photo(
+            "alice", basis(0), "a/1-copy.jpg", "h1"
+        )  # same photo, same person (any case)
     with Gallery.open(gallery_path, IDENTITY) as g:
         assert g.people() == [("Alice", 2), ("Bob", 1)]
         assert g.person_name("ALICE") == "Alice"
@@ -57,7 +63,11 @@ def test_create_reopen_update_inspect(gallery_path):
         assert info["variant"] == IDENTITY["variant"] and info["embedding_size"] == "8"
     # plain sqlite3 can read it (the format is documented)
     with sqlite3.connect(gallery_path) as db:
-        rows = dict(db.execute("SELECT name, COUNT(*) FROM people JOIN photos ON people.id = person_id GROUP BY name"))
+        rows = dict(
+            db.execute(
+                "SELECT name, COUNT(*) FROM people JOIN photos ON people.id = person_id GROUP BY name"
+            )
+        )
         blob = db.execute("SELECT embedding FROM photos ORDER BY id LIMIT 1").fetchone()[0]
     assert rows == {"Alice": 2, "Carol": 1}
     np.testing.assert_array_equal(np.frombuffer(blob, "<f4"), basis(0))
@@ -68,11 +78,13 @@ def test_match_best_over_all_photos_and_unknown(gallery_path):
         g.add_photo("Alice", basis(0), "a1", "h1")
         g.add_photo("Alice", basis(1), "a2", "h2")
         g.add_photo("Bob", unit([0.6, 0.0, 0.8, 0, 0, 0, 0, 0]), "b1", "h3")
-        queries = np.stack([
-            unit([0.1, 0.9, 0.2, 0, 0, 0, 0, 0]),  # closest to Alice's second photo
-            unit([0.5, 0.0, 0.9, 0, 0, 0, 0, 0]),  # Bob
-            basis(5),  # nobody
-        ])
+        queries = np.stack(
+            [
+                unit([0.1, 0.9, 0.2, 0, 0, 0, 0, 0]),  # closest to Alice's second photo
+                unit([0.5, 0.0, 0.9, 0, 0, 0, 0, 0]),  # Bob
+                basis(5),  # nobody
+            ]
+        )
         result = g.match(queries, threshold=0.5)
         assert result.names == ["Alice", "Bob", UNKNOWN]
         assert result.known.tolist() == [True, True, False]
@@ -108,12 +120,24 @@ def test_thresholds(gallery_path):
         assert g.threshold == pytest.approx(0.3)
 
 
-@pytest.mark.parametrize("change, words", [
-    ({"variant": "xiaoccer-112x96-128d"}, ["foamliu-112x112-128d", "xiaoccer-112x96-128d", "model variant"]),
-    ({"variant": "insightface-112x112-512d", "embedding_size": 512, "recognizer": "mobilefacenet512"},
-     ["8-d", "512-d", "embedding size", "mobilefacenet512"]),
-    ({"weights_sha256": "e839247c" + "0" * 56}, ["90a00ba1", "e839247c", "weights"]),
-])
+@pytest.mark.parametrize(
+    "change, words",
+    [
+        (
+            {"variant": "xiaoccer-112x96-128d"},
+            ["foamliu-112x112-128d", "xiaoccer-112x96-128d", "model variant"],
+        ),
+        (
+            {
+                "variant": "insightface-112x112-512d",
+                "embedding_size": 512,
+                "recognizer": "mobilefacenet512",
+            },
+            ["8-d", "512-d", "embedding size", "mobilefacenet512"],
+        ),
+        ({"weights_sha256": "e839247c" + "0" * 56}, ["90a00ba1", "e839247c", "weights"]),
+    ],
+)
 def test_refuses_another_model(gallery_path, change, words):
     Gallery.create(gallery_path, IDENTITY).close()
     with pytest.raises(GalleryError) as info:

@@ -66,7 +66,9 @@ def tiny_params():
 
 def _leaves_equal(a, b) -> bool:
     la, lb = jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)
-    return len(la) == len(lb) and all(np.array_equal(np.asarray(x), np.asarray(y)) for x, y in zip(la, lb))
+    return len(la) == len(lb) and all(
+        np.array_equal(np.asarray(x), np.asarray(y)) for x, y in zip(la, lb)
+    )
 
 
 # --- config -----------------------------------------------------------------------------------------------------------
@@ -104,7 +106,9 @@ def test_output_is_one_eighth(hw):
     images = jax.ShapeDtypeStruct((2, *hw, 3), jnp.float32)
     parts = jax.ShapeDtypeStruct((2, gh, gw, 56), jnp.float32)
     params = idnet_param_shapes(cfg)
-    out, inter = jax.eval_shape(lambda p, x, m: IdentityNet(cfg).apply({"params": p}, x, m), params, images, parts)
+    out, inter = jax.eval_shape(
+        lambda p, x, m: IdentityNet(cfg).apply({"params": p}, x, m), params, images, parts
+    )
     assert out.shape == (2, gh, gw, 64)
     assert inter["low_level"].shape == (2, gh, gw, 128)
     assert inter["stem"].shape == (2, hw[0] // 2, hw[1] // 2, 16)
@@ -113,7 +117,9 @@ def test_output_is_one_eighth(hw):
 
 def test_wrong_part_map_shape_is_reported(tiny_params):
     with pytest.raises(ValueError, match=r"part_maps: expected shape \(1, 8, 8, 56\)"):
-        IdentityNet(TINY).apply({"params": tiny_params}, jnp.zeros((1, 64, 64, 3)), jnp.zeros((1, 8, 7, 56)))
+        IdentityNet(TINY).apply(
+            {"params": tiny_params}, jnp.zeros((1, 64, 64, 3)), jnp.zeros((1, 8, 7, 56))
+        )
 
 
 def test_receptive_scale_impulse_lands_on_its_cell(tiny_params):
@@ -148,7 +154,9 @@ def test_person_mask_against_hand_built_part_maps():
     pm[3, 3, 18 + 2 * 7 + 1] = 0.03
     pm[0, 4, 18 + 2 * 2] = 0.04  # (0.04, 0.04) of limb 2: 0.0566 > 0.05, on
     pm[0, 4, 18 + 2 * 2 + 1] = -0.04
-    pm[1, 4, 18 + 2 * 5 + 1] = 0.04  # two limbs at 0.04 each: the max is taken per limb, not summed: off
+    pm[1, 4, 18 + 2 * 5 + 1] = (
+        0.04  # two limbs at 0.04 each: the max is taken per limb, not summed: off
+    )
     pm[1, 4, 18 + 2 * 6] = 0.04
     expected = np.zeros((4, 5), np.float32)
     expected[0, 0] = expected[2, 2] = expected[0, 4] = 1.0
@@ -184,7 +192,9 @@ def test_mixing_masks_low_level_features(tiny_params):
 
 
 def test_box_mask_cells():
-    boxes = jnp.asarray([[0.0, 0.0, 8.0, 8.0], [20.0, 9.0, 21.0, 10.0], [30.0, 30.0, 64.0, 64.0], [0, 0, 64, 64]])
+    boxes = jnp.asarray(
+        [[0.0, 0.0, 8.0, 8.0], [20.0, 9.0, 21.0, 10.0], [30.0, 30.0, 64.0, 64.0], [0, 0, 64, 64]]
+    )
     valid = jnp.asarray([True, True, True, False])
     m = np.asarray(box_mask(boxes, valid, (40, 48), grid_hw((40, 48))))
     expected = np.zeros((5, 6), np.float32)
@@ -201,7 +211,9 @@ def test_face_part_maps_render_nose_eyes_neck_and_face_limbs():
     render = jax.jit(render_face_part_maps, static_argnums=(2, 3))
     pm = np.asarray(render(lmk, jnp.asarray([True]), image_hw, grid))
     kp = np.asarray(face_keypoints(lmk, 2.0))[0]
-    np.testing.assert_allclose(kp[1], [78.0, 77.0 + 2.0 * 33.0])  # neck 2 eye-to-mouth distances below the mouth
+    np.testing.assert_allclose(
+        kp[1], [78.0, 77.0 + 2.0 * 33.0]
+    )  # neck 2 eye-to-mouth distances below the mouth
     for channel, (x, y) in zip((0, 1, 14, 15), kp):
         assert np.unravel_index(pm[..., channel].argmax(), grid) == (int(y // 8), int(x // 8))
     others = [c for c in range(18) if c not in (0, 1, 14, 15)]
@@ -212,13 +224,17 @@ def test_face_part_maps_render_nose_eyes_neck_and_face_limbs():
     paf = pm[..., 18 + 2 * neck_nose : 20 + 2 * neck_nose]
     on = np.linalg.norm(paf, axis=-1) > 0
     assert on[12, 9] and on[9, 9] and not on[12, 12]  # along the neck-nose segment, x = 78
-    np.testing.assert_allclose(paf[on], np.tile([0.0, -1.0], (on.sum(), 1)), atol=1e-6)  # pointing up to the nose
+    np.testing.assert_allclose(
+        paf[on], np.tile([0.0, -1.0], (on.sum(), 1)), atol=1e-6
+    )  # pointing up to the nose
     none = render(lmk, jnp.asarray([False]), image_hw, grid)
     assert np.abs(np.asarray(none)).max() == 0
 
 
 def test_face_to_body_boxes():
-    body = np.asarray(face_to_body_boxes(jnp.asarray([[10.0, 20.0, 30.0, 44.0]]), width_factor=3, height_factor=7))
+    body = np.asarray(
+        face_to_body_boxes(jnp.asarray([[10.0, 20.0, 30.0, 44.0]]), width_factor=3, height_factor=7)
+    )
     np.testing.assert_allclose(body, [[-10.0, 20.0, 50.0, 20.0 + 7 * 24.0]])
 
 
@@ -269,7 +285,11 @@ def test_parse_identities_gradient_hits_the_argmax_cells():
     idmap = rng.normal(size=(gh, gw, 3)).astype(np.float32)
     boxes = _random_boxes(rng, 6, h, w)
     valid = np.asarray([True, True, True, False, True, True])
-    grad_fn = jax.jit(jax.grad(lambda m: parse_identities(m, jnp.asarray(boxes), jnp.asarray(valid), (h, w)).sum()))
+    grad_fn = jax.jit(
+        jax.grad(
+            lambda m: parse_identities(m, jnp.asarray(boxes), jnp.asarray(valid), (h, w)).sum()
+        )
+    )
     grad = np.asarray(grad_fn(jnp.asarray(idmap)))
     expected = np.zeros_like(idmap)
     sy, sx = gh / h, gw / w
@@ -292,9 +312,15 @@ def test_parse_cameras_vmap_equals_loop():
     maps = rng.normal(size=(3, 5, 8, 4)).astype(np.float32)
     boxes = np.stack([_random_boxes(rng, 7, 40, 64) for _ in range(3)])
     valid = rng.uniform(size=(3, 7)) > 0.4
-    got = np.asarray(parse_identities_cameras(jnp.asarray(maps), jnp.asarray(boxes), jnp.asarray(valid), (40, 64)))
+    got = np.asarray(
+        parse_identities_cameras(
+            jnp.asarray(maps), jnp.asarray(boxes), jnp.asarray(valid), (40, 64)
+        )
+    )
     for c in range(3):
-        np.testing.assert_array_equal(got[c], _parse_reference(maps[c], boxes[c], valid[c], (40, 64)))
+        np.testing.assert_array_equal(
+            got[c], _parse_reference(maps[c], boxes[c], valid[c], (40, 64))
+        )
 
 
 # --- the pipeline hook ------------------------------------------------------------------------------------------------
@@ -308,7 +334,9 @@ def test_idnet_embed_shapes_norms_and_no_recompile(tiny_params):
     rng = np.random.default_rng(4)
     c, h, w, k = 2, 48, 64, 6
     frames = _frames(rng, c, h, w)
-    counted = jax.jit(chex.assert_max_traces(n=1)(lambda p, f, b, v: embed_boxes(p, TINY, f, b, v)[0]))
+    counted = jax.jit(
+        chex.assert_max_traces(n=1)(lambda p, f, b, v: embed_boxes(p, TINY, f, b, v)[0])
+    )
     before = idnet_embed._cache_size()
     for n_valid in (0, 1, 4, 6, 3):
         boxes = jnp.asarray(np.stack([_random_boxes(rng, k, h, w) for _ in range(c)]))
@@ -318,7 +346,9 @@ def test_idnet_embed_shapes_norms_and_no_recompile(tiny_params):
         norms = np.linalg.norm(emb, axis=-1)
         np.testing.assert_allclose(norms[np.asarray(valid)], 1.0, atol=1e-5)
         assert np.all(emb[~np.asarray(valid)] == 0)
-        np.testing.assert_allclose(np.asarray(counted(tiny_params, frames, boxes, valid)), emb, atol=1e-6)
+        np.testing.assert_allclose(
+            np.asarray(counted(tiny_params, frames, boxes, valid)), emb, atol=1e-6
+        )
     assert idnet_embed._cache_size() - before == 1
 
 
@@ -334,10 +364,19 @@ def test_idnet_embed_vmap_over_cameras_equals_loop(tiny_params):
     looped = idnet_embed(tiny_params, TINY, frames, boxes, valid, camera_loop=True)
     np.testing.assert_allclose(np.asarray(batched), np.asarray(looped), atol=1e-5)
     for landmarks in (None, lmk):
-        together = np.asarray(idnet_embed(tiny_params, TINY, frames, boxes, valid, landmarks, camera_loop=True))
+        together = np.asarray(
+            idnet_embed(tiny_params, TINY, frames, boxes, valid, landmarks, camera_loop=True)
+        )
         for i in range(c):
-            alone = idnet_embed(tiny_params, TINY, frames[i : i + 1], boxes[i : i + 1], valid[i : i + 1],
-                                None if landmarks is None else landmarks[i : i + 1], camera_loop=True)
+            alone = idnet_embed(
+                tiny_params,
+                TINY,
+                frames[i : i + 1],
+                boxes[i : i + 1],
+                valid[i : i + 1],
+                None if landmarks is None else landmarks[i : i + 1],
+                camera_loop=True,
+            )
             np.testing.assert_allclose(together[i], np.asarray(alone)[0], atol=1e-5)
 
 
@@ -346,13 +385,20 @@ def test_idnet_embed_landmarks_and_face_boxes(tiny_params):
     frames = _frames(rng, 1, 96, 96)
     face = jnp.asarray([[[40.0, 10.0, 56.0, 28.0], [0, 0, 1, 1]]])
     valid = jnp.asarray([[True, False]])
-    lmk = jnp.asarray([[[[44.0, 16.0], [52.0, 16.0], [48.0, 20.0], [45.0, 24.0], [51.0, 24.0]]] * 2])
+    lmk = jnp.asarray(
+        [[[[44.0, 16.0], [52.0, 16.0], [48.0, 20.0], [45.0, 24.0], [51.0, 24.0]]] * 2]
+    )
     embed = jax.jit(embed_boxes, static_argnums=(1,), static_argnames=("face_boxes",))
     plain = embed(tiny_params, TINY, frames, face, valid)[1]
     with_faces = embed(tiny_params, TINY, frames, face, valid, lmk, face_boxes=True)[1]
-    np.testing.assert_allclose(np.asarray(with_faces["parse_boxes"])[0, 0], [24.0, 10.0, 72.0, 10.0 + 7 * 18.0])
+    np.testing.assert_allclose(
+        np.asarray(with_faces["parse_boxes"])[0, 0], [24.0, 10.0, 72.0, 10.0 + 7 * 18.0]
+    )
     # the face source adds part channels and widens the mask beyond the box
-    assert np.asarray(plain["part_maps"]).max() == 0 and np.asarray(with_faces["part_maps"])[..., 0].max() > 0.5
+    assert (
+        np.asarray(plain["part_maps"]).max() == 0
+        and np.asarray(with_faces["part_maps"])[..., 0].max() > 0.5
+    )
     assert np.asarray(with_faces["person_mask"]).sum() > np.asarray(plain["person_mask"]).sum()
 
 
@@ -394,10 +440,17 @@ def test_mining_and_loss_match_brute_force(seed):
     ref_d = ((emb[:, None] - emb[None]) ** 2).sum(-1)
     np.testing.assert_allclose(d, ref_d, atol=1e-6)
     mine = jax.jit(mine_negatives, static_argnums=(4,))
-    negative, pair_ok = (np.asarray(x) for x in mine(jnp.asarray(d), jnp.asarray(labels), jnp.asarray(valid),
-                                                      jax.random.key(seed), 3))
+    negative, pair_ok = (
+        np.asarray(x)
+        for x in mine(
+            jnp.asarray(d), jnp.asarray(labels), jnp.asarray(valid), jax.random.key(seed), 3
+        )
+    )
     for a in range(n):
-        negs = sorted((j for j in range(n) if valid[a] and valid[j] and labels[j] != labels[a]), key=lambda j: d[a, j])
+        negs = sorted(
+            (j for j in range(n) if valid[a] and valid[j] and labels[j] != labels[a]),
+            key=lambda j: d[a, j],
+        )
         worst3 = set(negs[:3])
         for p in range(n):
             expect_pair = a != p and valid[a] and valid[p] and labels[a] == labels[p] and bool(negs)
@@ -405,8 +458,14 @@ def test_mining_and_loss_match_brute_force(seed):
             if expect_pair:
                 assert negative[a, p] in worst3
     loss_fn = jax.jit(triplet_loss, static_argnames=("margin", "num_hardest"))
-    loss, metrics = loss_fn(jnp.asarray(emb), jnp.asarray(labels), jnp.asarray(valid), jax.random.key(seed),
-                            margin=0.3, num_hardest=3)
+    loss, metrics = loss_fn(
+        jnp.asarray(emb),
+        jnp.asarray(labels),
+        jnp.asarray(valid),
+        jax.random.key(seed),
+        margin=0.3,
+        num_hardest=3,
+    )
     ref, count = _loss_reference(emb, labels, valid, negative, 0.3)
     assert int(metrics["pairs"]) == count
     np.testing.assert_allclose(float(loss), ref, rtol=1e-5, atol=1e-6)
@@ -462,7 +521,9 @@ def _synthetic_data(num_ids=4, frames_per_id=4, hw=(48, 48)):
     )
 
 
-SMALL_TRAIN = TrainConfig(learning_rate=3e-3, ids_per_batch=4, samples_per_id=2, window_hw=(32, 32), max_boxes=3)
+SMALL_TRAIN = TrainConfig(
+    learning_rate=3e-3, ids_per_batch=4, samples_per_id=2, window_hw=(32, 32), max_boxes=3
+)
 
 
 def test_sampler_windows():
@@ -484,8 +545,12 @@ def test_track_data_file_roundtrip(tmp_path):
     data = _synthetic_data()
     path = save_track_data(tmp_path / "d.npz", data)
     back = load_track_data(path)
-    assert all(np.array_equal(x, y) for x, y in zip(jax.tree_util.tree_leaves(tuple(data)),
-                                                    jax.tree_util.tree_leaves(tuple(back))))
+    assert all(
+        np.array_equal(x, y)
+        for x, y in zip(
+            jax.tree_util.tree_leaves(tuple(data)), jax.tree_util.tree_leaves(tuple(back))
+        )
+    )
     np.savez(tmp_path / "bad.npz", frames_0=data.frames[0])
     with pytest.raises(ValueError, match="missing"):
         load_track_data(tmp_path / "bad.npz")
@@ -535,14 +600,18 @@ def test_checkpoint_restore_gives_identical_params_and_outputs(tmp_path, tiny_pa
     save_idnet(tmp_path / "export", host.params, TINY, {"note": "test"})
     params, cfg = load_idnet(tmp_path / "export")
     assert cfg == TINY and _leaves_equal(params, host.params)
-    np.testing.assert_array_equal(np.asarray(idnet_embed(params, cfg, frames, boxes, valid)), np.asarray(out_a))
+    np.testing.assert_array_equal(
+        np.asarray(idnet_embed(params, cfg, frames, boxes, valid)), np.asarray(out_a)
+    )
     with pytest.raises(FileNotFoundError, match="idnet.json"):
         load_idnet(tmp_path / "nothing")
 
 
 def test_resumed_training_equals_uninterrupted(tmp_path):
     data = _synthetic_data()
-    quiet = dict(idnet_config=TINY, train_config=SMALL_TRAIN, checkpoint_every=100, log=lambda s: None)
+    quiet = dict(
+        idnet_config=TINY, train_config=SMALL_TRAIN, checkpoint_every=100, log=lambda s: None
+    )
     sampler = TripletBatchSampler(data, SMALL_TRAIN)
     step = make_train_step(TINY, SMALL_TRAIN)
     straight = init_train_state(TINY, SMALL_TRAIN)
@@ -557,8 +626,14 @@ def test_resumed_training_equals_uninterrupted(tmp_path):
     params, cfg = load_idnet(tmp_path / "b")  # the run folder's export
     assert cfg == TINY and _leaves_equal(params, straight.params)
     with pytest.raises(ValueError, match="other settings"):
-        train(data, tmp_path / "b", steps=5, idnet_config=TINY, train_config=TrainConfig(ids_per_batch=3,
-              samples_per_id=2, window_hw=(32, 32)), log=lambda s: None)
+        train(
+            data,
+            tmp_path / "b",
+            steps=5,
+            idnet_config=TINY,
+            train_config=TrainConfig(ids_per_batch=3, samples_per_id=2, window_hw=(32, 32)),
+            log=lambda s: None,
+        )
 
 
 def test_main_reports_a_missing_dataset(tmp_path, capsys):

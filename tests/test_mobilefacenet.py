@@ -9,7 +9,12 @@ import numpy as np
 import pytest
 from conftest import require_shared
 
-from jaxface.models.mobilefacenet import MobileFaceNet, MobileFaceNetConfig, l2_normalize, preprocess
+from jaxface.models.mobilefacenet import (
+    MobileFaceNet,
+    MobileFaceNetConfig,
+    l2_normalize,
+    preprocess,
+)
 from jaxface.recognizer import Recognizer, bucket_size, embed_faces
 from weights_convert import mobilefacenet as convert_mfn
 from weights_convert.common import ConversionError
@@ -18,8 +23,16 @@ from weights_convert.torch_reader import extract_state_dict, load_checkpoint
 VARIANTS = {
     # layout: (checkpoint, fixture, default weights name)
     "foamliu": ("mobilefacenet_foamliu_112x112.pt", "mobilefacenet_foamliu.npz", "mobilefacenet"),
-    "xiaoccer": ("mobilefacenet_xiaoccer_112x96.ckpt", "mobilefacenet_xiaoccer.npz", "mobilefacenet_xiaoccer"),
-    "insightface": ("mobilefacenet512_random_init.pth", "mobilefacenet512_random_init.npz", "mobilefacenet512"),
+    "xiaoccer": (
+        "mobilefacenet_xiaoccer_112x96.ckpt",
+        "mobilefacenet_xiaoccer.npz",
+        "mobilefacenet_xiaoccer",
+    ),
+    "insightface": (
+        "mobilefacenet512_random_init.pth",
+        "mobilefacenet512_random_init.npz",
+        "mobilefacenet512",
+    ),
 }
 
 _checkpoints: dict = {}
@@ -43,8 +56,14 @@ def converted():
 
     def get(layout):
         if layout not in out:
-            params, config, meta = convert_mfn.convert(checkpoint(layout), VARIANTS[layout][0], verify_forward=False)
-            out[layout] = (jax.tree_util.tree_map(jnp.asarray, params), MobileFaceNetConfig.from_dict(config), meta)
+            params, config, meta = convert_mfn.convert(
+                checkpoint(layout), VARIANTS[layout][0], verify_forward=False
+            )
+            out[layout] = (
+                jax.tree_util.tree_map(jnp.asarray, params),
+                MobileFaceNetConfig.from_dict(config),
+                meta,
+            )
         return out[layout]
 
     return get
@@ -64,11 +83,17 @@ def test_golden_parity(converted, layout):
     np.testing.assert_allclose(np.asarray(x_ours), np.asarray(x_fixture), atol=1e-5)
     expected = data["embedding"]
     both = np.asarray(net(params, jnp.concatenate([x_fixture, x_ours])))
-    for name, got in (("input_nchw", both[: len(expected)]), ("crops_bgr", both[len(expected):])):
+    for name, got in (("input_nchw", both[: len(expected)]), ("crops_bgr", both[len(expected) :])):
         cos = cosine(got, expected)
-        assert cos.min() > 0.9999, f"{layout} from {name}: worst cosine {cos.min():.6f} (face {cos.argmin()})"
-    if layout != "insightface":  # its upstream output is L2-normalised already; ours is raw, like the other two
-        np.testing.assert_allclose(both[: len(expected)], expected, atol=2e-3 * np.abs(expected).max())
+        assert cos.min() > 0.9999, (
+            f"{layout} from {name}: worst cosine {cos.min():.6f} (face {cos.argmin()})"
+        )
+    if (
+        layout != "insightface"
+    ):  # its upstream output is L2-normalised already; ours is raw, like the other two
+        np.testing.assert_allclose(
+            both[: len(expected)], expected, atol=2e-3 * np.abs(expected).max()
+        )
 
 
 def test_layout_detection_and_names():
@@ -140,8 +165,11 @@ def test_config_validation():
         MobileFaceNetConfig.from_dict({"variant": "foamliu", "depth": 3})
     with pytest.raises(ValueError, match=r"expects \(N, 112, 96, 3\)"):
         cfg = MobileFaceNetConfig.xiaoccer()
-        jax.eval_shape(MobileFaceNet(cfg).init, jax.random.PRNGKey(0), jax.ShapeDtypeStruct((1, 112, 112, 3),
-                                                                                             jnp.float32))
+        jax.eval_shape(
+            MobileFaceNet(cfg).init,
+            jax.random.PRNGKey(0),
+            jax.ShapeDtypeStruct((1, 112, 112, 3), jnp.float32),
+        )
 
 
 def test_l2_normalize_keeps_zero_vectors():
@@ -150,7 +178,16 @@ def test_l2_normalize_keeps_zero_vectors():
 
 
 def test_bucket_size():
-    assert [bucket_size(n) for n in (1, 2, 8, 9, 33, 128, 129, 300)] == [1, 8, 8, 32, 128, 128, 256, 384]
+    assert [bucket_size(n) for n in (1, 2, 8, 9, 33, 128, 129, 300)] == [
+        1,
+        8,
+        8,
+        32,
+        128,
+        128,
+        256,
+        384,
+    ]
 
 
 @pytest.fixture(scope="module")
@@ -163,8 +200,19 @@ def weights_dir(tmp_path_factory, converted):
     folder = tmp_path_factory.mktemp("weights")
     ckpt, _, name = VARIANTS["xiaoccer"]
     params, cfg, meta = converted("xiaoccer")
-    meta = {**meta, "source_checkpoint": ckpt, "source_sha256": sha256_of(require_shared("weights", ckpt))}
-    save_model(folder, name, "mobilefacenet", jax.tree_util.tree_map(np.asarray, params), cfg.to_dict(), meta)
+    meta = {
+        **meta,
+        "source_checkpoint": ckpt,
+        "source_sha256": sha256_of(require_shared("weights", ckpt)),
+    }
+    save_model(
+        folder,
+        name,
+        "mobilefacenet",
+        jax.tree_util.tree_map(np.asarray, params),
+        cfg.to_dict(),
+        meta,
+    )
     return folder
 
 
@@ -180,7 +228,9 @@ def test_embed_faces_from_frames_matches_opencv_crops(recognizer):
     align = np.load(require_shared("fixtures", "align.npz"))
     frame = np.load(require_shared("fixtures", "retinaface_crowd_1024x624.npz"))["image_bgr"]
     rec = recognizer
-    step = jax.jit(chex.assert_max_traces(n=1)(lambda p, f, l, v: embed_faces(p, f, l, v, config=rec.config)))
+    step = jax.jit(
+        chex.assert_max_traces(n=1)(lambda p, f, l, v: embed_faces(p, f, l, v, config=rec.config))
+    )
     reference = rec.embed_aligned(align["crops_112x96_bgr"][:8])
     frames = jnp.asarray(np.stack([frame, frame]))
     for counts in ((8, 3), (5, 0)):

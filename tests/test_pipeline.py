@@ -2,13 +2,12 @@
 
 import csv
 import json
-from pathlib import Path
 
 import cv2
 import numpy as np
 import pytest
-
 from conftest import require_shared
+
 from jaxface.cli import main
 from jaxface.detector import read_image
 from jaxface.gallery import Gallery
@@ -17,7 +16,14 @@ from jaxface.pipeline import FacePipeline, PipelineConfig, TrackIdentities, dete
 pytestmark = pytest.mark.slow
 
 YTF = ["Aaron_Guiel", "Agbani_Darego", "Aishwarya_Rai", "Albert_Brooks"]
-HAMILTON_PEOPLE = ["lin_manuel_miranda", "alex_lacamoire", "obama", "biden", "kit_harington", "rose_leslie"]
+HAMILTON_PEOPLE = [
+    "lin_manuel_miranda",
+    "alex_lacamoire",
+    "obama",
+    "biden",
+    "kit_harington",
+    "rose_leslie",
+]
 
 
 def _ytf_clip(person):
@@ -38,8 +44,10 @@ def _enrol(pipe, gallery_path, items):
     for name, image in items:
         det = pipe.detector.detect([image])[0]
         assert len(det) >= 1, name
-        biggest = int(np.argmax((det.boxes[:, 2] - det.boxes[:, 0]) * (det.boxes[:, 3] - det.boxes[:, 1])))
-        emb = pipe.recognizer.embed_image(image, det.landmarks[biggest:biggest + 1])
+        biggest = int(
+            np.argmax((det.boxes[:, 2] - det.boxes[:, 0]) * (det.boxes[:, 3] - det.boxes[:, 1]))
+        )
+        emb = pipe.recognizer.embed_image(image, det.landmarks[biggest : biggest + 1])
         gallery.add_photo(name, emb[0], f"{name}-{len(gallery.photos())}")
     return gallery
 
@@ -76,7 +84,7 @@ def test_four_youtube_cameras_named_right_one_compile(weights_dir, ytf_setup, tm
     assert report["status"] == "complete" and report["errors"] == 0
     summary = json.loads((out / "summary.json").read_text())
     assert summary["status"] == "complete"
-    for cam_name, info in summary["cameras"].items():
+    for _cam_name, info in summary["cameras"].items():
         assert (out / info["csv"]).is_file()
     names_by_cam = {}
     for (clip, labels), person in zip(clips, YTF):
@@ -94,7 +102,9 @@ def test_four_youtube_cameras_named_right_one_compile(weights_dir, ytf_setup, tm
             if label[0] <= cx <= label[2] and label[1] <= cy <= label[3]:
                 on_person += 1
                 named += ident == person
-                assert ident in (person, "unknown"), f"{cam} frame {frame}: {ident} instead of {person}"
+                assert ident in (person, "unknown"), (
+                    f"{cam} frame {frame}: {ident} instead of {person}"
+                )
         assert on_person >= 0.8 * min(len(frames), 100) - 3, (cam, on_person)
         assert named >= 0.9 * on_person, (cam, named, on_person)
         names_by_cam[person] = summary["identities"][person]["cameras"]
@@ -125,8 +135,21 @@ def hamilton_gallery(weights_dir, tmp_path_factory):
 def test_hamilton_clip_names_lin_manuel_miranda(weights_dir, hamilton_gallery, tmp_path):
     video = require_shared("data", "videos", "fr_short_hamilton_clip.mp4")
     out = tmp_path / "ham"
-    rc = main(["track", str(video), "--gallery", str(hamilton_gallery), "--out", str(out), "--weights",
-               str(weights_dir), "--quiet", "--max-frames", "160"])
+    rc = main(
+        [
+            "track",
+            str(video),
+            "--gallery",
+            str(hamilton_gallery),
+            "--out",
+            str(out),
+            "--weights",
+            str(weights_dir),
+            "--quiet",
+            "--max-frames",
+            "160",
+        ]
+    )
     assert rc == 0
     rows = _read_csv(out / "fr_short_hamilton_clip.csv")
     assert all(len(r) == 12 for r in rows)
@@ -149,7 +172,9 @@ def test_pedestrian_video_many_faces_at_once(weights_dir, tmp_path):
     per_frame = {}
     for r in rows:
         per_frame.setdefault(r.frame, set()).add(r.track_id)
-        assert 0 <= r.box_xyxy[0] < 1920 and 0 <= r.box_xyxy[1] < 1080  # mapped back to input pixels
+        assert (
+            0 <= r.box_xyxy[0] < 1920 and 0 <= r.box_xyxy[1] < 1080
+        )  # mapped back to input pixels
     assert max(len(v) for v in per_frame.values()) >= 3
     assert all(r.identity == "unknown" for r in rows)  # no gallery: nobody is named
 
@@ -198,7 +223,9 @@ def test_idnet_option_runs_in_the_job(weights_dir, ytf_setup, tmp_path):
     config = IdNetConfig()
     save_idnet(tmp_path / "idnet", init_idnet(config, jax.random.key(0)), config)
     gallery_path, _, clips = ytf_setup
-    pipe = FacePipeline(gallery_path, weights_dir, config=PipelineConfig(idnet=str(tmp_path / "idnet")))
+    pipe = FacePipeline(
+        gallery_path, weights_dir, config=PipelineConfig(idnet=str(tmp_path / "idnet"))
+    )
     rows = pipe.process([str(clips[2][0]), str(clips[1][0])])
     assert rows[0] and rows[1]
     assert pipe.timings["idnet_s"] > 0
@@ -208,8 +235,19 @@ def test_idnet_option_runs_in_the_job(weights_dir, ytf_setup, tmp_path):
 def test_interrupted_run_resumes_to_the_same_result(weights_dir, ytf_setup, tmp_path, monkeypatch):
     gallery_path, _, clips = ytf_setup
     inputs = [str(clips[0][0]), str(clips[2][0])]
-    args = ["track", *inputs, "--gallery", str(gallery_path), "--weights", str(weights_dir), "--quiet",
-            "--checkpoint-every", "10", "--max-frames", "60"]
+    args = [
+        "track",
+        *inputs,
+        "--gallery",
+        str(gallery_path),
+        "--weights",
+        str(weights_dir),
+        "--quiet",
+        "--checkpoint-every",
+        "10",
+        "--max-frames",
+        "60",
+    ]
     assert main([*args, "--out", str(tmp_path / "full")]) == 0
 
     from jaxface import runner
@@ -246,7 +284,9 @@ def test_fresh_run_discards_an_earlier_runs_checkpoint(tmp_path):
     sink = DirectorySink(tmp_path)
     info = SourceInfo("cam", "cam.mp4", "video", 25.0, 10, 4, 4)
     assert sink.begin([info], {}, resume=False) is None
-    assert not stale.exists()  # an interrupted fresh run can never be resumed from the older checkpoint
+    assert (
+        not stale.exists()
+    )  # an interrupted fresh run can never be resumed from the older checkpoint
     sink.finish("complete", {})
 
 
@@ -257,9 +297,24 @@ def test_bad_inputs_are_reported_and_the_rest_continue(weights_dir, ytf_setup, t
     empty_dir = tmp_path / "no_frames"
     empty_dir.mkdir()
     out = tmp_path / "out"
-    rc = main(["track", str(tmp_path / "missing.mp4"), str(corrupt), str(empty_dir), str(clips[2][0]),
-               "--gallery", str(gallery_path), "--weights", str(weights_dir), "--out", str(out), "--quiet",
-               "--max-frames", "20"])
+    rc = main(
+        [
+            "track",
+            str(tmp_path / "missing.mp4"),
+            str(corrupt),
+            str(empty_dir),
+            str(clips[2][0]),
+            "--gallery",
+            str(gallery_path),
+            "--weights",
+            str(weights_dir),
+            "--out",
+            str(out),
+            "--quiet",
+            "--max-frames",
+            "20",
+        ]
+    )
     assert rc == 1
     summary = json.loads((out / "summary.json").read_text())
     errors = " ".join(e["error"] for e in summary["errors"])
@@ -303,24 +358,57 @@ def test_output_problems_give_clear_errors(weights_dir, ytf_setup, tmp_path, cap
 
 def test_gallery_of_another_recognizer_is_refused(weights_dir, ytf_setup, tmp_path, capsys):
     gallery_path, _, clips = ytf_setup
-    rc = main(["track", str(clips[2][0]), "--gallery", str(gallery_path), "--weights", str(weights_dir),
-               "--recognizer", "mobilefacenet_xiaoccer", "--out", str(tmp_path / "o"), "--quiet"])
+    rc = main(
+        [
+            "track",
+            str(clips[2][0]),
+            "--gallery",
+            str(gallery_path),
+            "--weights",
+            str(weights_dir),
+            "--recognizer",
+            "mobilefacenet_xiaoccer",
+            "--out",
+            str(tmp_path / "o"),
+            "--quiet",
+        ]
+    )
     assert rc == 2
     err = capsys.readouterr().err
     assert "mobilefacenet_xiaoccer" in err or "xiaoccer" in err
 
 
-def test_detect_every_carries_tracks_by_prediction_and_video_output(weights_dir, ytf_setup, tmp_path):
+def test_detect_every_carries_tracks_by_prediction_and_video_output(
+    weights_dir, ytf_setup, tmp_path
+):
     gallery_path, _, clips = ytf_setup
     out = tmp_path / "every2"
-    rc = main(["track", str(clips[2][0]), "--gallery", str(gallery_path), "--weights", str(weights_dir), "--quiet",
-               "--out", str(out), "--detect-every", "2", "--max-frames", "30", "--video"])
+    rc = main(
+        [
+            "track",
+            str(clips[2][0]),
+            "--gallery",
+            str(gallery_path),
+            "--weights",
+            str(weights_dir),
+            "--quiet",
+            "--out",
+            str(out),
+            "--detect-every",
+            "2",
+            "--max-frames",
+            "30",
+            "--video",
+        ]
+    )
     assert rc == 0
     rows = _read_csv(out / "0.csv")
     predicted = [r for r in rows if float(r[6]) == -1.0]
     detected = [r for r in rows if float(r[6]) > 0]
     assert predicted and detected
-    assert all(int(r[0]) % 2 == 0 for r in predicted)  # frames 2, 4, ... (steps 1, 3, ...) skip the detector
+    assert all(
+        int(r[0]) % 2 == 0 for r in predicted
+    )  # frames 2, 4, ... (steps 1, 3, ...) skip the detector
     assert {r[10] for r in rows} <= {"Aishwarya_Rai", "unknown"}
     cap = cv2.VideoCapture(str(out / "0.mp4"))
     assert int(cap.get(cv2.CAP_PROP_FRAME_COUNT)) == 30

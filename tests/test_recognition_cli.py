@@ -19,8 +19,11 @@ SIZE = 320
 def letterbox(src, dst):
     image = cv2.imread(str(src), cv2.IMREAD_COLOR)
     scale = SIZE / max(image.shape[:2])
-    image = cv2.resize(image, (round(image.shape[1] * scale), round(image.shape[0] * scale)),
-                       interpolation=cv2.INTER_AREA)
+    image = cv2.resize(
+        image,
+        (round(image.shape[1] * scale), round(image.shape[0] * scale)),
+        interpolation=cv2.INTER_AREA,
+    )
     canvas = np.zeros((SIZE, SIZE, 3), np.uint8)
     canvas[: image.shape[0], : image.shape[1]] = image
     dst.parent.mkdir(parents=True, exist_ok=True)
@@ -39,7 +42,14 @@ def save_retinaface(folder):
     source = require_shared("weights", "retinaface_mnet025.pth")
     config = RetinaFaceConfig.mobilenet025()
     params = convert_state_dict(extract_state_dict(load_checkpoint(source)), str(source), config)
-    save_model(folder, "retinaface", "retinaface", params, config.to_dict(), {"source_checkpoint": source.name})
+    save_model(
+        folder,
+        "retinaface",
+        "retinaface",
+        params,
+        config.to_dict(),
+        {"source_checkpoint": source.name},
+    )
 
 
 @pytest.fixture(scope="module")
@@ -55,7 +65,9 @@ def weights(tmp_path_factory):
     foamliu = require_shared("weights", "mobilefacenet_foamliu_112x112.pt")
     assert convert_main(["mobilefacenet", str(foamliu), str(folder)]) == 0
     record = json.loads((folder / "mobilefacenet" / "model.json").read_text())
-    assert record["config"]["variant"] == "foamliu" and record["source_sha256"].startswith("90a00ba1")
+    assert record["config"]["variant"] == "foamliu" and record["source_sha256"].startswith(
+        "90a00ba1"
+    )
     xiaoccer = require_shared("weights", "mobilefacenet_xiaoccer_112x96.ckpt")
     original = convert_mfn.convert
     convert_mfn.convert = lambda obj, source: original(obj, source, verify_forward=False)
@@ -78,8 +90,12 @@ def photos(tmp_path_factory):
         "obama_3": letterbox(ident / "obama" / "fr_obama3.jpg", root / "src" / "obama_3.jpg"),
         "biden": letterbox(ident / "biden" / "fr_biden.jpg", root / "src" / "biden.jpg"),
         "kit": letterbox(ident / "kit_harington" / "fr_john1.jpeg", root / "src" / "kit.jpg"),
-        "group": letterbox(shared / "photos" / "fr_obama_and_biden.jpg", root / "src" / "group.jpg"),
-        "grass": letterbox(shared / "photos" / "no_face" / "fa_grass_no_face.jpg", root / "src" / "grass.jpg"),
+        "group": letterbox(
+            shared / "photos" / "fr_obama_and_biden.jpg", root / "src" / "group.jpg"
+        ),
+        "grass": letterbox(
+            shared / "photos" / "no_face" / "fa_grass_no_face.jpg", root / "src" / "grass.jpg"
+        ),
         "stranger": letterbox(ident / "unknown" / "isf_1423.jpg", root / "src" / "stranger.jpg"),
     }
     return out
@@ -115,8 +131,17 @@ def run_cli(capsys, *argv):
 def test_enroll_reports_every_skip_and_enrols_the_rest(tmp_path, weights, photos, capsys):
     people = make_people(tmp_path / "people", photos)
     gallery = tmp_path / "gallery.db"
-    code, out, err = run_cli(capsys, "enroll", people, "--gallery", gallery, "--weights", weights,
-                             "--report", tmp_path / "report.json")
+    code, out, err = run_cli(
+        capsys,
+        "enroll",
+        people,
+        "--gallery",
+        gallery,
+        "--weights",
+        weights,
+        "--report",
+        tmp_path / "report.json",
+    )
     assert code == 0, err
     assert "enrolled Obama: 2 photo(s) (new)" in out
     assert "enrolled biden: 1 photo(s)" in out and "enrolled kit: 1 photo(s)" in out
@@ -131,7 +156,9 @@ def test_enroll_reports_every_skip_and_enrols_the_rest(tmp_path, weights, photos
         "stray.jpg": "not inside a person's sub-folder",
     }
     report = json.loads((tmp_path / "report.json").read_text())
-    reasons = {item["path"].rstrip("/").split("/")[-1]: item["reason"] for item in report["skipped"]}
+    reasons = {
+        item["path"].rstrip("/").split("/")[-1]: item["reason"] for item in report["skipped"]
+    }
     for name, words in expected_skips.items():
         assert name in reasons and words in reasons[name], (name, reasons)
         assert words in err
@@ -140,7 +167,9 @@ def test_enroll_reports_every_skip_and_enrols_the_rest(tmp_path, weights, photos
     # inspect
     code, out, _ = run_cli(capsys, "enroll", "--gallery", gallery, "--list")
     assert code == 0
-    assert "3 people, 4 photos" in out and "foamliu-112x112-128d" in out and "Obama: 2 photo(s)" in out
+    assert (
+        "3 people, 4 photos" in out and "foamliu-112x112-128d" in out and "Obama: 2 photo(s)" in out
+    )
 
     # re-running only adds what is new; already enrolled photos are not errors
     shutil.copy(photos["obama_3"], people / "Obama" / "3.jpg")
@@ -150,24 +179,58 @@ def test_enroll_reports_every_skip_and_enrols_the_rest(tmp_path, weights, photos
     assert "already enrolled (unchanged)" in out
 
     # identify: a known face, a stranger, a group photo, and an unreadable file
-    code, out, err = run_cli(capsys, "identify", photos["obama_2"], photos["stranger"], photos["group"],
-                             people / "biden" / "broken.jpg", "--gallery", gallery, "--weights", weights,
-                             "--json", tmp_path / "ids.json")
+    code, out, err = run_cli(
+        capsys,
+        "identify",
+        photos["obama_2"],
+        photos["stranger"],
+        photos["group"],
+        people / "biden" / "broken.jpg",
+        "--gallery",
+        gallery,
+        "--weights",
+        weights,
+        "--json",
+        tmp_path / "ids.json",
+    )
     assert code == 1 and "broken.jpg" in err  # one unreadable input, the others still reported
     result = json.loads((tmp_path / "ids.json").read_text())
     by_source = {r["source"].split("/")[-1]: r["faces"] for r in result["images"]}
-    assert by_source["obama_2.jpg"][0]["name"] == "Obama" and by_source["obama_2.jpg"][0]["similarity"] > 0.6
+    assert (
+        by_source["obama_2.jpg"][0]["name"] == "Obama"
+        and by_source["obama_2.jpg"][0]["similarity"] > 0.6
+    )
     assert by_source["stranger.jpg"][0]["name"] == "unknown"
     assert {"Obama", "biden"} <= {f["name"] for f in by_source["group.jpg"]}
     assert "-> Obama (similarity" in out and "-> unknown (best similarity" in out
 
     # a gallery of another variant is refused, naming both
-    code, out, err = run_cli(capsys, "identify", photos["obama_2"], "--gallery", gallery, "--weights", weights,
-                             "--recognizer", "xiaoccer")
+    code, out, err = run_cli(
+        capsys,
+        "identify",
+        photos["obama_2"],
+        "--gallery",
+        gallery,
+        "--weights",
+        weights,
+        "--recognizer",
+        "xiaoccer",
+    )
     assert code == 2
-    assert "foamliu-112x112-128d" in err and "xiaoccer-112x96-128d" in err and "model variant" in err
-    code, _, err = run_cli(capsys, "enroll", people, "--gallery", gallery, "--weights", weights,
-                           "--recognizer", "xiaoccer")
+    assert (
+        "foamliu-112x112-128d" in err and "xiaoccer-112x96-128d" in err and "model variant" in err
+    )
+    code, _, err = run_cli(
+        capsys,
+        "enroll",
+        people,
+        "--gallery",
+        gallery,
+        "--weights",
+        weights,
+        "--recognizer",
+        "xiaoccer",
+    )
     assert code == 2 and "xiaoccer-112x96-128d" in err
 
     # remove a person
@@ -180,25 +243,49 @@ def test_enroll_nothing_usable_exits_1(tmp_path, weights, photos, capsys):
     (people / "nobody").mkdir(parents=True)
     shutil.copy(photos["grass"], people / "nobody" / "grass.jpg")
     (people / "empty").mkdir()
-    code, out, err = run_cli(capsys, "enroll", people, "--gallery", tmp_path / "g.db", "--weights", weights)
+    code, out, err = run_cli(
+        capsys, "enroll", people, "--gallery", tmp_path / "g.db", "--weights", weights
+    )
     assert code == 1
     assert "nothing was enrolled" in err and "no face found" in err and "empty folder" in err
 
 
 def test_enroll_usage_errors(tmp_path, weights, capsys):
-    code, _, err = run_cli(capsys, "enroll", tmp_path / "missing", "--gallery", tmp_path / "g.db",
-                           "--weights", weights)
+    code, _, err = run_cli(
+        capsys, "enroll", tmp_path / "missing", "--gallery", tmp_path / "g.db", "--weights", weights
+    )
     assert code == 2 and "is not a folder" in err
     (tmp_path / "junk.db").write_text("not sqlite at all" * 50)
     (tmp_path / "people").mkdir()
-    code, _, err = run_cli(capsys, "enroll", tmp_path / "people", "--gallery", tmp_path / "junk.db",
-                           "--weights", weights)
+    code, _, err = run_cli(
+        capsys,
+        "enroll",
+        tmp_path / "people",
+        "--gallery",
+        tmp_path / "junk.db",
+        "--weights",
+        weights,
+    )
     assert code == 2 and "not a jaxface gallery" in err
-    code, _, err = run_cli(capsys, "identify", tmp_path / "x.jpg", "--gallery", tmp_path / "none.db",
-                           "--weights", weights)
+    code, _, err = run_cli(
+        capsys,
+        "identify",
+        tmp_path / "x.jpg",
+        "--gallery",
+        tmp_path / "none.db",
+        "--weights",
+        weights,
+    )
     assert code == 2 and "does not exist" in err
-    code, _, err = run_cli(capsys, "enroll", tmp_path / "people", "--gallery", tmp_path / "g.db",
-                           "--weights", tmp_path / "no_weights")
+    code, _, err = run_cli(
+        capsys,
+        "enroll",
+        tmp_path / "people",
+        "--gallery",
+        tmp_path / "g.db",
+        "--weights",
+        tmp_path / "no_weights",
+    )
     assert code == 2 and "weights_convert" in err
 
 
@@ -210,7 +297,9 @@ def test_embed_aligned_crops(tmp_path, weights, capsys):
         cv2.imwrite(str(path), data["crops_bgr"][i])
         paths.append(path)
     out_file = tmp_path / "emb.npy"
-    code, out, err = run_cli(capsys, "embed", *paths, "--aligned", "--out", out_file, "--weights", weights)
+    code, out, err = run_cli(
+        capsys, "embed", *paths, "--aligned", "--out", out_file, "--weights", weights
+    )
     assert code == 0, err
     emb = np.load(out_file)
     assert emb.shape == (5, 128) and emb.dtype == np.float32
@@ -224,20 +313,40 @@ def test_embed_aligned_crops(tmp_path, weights, capsys):
     # a crop of the wrong size for this recogniser: nothing written, expected vs received in the message
     wrong = tmp_path / "wide.png"
     cv2.imwrite(str(wrong), np.zeros((112, 96, 3), np.uint8))
-    code, _, err = run_cli(capsys, "embed", paths[0], wrong, "--aligned", "--out", tmp_path / "bad.npy",
-                           "--weights", weights)
+    code, _, err = run_cli(
+        capsys,
+        "embed",
+        paths[0],
+        wrong,
+        "--aligned",
+        "--out",
+        tmp_path / "bad.npy",
+        "--weights",
+        weights,
+    )
     assert code == 1 and "must be 112x112" in err and "got 96x112" in err
     assert not (tmp_path / "bad.npy").exists()
     # the 112x96 variant takes it
-    code, _, err = run_cli(capsys, "embed", wrong, "--aligned", "--out", tmp_path / "x.npy", "--weights", weights,
-                           "--recognizer", "xiaoccer")
+    code, _, err = run_cli(
+        capsys,
+        "embed",
+        wrong,
+        "--aligned",
+        "--out",
+        tmp_path / "x.npy",
+        "--weights",
+        weights,
+        "--recognizer",
+        "xiaoccer",
+    )
     assert code == 0, err and np.load(tmp_path / "x.npy").shape == (1, 128)
 
 
 def test_embed_detects_faces_without_aligned(tmp_path, weights, photos, capsys):
     out_file = tmp_path / "faces.npy"
-    code, out, err = run_cli(capsys, "embed", photos["group"], photos["grass"], "--out", out_file,
-                             "--weights", weights)
+    code, out, err = run_cli(
+        capsys, "embed", photos["group"], photos["grass"], "--out", out_file, "--weights", weights
+    )
     assert code == 0, err
     emb = np.load(out_file)
     rows = json.loads(out_file.with_suffix(".json").read_text())["rows"]

@@ -1,11 +1,11 @@
 """RetinaFace: conversion, raw-head and post-processed parity with the upstream fixtures, batching, recompiles."""
 
-import numpy as np
-import pytest
 import jax
 import jax.numpy as jnp
-
+import numpy as np
+import pytest
 from conftest import require_shared
+
 from jaxface.detector import DetectorConfig, FaceDetector, detect_faces, letterbox
 from jaxface.models.retinaface import RetinaFace, RetinaFaceConfig, prior_boxes, upsample_nearest_to
 from jaxface.ops.boxes import iou_matrix
@@ -14,8 +14,14 @@ from weights_convert.common import ConversionError
 from weights_convert.retinaface import convert_state_dict
 from weights_convert.torch_reader import extract_state_dict, load_checkpoint
 
-FIXTURES = ["crowd_1024x624", "obama_biden_1000x714", "hamilton_f100_640x360", "group_odd_357x533",
-            "noise_240x320", "zipckpt_hamilton_f100_640x360"]
+FIXTURES = [
+    "crowd_1024x624",
+    "obama_biden_1000x714",
+    "hamilton_f100_640x360",
+    "group_odd_357x533",
+    "noise_240x320",
+    "zipckpt_hamilton_f100_640x360",
+]
 # Raw-head tolerance. The float32 upstream run itself is only good to about 1e-4 on the landmark head, whose values
 # reach 12 (measured: upstream float32 vs our float64 forward, max 7.2e-5); we allow 1e-4 absolute plus 1e-5 relative.
 ATOL, RTOL = 1e-4, 1e-5
@@ -32,7 +38,10 @@ def _model_name(name):
 @pytest.fixture(scope="module")
 def detectors(weights_dir):
     cfg = DetectorConfig.reference()
-    return {n: FaceDetector(weights_dir, n, cfg, batch_size=1) for n in ("retinaface", "retinaface_mnet025_retrained_zip")}
+    return {
+        n: FaceDetector(weights_dir, n, cfg, batch_size=1)
+        for n in ("retinaface", "retinaface_mnet025_retrained_zip")
+    }
 
 
 @pytest.mark.parametrize("name", FIXTURES)
@@ -41,7 +50,9 @@ def test_raw_heads_match_upstream(detectors, name):
     det = detectors[_model_name(name)]
     assert str(d["checkpoint"]).endswith("mobilenet0.25_Final.pth")
     img = d["image_bgr"].astype(np.float32) - np.asarray(det.model_config.mean_bgr, np.float32)
-    heads, _ = jax.jit(lambda p, x: RetinaFace(det.model_config).apply({"params": p}, x))(det.params, img[None])
+    heads, _ = jax.jit(lambda p, x: RetinaFace(det.model_config).apply({"params": p}, x))(
+        det.params, img[None]
+    )
     np.testing.assert_array_equal(prior_boxes(det.model_config, *img.shape[:2]), d["priors"])
     for key in ("loc", "conf", "landms"):
         ours = np.asarray(heads[key][0])
@@ -55,7 +66,9 @@ def test_raw_heads_match_upstream(detectors, name):
 def test_postprocessed_detections_match_upstream(detectors, name):
     d = _fixture(name)
     img = d["image_bgr"]
-    out = jax.device_get(detectors[_model_name(name)].detect_arrays(img[None], np.array([img.shape[:2]], np.int32)))
+    out = jax.device_get(
+        detectors[_model_name(name)].detect_arrays(img[None], np.array([img.shape[:2]], np.int32))
+    )
     valid = out.valid[0]
     boxes, scores, lmk = out.boxes[0][valid], out.scores[0][valid], out.landmarks[0][valid]
     ref = d["dets"]
@@ -73,7 +86,9 @@ def test_postprocessed_detections_match_upstream(detectors, name):
 
 
 def test_conversion_lists_every_mismatch():
-    state = dict(extract_state_dict(load_checkpoint(require_shared("weights", "retinaface_mnet025.pth"))))
+    state = dict(
+        extract_state_dict(load_checkpoint(require_shared("weights", "retinaface_mnet025.pth")))
+    )
     del state["fpn.merge1.0.weight"]
     del state["ssh2.conv3X3.1.running_var"]
     state["extra.layer.weight"] = np.zeros(3, np.float32)
@@ -81,14 +96,23 @@ def test_conversion_lists_every_mismatch():
     with pytest.raises(ConversionError) as info:
         convert_state_dict(state, "doctored.pth", RetinaFaceConfig())
     message = str(info.value)
-    for needle in ("doctored.pth", "fpn.merge1.0.weight", "ssh2.conv3X3.1.running_var", "extra.layer.weight",
-                   "BboxHead.1.conv1x1.bias (shape (7,), expected (4,))" .replace("(4,)", "(8,)")):
+    for needle in (
+        "doctored.pth",
+        "fpn.merge1.0.weight",
+        "ssh2.conv3X3.1.running_var",
+        "extra.layer.weight",
+        "BboxHead.1.conv1x1.bias (shape (7,), expected (4,))".replace("(4,)", "(8,)"),
+    ):
         assert needle in message, needle
 
 
 def test_wrong_architecture_is_refused():
-    state = extract_state_dict(load_checkpoint(require_shared("weights", "mobilefacenet_foamliu_112x112.pt")))
-    with pytest.raises(ConversionError, match="missing or wrong in checkpoint: body.stage1.0.0.weight"):
+    state = extract_state_dict(
+        load_checkpoint(require_shared("weights", "mobilefacenet_foamliu_112x112.pt"))
+    )
+    with pytest.raises(
+        ConversionError, match="missing or wrong in checkpoint: body.stage1.0.0.weight"
+    ):
         convert_state_dict(state, "mobilefacenet.pt", RetinaFaceConfig())
 
 
@@ -113,15 +137,17 @@ def test_nearest_upsampling_follows_torch_floor_rule():
 def _four_cameras():
     crowd = _fixture("crowd_1024x624")["image_bgr"]
     return [
-        _fixture("noise_240x320")["image_bgr"],      # 0 faces
+        _fixture("noise_240x320")["image_bgr"],  # 0 faces
         _fixture("hamilton_f100_640x360")["image_bgr"],  # 1 face
-        crowd,                                        # about 30 faces
-        crowd[:360, :640],                            # a crowd crop
+        crowd,  # about 30 faces
+        crowd[:360, :640],  # a crowd crop
     ]
 
 
 def test_one_compile_for_0_1_and_30_faces(weights_dir):
-    det = FaceDetector(weights_dir, config=DetectorConfig(min_score=0.2, max_faces=64), batch_size=4)
+    det = FaceDetector(
+        weights_dir, config=DetectorConfig(min_score=0.2, max_faces=64), batch_size=4
+    )
     frames = _four_cameras()
     canvas, sizes = letterbox(frames, (640, 1024), det.model_config.mean_bgr)
     before = detect_faces._cache_size()
@@ -137,7 +163,10 @@ def test_one_compile_for_0_1_and_30_faces(weights_dir):
 def test_mixed_size_batch_equals_each_image_alone(weights_dir):
     det = FaceDetector(weights_dir, config=DetectorConfig(min_score=0.5), batch_size=4)
     alone = FaceDetector(weights_dir, config=DetectorConfig(min_score=0.5), batch_size=1)
-    frames = [_fixture(n)["image_bgr"] for n in ("group_odd_357x533", "hamilton_f100_640x360", "noise_240x320")]
+    frames = [
+        _fixture(n)["image_bgr"]
+        for n in ("group_odd_357x533", "hamilton_f100_640x360", "noise_240x320")
+    ]
     batched = det.detect(frames)
     for frame, b in zip(frames, batched):
         single = alone.detect([frame])[0]

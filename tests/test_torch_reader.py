@@ -8,8 +8,8 @@ import zipfile
 
 import numpy as np
 import pytest
-
 from conftest import require_shared
+
 from weights_convert.torch_reader import (
     CheckpointError,
     UnsafeCheckpointError,
@@ -22,18 +22,32 @@ PUBLISHED_PARAMS = {"retinaface_mnet025.pth": 426_608, "mobilefacenet_foamliu_11
 
 
 def _trainable(state):
-    return sum(v.size for k, v in state.items() if not k.endswith(("running_mean", "running_var", "num_batches_tracked")))
+    return sum(
+        v.size
+        for k, v in state.items()
+        if not k.endswith(("running_mean", "running_var", "num_batches_tracked"))
+    )
 
 
-@pytest.mark.parametrize("name", [
-    "retinaface_mnet025.pth", "retinaface_mnet025_retrained_zip.pth", "mobilefacenet_foamliu_112x112.pt",
-    "mobilefacenet_xiaoccer_112x96.ckpt", "mobilefacenet512_random_init.pth", "pfld_random_init.pth.tar",
-    "pfld_random_init_legacy.pth.tar",
-])
+@pytest.mark.parametrize(
+    "name",
+    [
+        "retinaface_mnet025.pth",
+        "retinaface_mnet025_retrained_zip.pth",
+        "mobilefacenet_foamliu_112x112.pt",
+        "mobilefacenet_xiaoccer_112x96.ckpt",
+        "mobilefacenet512_random_init.pth",
+        "pfld_random_init.pth.tar",
+        "pfld_random_init_legacy.pth.tar",
+    ],
+)
 def test_reads_every_shared_checkpoint(name):
     obj = load_checkpoint(require_shared("weights", name))
-    states = [obj] if all(isinstance(v, np.ndarray) for v in obj.values()) else [
-        v for v in obj.values() if isinstance(v, dict)]
+    states = (
+        [obj]
+        if all(isinstance(v, np.ndarray) for v in obj.values())
+        else [v for v in obj.values() if isinstance(v, dict)]
+    )
     assert states
     for state in states:
         for key, value in state.items():
@@ -61,7 +75,9 @@ def test_zip_and_legacy_files_hold_the_same_tensors():
 
 
 def test_nested_and_prefixed_state_dicts():
-    state = collections.OrderedDict([("module.a.weight", np.ones(2)), ("module.b.bias", np.zeros(3))])
+    state = collections.OrderedDict(
+        [("module.a.weight", np.ones(2)), ("module.b.bias", np.zeros(3))]
+    )
     assert list(extract_state_dict({"epoch": 3, "state_dict": state})) == ["a.weight", "b.bias"]
     assert list(extract_state_dict(state)) == ["a.weight", "b.bias"]
     with pytest.raises(CheckpointError):
@@ -69,6 +85,7 @@ def test_nested_and_prefixed_state_dicts():
 
 
 # --- hand-built checkpoints in both serialisations, and hostile ones -------------------------------------------
+
 
 class _FakeStorageClass:
     """Pickles as a reference to torch.FloatStorage without torch being installed."""
@@ -92,19 +109,55 @@ def _tensor_ops(key: str, size: tuple[int, ...], numel: int) -> bytes:
     for s in reversed(size):
         stride.insert(0, acc)
         acc *= s
-    pid = (pickle.MARK + pickle.BINUNICODE + struct.pack("<I", 7) + b"storage" + _global("torch", "FloatStorage")
-           + pickle.BINUNICODE + struct.pack("<I", len(key)) + key.encode() + pickle.BINUNICODE + struct.pack("<I", 3)
-           + b"cpu" + pickle.BININT + struct.pack("<i", numel) + pickle.TUPLE + pickle.BINPERSID)
-    ints = lambda xs: pickle.MARK + b"".join(pickle.BININT + struct.pack("<i", x) for x in xs) + pickle.TUPLE
-    return (_global("torch._utils", "_rebuild_tensor_v2") + pickle.MARK + pid + pickle.BININT + struct.pack("<i", 0)
-            + ints(size) + ints(stride) + pickle.NEWFALSE + _global("collections", "OrderedDict") + pickle.EMPTY_TUPLE
-            + pickle.REDUCE + pickle.TUPLE + pickle.REDUCE)
+    pid = (
+        pickle.MARK
+        + pickle.BINUNICODE
+        + struct.pack("<I", 7)
+        + b"storage"
+        + _global("torch", "FloatStorage")
+        + pickle.BINUNICODE
+        + struct.pack("<I", len(key))
+        + key.encode()
+        + pickle.BINUNICODE
+        + struct.pack("<I", 3)
+        + b"cpu"
+        + pickle.BININT
+        + struct.pack("<i", numel)
+        + pickle.TUPLE
+        + pickle.BINPERSID
+    )
+
+    def ints(xs):
+        return (
+            pickle.MARK + b"".join(pickle.BININT + struct.pack("<i", x) for x in xs) + pickle.TUPLE
+        )
+
+    return (
+        _global("torch._utils", "_rebuild_tensor_v2")
+        + pickle.MARK
+        + pid
+        + pickle.BININT
+        + struct.pack("<i", 0)
+        + ints(size)
+        + ints(stride)
+        + pickle.NEWFALSE
+        + _global("collections", "OrderedDict")
+        + pickle.EMPTY_TUPLE
+        + pickle.REDUCE
+        + pickle.TUPLE
+        + pickle.REDUCE
+    )
 
 
 def _state_dict_ops(tensors: dict[str, tuple[str, tuple[int, ...], int]]) -> bytes:
     ops = _global("collections", "OrderedDict") + pickle.EMPTY_TUPLE + pickle.REDUCE + pickle.MARK
     for name, (key, size, numel) in tensors.items():
-        ops += pickle.BINUNICODE + struct.pack("<I", len(name)) + name.encode() + _tensor_ops(key, size, numel)
+        ops += (
+            pickle.BINUNICODE
+            + struct.pack("<I", len(name))
+            + name.encode()
+            + _tensor_ops(key, size, numel)
+        )
     return ops + pickle.SETITEMS
 
 
@@ -134,7 +187,9 @@ def _write_legacy(path, main_pkl: bytes, storages: dict[str, bytes]):
 @pytest.mark.parametrize("fmt", ["zip", "legacy"])
 def test_hand_built_checkpoint_round_trip(tmp_path, fmt):
     w = np.arange(6, dtype=np.float32)
-    main = _hand_pickle(_state_dict_ops({"layer.weight": ("0", (2, 3), 6), "layer.t": ("0", (3, 2), 6)}))
+    main = _hand_pickle(
+        _state_dict_ops({"layer.weight": ("0", (2, 3), 6), "layer.t": ("0", (3, 2), 6)})
+    )
     path = tmp_path / f"ck_{fmt}.pth"
     (_write_zip if fmt == "zip" else _write_legacy)(path, main, {"0": w.tobytes()})
     state = load_checkpoint(path)
@@ -164,7 +219,9 @@ def test_hostile_pickle_is_refused_and_never_runs(tmp_path, fmt):
 
 
 def test_pickled_module_object_is_refused_with_advice(tmp_path):
-    payload = _hand_pickle(_global("models.retinaface", "RetinaFace") + pickle.EMPTY_TUPLE + pickle.NEWOBJ)
+    payload = _hand_pickle(
+        _global("models.retinaface", "RetinaFace") + pickle.EMPTY_TUPLE + pickle.NEWOBJ
+    )
     path = tmp_path / "model.pth"
     _write_zip(path, payload, {})
     with pytest.raises(UnsafeCheckpointError, match="state_dict"):
@@ -179,6 +236,8 @@ def test_damaged_files_get_clear_errors(tmp_path):
     with pytest.raises(CheckpointError, match="junk.pth"):
         load_checkpoint(junk)
     truncated = tmp_path / "truncated.pth"
-    truncated.write_bytes(require_shared("weights", "pfld_random_init_legacy.pth.tar").read_bytes()[:-1000])
+    truncated.write_bytes(
+        require_shared("weights", "pfld_random_init_legacy.pth.tar").read_bytes()[:-1000]
+    )
     with pytest.raises(CheckpointError, match="truncated"):
         load_checkpoint(truncated)

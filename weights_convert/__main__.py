@@ -33,7 +33,9 @@ def available_kinds() -> list[str]:
     return kinds
 
 
-def convert_file(kind: str, checkpoint: Path, weights_dir: Path, name: str | None = None, obj=None) -> Path:
+def convert_file(
+    kind: str, checkpoint: Path, weights_dir: Path, name: str | None = None, obj=None
+) -> Path:
     module = converter(kind)
     obj = load_checkpoint(checkpoint) if obj is None else obj
     params, config, meta = module.convert(obj, str(checkpoint))
@@ -46,9 +48,14 @@ def convert_file(kind: str, checkpoint: Path, weights_dir: Path, name: str | Non
 
 def convert_folder(folder: Path, weights_dir: Path, out=None) -> int:
     out = out if out is not None else sys.stdout
-    files = sorted(p for p in folder.iterdir() if p.is_file() and p.name.endswith(CHECKPOINT_SUFFIXES))
+    files = sorted(
+        p for p in folder.iterdir() if p.is_file() and p.name.endswith(CHECKPOINT_SUFFIXES)
+    )
     if not files:
-        print(f"error: no checkpoint files ({', '.join(CHECKPOINT_SUFFIXES)}) in {folder}", file=sys.stderr)
+        print(
+            f"error: no checkpoint files ({', '.join(CHECKPOINT_SUFFIXES)}) in {folder}",
+            file=sys.stderr,
+        )
         return 2
     taken: set[str] = set()
     failures = 0
@@ -57,7 +64,10 @@ def convert_folder(folder: Path, weights_dir: Path, out=None) -> int:
             obj = load_checkpoint(path)
             kinds = [k for k in available_kinds() if converter(k).matches(obj)]
             if not kinds:
-                print(f"skipped {path}: not a checkpoint of a known architecture ({', '.join(CONVERTERS)})", file=out)
+                print(
+                    f"skipped {path}: not a checkpoint of a known architecture ({', '.join(CONVERTERS)})",
+                    file=out,
+                )
                 continue
             kind = kinds[0]
             name = converter(kind).default_name(obj)
@@ -77,13 +87,26 @@ def main(argv: list[str] | None = None) -> int:
     sub = parser.add_subparsers(dest="kind", required=True)
     for kind in CONVERTERS:
         p = sub.add_parser(kind, help=f"convert one {kind} checkpoint")
-        p.add_argument("checkpoint", type=Path, help="the PyTorch checkpoint file (zip or legacy format)")
-        p.add_argument("weights_dir", type=Path, help="weights directory; the model goes to WEIGHTS_DIR/NAME/")
-        p.add_argument("--name", default=None, help=f"sub-directory name (default: {kind}, or the variant's name)")
+        p.add_argument(
+            "checkpoint", type=Path, help="the PyTorch checkpoint file (zip or legacy format)"
+        )
+        p.add_argument(
+            "weights_dir", type=Path, help="weights directory; the model goes to WEIGHTS_DIR/NAME/"
+        )
+        p.add_argument(
+            "--name",
+            default=None,
+            help=f"sub-directory name (default: {kind}, or the variant's name)",
+        )
     p = sub.add_parser("all", help="convert every recognised checkpoint found in a folder")
     p.add_argument("folder", type=Path, help="folder of checkpoints, e.g. ../shared/weights")
-    p.add_argument("weights_dir", type=Path, nargs="?", default=None,
-                   help="weights directory (default: $JAXFACE_WEIGHTS, else the per-user cache)")
+    p.add_argument(
+        "weights_dir",
+        type=Path,
+        nargs="?",
+        default=None,
+        help="weights directory (default: $JAXFACE_WEIGHTS, else the per-user cache)",
+    )
     args = parser.parse_args(argv)
     if args.kind == "all":
         if not args.folder.is_dir():

@@ -18,7 +18,12 @@ class ConversionError(ValueError):
 class StateDictReader:
     """Hands out checkpoint tensors by name and remembers which ones were used, so leftovers can be reported."""
 
-    def __init__(self, state: dict[str, np.ndarray], source: str, ignore_suffixes: tuple[str, ...] = ("num_batches_tracked",)):
+    def __init__(
+        self,
+        state: dict[str, np.ndarray],
+        source: str,
+        ignore_suffixes: tuple[str, ...] = ("num_batches_tracked",),
+    ):
         self.state = state
         self.source = source
         self.used: set[str] = set()
@@ -40,7 +45,9 @@ class StateDictReader:
         return key in self.state
 
     def leftovers(self) -> list[str]:
-        return sorted(k for k in self.state if k not in self.used and not k.endswith(self.ignore_suffixes))
+        return sorted(
+            k for k in self.state if k not in self.used and not k.endswith(self.ignore_suffixes)
+        )
 
 
 def conv_kernel(w_oihw: np.ndarray) -> np.ndarray:
@@ -48,8 +55,14 @@ def conv_kernel(w_oihw: np.ndarray) -> np.ndarray:
     return np.transpose(w_oihw, (2, 3, 1, 0))
 
 
-def fold_bn(reader: StateDictReader, conv_key: str | None, bn_prefix: str, out_channels: int, eps: float = BN_EPS,
-            conv_bias_key: str | None = None):
+def fold_bn(
+    reader: StateDictReader,
+    conv_key: str | None,
+    bn_prefix: str,
+    out_channels: int,
+    eps: float = BN_EPS,
+    conv_bias_key: str | None = None,
+):
     """Fold ``bn_prefix`` (weight, bias, running_mean, running_var) into the conv ``conv_key`` (OIHW).
 
     Returns (kernel HWIO, bias) as float64 numpy, or (None, None) when a key was missing (recorded in the reader).
@@ -75,7 +88,9 @@ def fold_bn(reader: StateDictReader, conv_key: str | None, bn_prefix: str, out_c
     return conv_kernel(w * scale[:, None, None, None]), shift
 
 
-def check_tree(source: str, arch: str, params: dict, reader: StateDictReader, expected_shapes: dict) -> None:
+def check_tree(
+    source: str, arch: str, params: dict, reader: StateDictReader, expected_shapes: dict
+) -> None:
     """Raise one ConversionError listing missing keys, unused keys and shape mismatches against ``eval_shape``."""
     problems = [f"  - missing or wrong in checkpoint: {m}" for m in reader.missing]
     problems += [f"  + unused checkpoint key: {k}" for k in reader.leftovers()]
@@ -91,10 +106,13 @@ def check_tree(source: str, arch: str, params: dict, reader: StateDictReader, ex
             problems.append(f"  + produced parameter unknown to the model: {k} {got[k]}")
         for k in sorted(set(got) & set(want)):
             if tuple(got[k]) != tuple(want[k]):
-                problems.append(f"  ! shape of {k}: converted {tuple(got[k])}, model expects {want[k]}")
+                problems.append(
+                    f"  ! shape of {k}: converted {tuple(got[k])}, model expects {want[k]}"
+                )
     if problems:
         raise ConversionError(
-            f"{source} does not match the {arch} architecture ({len(problems)} problem(s)):\n" + "\n".join(problems)
+            f"{source} does not match the {arch} architecture ({len(problems)} problem(s)):\n"
+            + "\n".join(problems)
         )
 
 

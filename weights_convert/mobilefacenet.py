@@ -29,11 +29,30 @@ KIND = "mobilefacenet"
 
 # Keys that identify each layout (any one is enough; the layout with most hits wins).
 SIGNATURES = {
-    "foamliu": ("gdconv.depthwise.weight", "dw_conv.pointwise.weight", "features.0.conv.0.0.weight", "conv3.weight"),
-    "xiaoccer": ("linear7.conv.weight", "dw_conv1.conv.weight", "blocks.0.conv.0.weight", "linear1.conv.weight"),
-    "insightface": ("conv_6_dw.conv.weight", "conv_23.conv.conv.weight", "conv_6_sep.conv.weight", "linear.weight"),
+    "foamliu": (
+        "gdconv.depthwise.weight",
+        "dw_conv.pointwise.weight",
+        "features.0.conv.0.0.weight",
+        "conv3.weight",
+    ),
+    "xiaoccer": (
+        "linear7.conv.weight",
+        "dw_conv1.conv.weight",
+        "blocks.0.conv.0.weight",
+        "linear1.conv.weight",
+    ),
+    "insightface": (
+        "conv_6_dw.conv.weight",
+        "conv_23.conv.conv.weight",
+        "conv_6_sep.conv.weight",
+        "linear.weight",
+    ),
 }
-DEFAULT_NAMES = {"foamliu": "mobilefacenet", "xiaoccer": "mobilefacenet_xiaoccer", "insightface": "mobilefacenet512"}
+DEFAULT_NAMES = {
+    "foamliu": "mobilefacenet",
+    "xiaoccer": "mobilefacenet_xiaoccer",
+    "insightface": "mobilefacenet512",
+}
 
 
 @dataclass(frozen=True)
@@ -119,8 +138,14 @@ def _block_torch_names(layout: str, cfg: MobileFaceNetConfig) -> list[str]:
     # TreB1eN groups the paper's stages as Depth_Wise (the strided first block) + Residual(model.<i>) of the rest,
     # except the first stage, whose strided block is conv_23 and whose 4 others are conv_3.
     names = []
-    stage_names = [("conv_23", "conv_3"), ("conv_34", None), (None, "conv_4"), ("conv_45", None), (None, "conv_5")]
-    for (t, c, n, s), (first, rest) in zip(cfg.bottlenecks, stage_names, strict=False):
+    stage_names = [
+        ("conv_23", "conv_3"),
+        ("conv_34", None),
+        (None, "conv_4"),
+        ("conv_45", None),
+        (None, "conv_5"),
+    ]
+    for (_t, _c, n, _s), (first, rest) in zip(cfg.bottlenecks, stage_names, strict=False):
         if first is not None:
             names.append(first)
             names += [f"{rest}.model.{i}" for i in range(n - 1)] if rest else []
@@ -157,25 +182,40 @@ def build_table(layout: str, cfg: MobileFaceNetConfig) -> list:
             tb = torch_blocks[index] if index < len(torch_blocks) else f"<block {index}>"
             if layout == "foamliu":
                 rules += [
-                    ConvRule(f"{flax}/expand/conv", f"{tb}.conv.0.0.weight", f"{tb}.conv.0.1", hidden),
-                    ConvRule(f"{flax}/depthwise/conv", f"{tb}.conv.1.0.weight", f"{tb}.conv.1.1", hidden),
+                    ConvRule(
+                        f"{flax}/expand/conv", f"{tb}.conv.0.0.weight", f"{tb}.conv.0.1", hidden
+                    ),
+                    ConvRule(
+                        f"{flax}/depthwise/conv", f"{tb}.conv.1.0.weight", f"{tb}.conv.1.1", hidden
+                    ),
                     ConvRule(f"{flax}/project/conv", f"{tb}.conv.2.weight", f"{tb}.conv.3", c),
                 ]
             elif layout == "xiaoccer":
                 rules += [
                     ConvRule(f"{flax}/expand/conv", f"{tb}.conv.0.weight", f"{tb}.conv.1", hidden),
                     PReLURule(f"{flax}/expand/prelu", f"{tb}.conv.2.weight", hidden),
-                    ConvRule(f"{flax}/depthwise/conv", f"{tb}.conv.3.weight", f"{tb}.conv.4", hidden),
+                    ConvRule(
+                        f"{flax}/depthwise/conv", f"{tb}.conv.3.weight", f"{tb}.conv.4", hidden
+                    ),
                     PReLURule(f"{flax}/depthwise/prelu", f"{tb}.conv.5.weight", hidden),
                     ConvRule(f"{flax}/project/conv", f"{tb}.conv.6.weight", f"{tb}.conv.7", c),
                 ]
             else:
                 rules += [
-                    ConvRule(f"{flax}/expand/conv", f"{tb}.conv.conv.weight", f"{tb}.conv.bn", hidden),
+                    ConvRule(
+                        f"{flax}/expand/conv", f"{tb}.conv.conv.weight", f"{tb}.conv.bn", hidden
+                    ),
                     PReLURule(f"{flax}/expand/prelu", f"{tb}.conv.prelu.weight", hidden),
-                    ConvRule(f"{flax}/depthwise/conv", f"{tb}.conv_dw.conv.weight", f"{tb}.conv_dw.bn", hidden),
+                    ConvRule(
+                        f"{flax}/depthwise/conv",
+                        f"{tb}.conv_dw.conv.weight",
+                        f"{tb}.conv_dw.bn",
+                        hidden,
+                    ),
                     PReLURule(f"{flax}/depthwise/prelu", f"{tb}.conv_dw.prelu.weight", hidden),
-                    ConvRule(f"{flax}/project/conv", f"{tb}.project.conv.weight", f"{tb}.project.bn", c),
+                    ConvRule(
+                        f"{flax}/project/conv", f"{tb}.project.conv.weight", f"{tb}.project.bn", c
+                    ),
                 ]
             in_channels = c
             index += 1
@@ -232,12 +272,16 @@ def apply_table(rules: list, reader: StateDictReader, expected: dict | None = No
         if want is None or tuple(value.shape) == tuple(want):
             return True
         got = _torch_shape(tuple(value.shape), kind)
-        reader.missing.append(f"{rule.weight} (shape {got}, expected {_torch_shape(tuple(want), kind)})")
+        reader.missing.append(
+            f"{rule.weight} (shape {got}, expected {_torch_shape(tuple(want), kind)})"
+        )
         return False
 
     for rule in rules:
         if isinstance(rule, ConvRule):
-            kernel, bias = fold_bn(reader, rule.weight, rule.bn, rule.out_channels, conv_bias_key=rule.conv_bias)
+            kernel, bias = fold_bn(
+                reader, rule.weight, rule.bn, rule.out_channels, conv_bias_key=rule.conv_bias
+            )
             if kernel is not None and shape_ok(rule, kernel, "conv"):
                 _set(params, rule.path, "kernel", kernel)
                 _set(params, rule.path, "bias", bias)
@@ -290,9 +334,14 @@ def check_finite(params: dict, cfg: MobileFaceNetConfig, source: str) -> None:
 
     model = MobileFaceNet(cfg)
     forward = jax.jit(lambda p, crops: model.apply({"params": p}, preprocess(crops, cfg))[0])
-    out = forward(jax.tree_util.tree_map(jnp.asarray, params), jnp.full((1, *cfg.input_size, 3), 128, jnp.uint8))
+    out = forward(
+        jax.tree_util.tree_map(jnp.asarray, params),
+        jnp.full((1, *cfg.input_size, 3), 128, jnp.uint8),
+    )
     if not bool(jnp.all(jnp.isfinite(out))):
-        raise ConversionError(f"{source}: the converted {cfg.name} gives non-finite embeddings on a grey crop")
+        raise ConversionError(
+            f"{source}: the converted {cfg.name} gives non-finite embeddings on a grey crop"
+        )
 
 
 def convert(obj, source: str, *, verify_forward: bool = True):
@@ -323,6 +372,10 @@ def convert(obj, source: str, *, verify_forward: bool = True):
     params = to_float32(params)
     if verify_forward:
         check_finite(params, cfg, source)
-    meta = {"layout": layout, "variant": cfg.variant, "embedding_size": cfg.embedding_size,
-            "input_size": list(cfg.input_size)}
+    meta = {
+        "layout": layout,
+        "variant": cfg.variant,
+        "embedding_size": cfg.embedding_size,
+        "input_size": list(cfg.input_size),
+    }
     return params, cfg.to_dict(), meta

@@ -16,13 +16,22 @@ from dataclasses import dataclass
 import numpy as np
 
 from jaxface.models.pfld import PFLDConfig
-from weights_convert.common import ConversionError, StateDictReader, check_tree, conv_kernel, fold_bn, to_float32
+from weights_convert.common import (
+    ConversionError,
+    StateDictReader,
+    check_tree,
+    conv_kernel,
+    fold_bn,
+    to_float32,
+)
 from weights_convert.torch_reader import is_tensor_dict, strip_prefix
 
 KIND = "pfld"
 PARTS = ("pfld_backbone", "auxiliarynet")
 # Defined in PFLDInference.__init__ but not used in its forward(): consumed without effect.
-UNUSED_UPSTREAM = tuple(f"pfld_backbone.bn8.{k}" for k in ("weight", "bias", "running_mean", "running_var"))
+UNUSED_UPSTREAM = tuple(
+    f"pfld_backbone.bn8.{k}" for k in ("weight", "bias", "running_mean", "running_var")
+)
 
 BACKBONE_BLOCKS = (
     # (name, in, out, expand ratio)
@@ -107,7 +116,9 @@ def build_table(cfg: PFLDConfig) -> list:
         Linear("fc", f"{b}.fc.weight", f"{b}.fc.bias", 176 * w, 2 * cfg.num_landmarks),
     ]
     for i, cout in enumerate((128, 128, 32, 128), start=1):
-        rules.append(ConvBN(f"auxiliarynet/conv{i}", f"{a}.conv{i}.0.weight", f"{a}.conv{i}.1", cout))
+        rules.append(
+            ConvBN(f"auxiliarynet/conv{i}", f"{a}.conv{i}.0.weight", f"{a}.conv{i}.1", cout)
+        )
     rules += [
         Linear("auxiliarynet/fc1", f"{a}.fc1.weight", f"{a}.fc1.bias", 128, 32),
         Linear("auxiliarynet/fc2", f"{a}.fc2.weight", f"{a}.fc2.bias", 32, 3),
@@ -132,7 +143,9 @@ def apply_table(rules: list, reader: StateDictReader) -> dict:
             bias = reader.get(rule.bias, (rule.out_channels,))
             kernel = conv_kernel(w) if w is not None and w.ndim == 4 else None
             if w is not None and w.ndim != 4:
-                reader.missing.append(f"{rule.weight} (shape {w.shape}, expected a 4-d conv weight)")
+                reader.missing.append(
+                    f"{rule.weight} (shape {w.shape}, expected a 4-d conv weight)"
+                )
         elif isinstance(rule, Linear):
             w = reader.get(rule.weight, (rule.out_features, rule.in_features))
             bias = reader.get(rule.bias, (rule.out_features,))
@@ -164,10 +177,14 @@ def check_finite(params: dict, cfg: PFLDConfig, source: str) -> None:
 
     model = PFLD(cfg)
     forward = jax.jit(lambda p, crops: model.apply({"params": p}, preprocess(crops, cfg))[0])
-    out = forward(jax.tree_util.tree_map(jnp.asarray, params),
-                  jnp.full((1, cfg.input_size, cfg.input_size, 3), 128, jnp.uint8))
+    out = forward(
+        jax.tree_util.tree_map(jnp.asarray, params),
+        jnp.full((1, cfg.input_size, cfg.input_size, 3), 128, jnp.uint8),
+    )
     if not all(bool(jnp.all(jnp.isfinite(v))) for v in out):
-        raise ConversionError(f"{source}: the converted PFLD gives non-finite outputs on a grey crop")
+        raise ConversionError(
+            f"{source}: the converted PFLD gives non-finite outputs on a grey crop"
+        )
 
 
 def convert(obj, source: str, *, verify_forward: bool = True):
@@ -180,7 +197,9 @@ def convert(obj, source: str, *, verify_forward: bool = True):
             f"found {found}"
         )
     first = state.get("pfld_backbone.fc.weight")
-    num_landmarks = int(np.shape(first)[0]) // 2 if first is not None and np.ndim(first) == 2 else 98
+    num_landmarks = (
+        int(np.shape(first)[0]) // 2 if first is not None and np.ndim(first) == 2 else 98
+    )
     cfg = PFLDConfig.polariszhao(num_landmarks=num_landmarks)
     reader = StateDictReader(state, source)
     params = apply_table(build_table(cfg), reader)
@@ -191,5 +210,8 @@ def convert(obj, source: str, *, verify_forward: bool = True):
     params = to_float32(params)
     if verify_forward:
         check_finite(params, cfg, source)
-    meta = {"num_landmarks": num_landmarks, "epoch": obj.get("epoch") if isinstance(obj.get("epoch"), int) else None}
+    meta = {
+        "num_landmarks": num_landmarks,
+        "epoch": obj.get("epoch") if isinstance(obj.get("epoch"), int) else None,
+    }
     return params, cfg.to_dict(), meta

@@ -13,7 +13,12 @@ from weights_convert.common import StateDictReader, check_tree, conv_kernel, fol
 from weights_convert.torch_reader import extract_state_dict, is_tensor_dict
 
 KIND = "retinaface"
-_SENTINELS = ("body.stage1.0.0.weight", "fpn.output1.0.weight", "ssh1.conv3X3.0.weight", "ClassHead.0.conv1x1.weight")
+_SENTINELS = (
+    "body.stage1.0.0.weight",
+    "fpn.output1.0.weight",
+    "ssh1.conv3X3.0.weight",
+    "ClassHead.0.conv1x1.weight",
+)
 
 
 def matches(obj) -> bool:
@@ -39,22 +44,44 @@ def convert_state_dict(state: dict, source: str, config: RetinaFaceConfig) -> di
     body: dict = {}
     stage1 = {"0": _conv_bn(reader, "body.stage1.0", config.stem_channels)}
     stages = {"stage1": stage1, "stage2": {}, "stage3": {}}
-    for name, blocks in (("stage1", config.stage1), ("stage2", config.stage2), ("stage3", config.stage3)):
+    for name, blocks in (
+        ("stage1", config.stage1),
+        ("stage2", config.stage2),
+        ("stage3", config.stage3),
+    ):
         offset = 1 if name == "stage1" else 0
         for i, (out_ch, _stride) in enumerate(blocks):
             idx = i + offset
             p = f"body.{name}.{idx}"
-            in_ch = state.get(f"{p}.0.weight", np.zeros((0,))).shape[0] if reader.has(f"{p}.0.weight") else 0
+            in_ch = (
+                state.get(f"{p}.0.weight", np.zeros((0,))).shape[0]
+                if reader.has(f"{p}.0.weight")
+                else 0
+            )
             dw_k, dw_b = fold_bn(reader, f"{p}.0.weight", f"{p}.1", in_ch)
             pw_k, pw_b = fold_bn(reader, f"{p}.3.weight", f"{p}.4", out_ch)
-            stages[name][str(idx)] = {"dw": {"kernel": dw_k, "bias": dw_b}, "pw": {"kernel": pw_k, "bias": pw_b}}
+            stages[name][str(idx)] = {
+                "dw": {"kernel": dw_k, "bias": dw_b},
+                "pw": {"kernel": pw_k, "bias": pw_b},
+            }
     body.update(stages)
     c = config.out_channels
-    fpn = {n: _conv_bn(reader, f"fpn.{n}", c) for n in ("output1", "output2", "output3", "merge1", "merge2")}
+    fpn = {
+        n: _conv_bn(reader, f"fpn.{n}", c)
+        for n in ("output1", "output2", "output3", "merge1", "merge2")
+    }
     params = {"body": body, "fpn": fpn}
-    branches = {"conv3X3": c // 2, "conv5X5_1": c // 4, "conv5X5_2": c // 4, "conv7X7_2": c // 4, "conv7x7_3": c // 4}
+    branches = {
+        "conv3X3": c // 2,
+        "conv5X5_1": c // 4,
+        "conv5X5_2": c // 4,
+        "conv7X7_2": c // 4,
+        "conv7x7_3": c // 4,
+    }
     for level in (1, 2, 3):
-        params[f"ssh{level}"] = {n: _conv_bn(reader, f"ssh{level}.{n}", ch) for n, ch in branches.items()}
+        params[f"ssh{level}"] = {
+            n: _conv_bn(reader, f"ssh{level}.{n}", ch) for n, ch in branches.items()
+        }
     for head, per in (("BboxHead", 4), ("ClassHead", 2), ("LandmarkHead", 10)):
         for level in range(3):
             w = reader.get(f"{head}.{level}.conv1x1.weight")
@@ -62,7 +89,9 @@ def convert_state_dict(state: dict, source: str, config: RetinaFaceConfig) -> di
             params[f"{head}_{level}"] = {
                 "conv1x1": {"kernel": None if w is None else conv_kernel(w), "bias": b}
             }
-    expected = jax.eval_shape(lambda: RetinaFace(config).init(jax.random.PRNGKey(0), jnp.zeros((1, 64, 64, 3))))
+    expected = jax.eval_shape(
+        lambda: RetinaFace(config).init(jax.random.PRNGKey(0), jnp.zeros((1, 64, 64, 3)))
+    )
     check_tree(source, "RetinaFace MobileNet-0.25 (cfg_mnet)", params, reader, expected["params"])
     return to_float32(params)
 

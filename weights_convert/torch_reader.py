@@ -83,7 +83,9 @@ class _PendingTensor:
             raise CheckpointError(f"storage {self.storage.key!r} was referenced but never read")
         itemsize = data.dtype.itemsize
         start = self.view_offset + self.offset
-        needed = start + (1 + sum((n - 1) * s for n, s in zip(self.size, self.stride)) if all(self.size) else 0)
+        needed = start + (
+            1 + sum((n - 1) * s for n, s in zip(self.size, self.stride)) if all(self.size) else 0
+        )
         if needed > data.size:
             raise CheckpointError(
                 f"tensor of size {self.size} at offset {start} needs {needed} elements, storage "
@@ -198,7 +200,9 @@ def _read_zip(path: Path, source: str):
         names = archive.namelist()
         pickles = [n for n in names if n.endswith("data.pkl") and n.count("/") == 1]
         if len(pickles) != 1:
-            raise CheckpointError(f"{source}: zip checkpoint must hold exactly one <top>/data.pkl, found {pickles}")
+            raise CheckpointError(
+                f"{source}: zip checkpoint must hold exactly one <top>/data.pkl, found {pickles}"
+            )
         top = pickles[0].split("/")[0]
         byteorder = "little"
         if f"{top}/byteorder" in names:
@@ -220,7 +224,9 @@ def _read_zip(path: Path, source: str):
             return data.astype(dtype.newbyteorder("<"), copy=False)
 
         storages: dict[str, _Storage] = {}
-        unpickler = _RestrictedUnpickler(io.BytesIO(archive.read(pickles[0])), source, storages, load_storage)
+        unpickler = _RestrictedUnpickler(
+            io.BytesIO(archive.read(pickles[0])), source, storages, load_storage
+        )
         return _materialise(unpickler.load())
 
 
@@ -229,14 +235,18 @@ def _read_legacy(path: Path, source: str):
         storages: dict[str, _Storage] = {}
 
         def load(stream_storages=None):
-            return _RestrictedUnpickler(f, source, storages if stream_storages is None else stream_storages).load()
+            return _RestrictedUnpickler(
+                f, source, storages if stream_storages is None else stream_storages
+            ).load()
 
         magic = load({})
         if magic != LEGACY_MAGIC_NUMBER:
             raise CheckpointError(f"{source}: not a torch checkpoint (bad magic number)")
         protocol = load({})
         if protocol != LEGACY_PROTOCOL_VERSION:
-            raise CheckpointError(f"{source}: legacy protocol {protocol}, expected {LEGACY_PROTOCOL_VERSION}")
+            raise CheckpointError(
+                f"{source}: legacy protocol {protocol}, expected {LEGACY_PROTOCOL_VERSION}"
+            )
         sys_info = load({})
         if isinstance(sys_info, dict) and not sys_info.get("little_endian", True):
             raise CheckpointError(f"{source}: big-endian legacy checkpoints are not supported")
@@ -255,7 +265,9 @@ def _read_legacy(path: Path, source: str):
             dtype = storage.storage_class.dtype
             raw = f.read(numel * dtype.itemsize)
             if len(raw) != numel * dtype.itemsize:
-                raise CheckpointError(f"{source}: storage {key} is truncated ({len(raw)} of {numel * dtype.itemsize} bytes)")
+                raise CheckpointError(
+                    f"{source}: storage {key} is truncated ({len(raw)} of {numel * dtype.itemsize} bytes)"
+                )
             storage.data = np.frombuffer(raw, dtype=dtype)
         return _materialise(main)
 
@@ -278,17 +290,23 @@ def load_checkpoint(path: str | Path) -> Any:
         with open(path, "rb") as f:
             head = f.read(262)
         if len(head) > 257 and head[257:262] == b"ustar":
-            raise CheckpointError(f"{source}: tar-format checkpoints (torch < 0.4) are not supported")
+            raise CheckpointError(
+                f"{source}: tar-format checkpoints (torch < 0.4) are not supported"
+            )
         return _read_legacy(path, source)
     except (pickle.UnpicklingError, EOFError, struct.error, zipfile.BadZipFile) as exc:
         raise CheckpointError(f"{source}: not a readable torch checkpoint ({exc})") from exc
 
 
 def is_tensor_dict(obj: Any) -> bool:
-    return isinstance(obj, dict) and bool(obj) and all(isinstance(v, np.ndarray) for v in obj.values())
+    return (
+        isinstance(obj, dict) and bool(obj) and all(isinstance(v, np.ndarray) for v in obj.values())
+    )
 
 
-def extract_state_dict(obj: Any, prefer: tuple[str, ...] = ("state_dict", "net_state_dict", "model")) -> dict[str, np.ndarray]:
+def extract_state_dict(
+    obj: Any, prefer: tuple[str, ...] = ("state_dict", "net_state_dict", "model")
+) -> dict[str, np.ndarray]:
     """The flat ``name -> array`` state dict inside a checkpoint, with any ``module.`` prefix removed.
 
     Plain state dicts are returned as they are; nested checkpoints (``{'epoch', 'state_dict'}``...) are searched under
@@ -304,11 +322,13 @@ def extract_state_dict(obj: Any, prefer: tuple[str, ...] = ("state_dict", "net_s
         if len(found) == 1:
             return strip_prefix(obj[found[0]])
         if found:
-            raise CheckpointError(f"checkpoint holds several state dicts {found}; say which one to use")
+            raise CheckpointError(
+                f"checkpoint holds several state dicts {found}; say which one to use"
+            )
     raise CheckpointError("checkpoint holds no state dict of tensors")
 
 
 def strip_prefix(state: dict[str, np.ndarray], prefix: str = "module.") -> dict[str, np.ndarray]:
     if state and all(k.startswith(prefix) for k in state):
-        return {k[len(prefix):]: v for k, v in state.items()}
+        return {k[len(prefix) :]: v for k, v in state.items()}
     return dict(state)

@@ -46,12 +46,12 @@ class Clip:
         return self.enrol_span
 
     def eval_boxes(self, max_frames: int | None = None) -> np.ndarray:
-        boxes = self.boxes[self.eval_start:]
+        boxes = self.boxes[self.eval_start :]
         return boxes if max_frames is None else boxes[:max_frames]
 
     def eval_frames(self, max_frames: int | None = None) -> np.ndarray:
         """(F, H, W, 3) uint8 BGR evaluated frames, in order."""
-        paths = self.frames[self.eval_start:]
+        paths = self.frames[self.eval_start :]
         if max_frames is not None:
             paths = paths[:max_frames]
         return np.stack([read_frame(p) for p in paths])
@@ -91,15 +91,19 @@ def load_clips(root: Path | None = None) -> list[Clip]:
     """Every labelled clip under ``root`` (default: the shared ``youtube_faces/``), sorted by person and clip."""
     root = Path(root) if root is not None else youtube_faces_root()
     if root is None or not root.is_dir():
-        raise FileNotFoundError("youtube_faces data not found (set JAXFACE_SHARED or place ../shared)")
+        raise FileNotFoundError(
+            "youtube_faces data not found (set JAXFACE_SHARED or place ../shared)"
+        )
     clips = []
     for label_file in sorted(root.glob(f"*/*{LABEL_SUFFIX}")):
         person = label_file.parent.name
-        clip = label_file.name[len(person):-len(LABEL_SUFFIX)]
+        clip = label_file.name[len(person) : -len(LABEL_SUFFIX)]
         paths, boxes = parse_labels(label_file, root)
         missing = [p for p in paths if not p.is_file()]
         if missing:
-            raise FileNotFoundError(f"{label_file}: {len(missing)} labelled frames are missing, e.g. {missing[0]}")
+            raise FileNotFoundError(
+                f"{label_file}: {len(missing)} labelled frames are missing, e.g. {missing[0]}"
+            )
         clips.append(Clip(person, clip, paths, boxes))
     if not clips:
         raise FileNotFoundError(f"no *{LABEL_SUFFIX} files under {root}")
@@ -113,7 +117,11 @@ class EnrolmentReport:
     distractors: dict = field(default_factory=dict)  # person -> photos enrolled from identities/
 
     def to_json(self) -> dict:
-        return {"clip_frames": self.enrolled, "skipped": self.skipped, "distractor_photos": self.distractors}
+        return {
+            "clip_frames": self.enrolled,
+            "skipped": self.skipped,
+            "distractor_photos": self.distractors,
+        }
 
 
 def _face_in_box(det, box) -> int | None:
@@ -121,8 +129,12 @@ def _face_in_box(det, box) -> int | None:
     if len(det) == 0:
         return None
     centres = (det.boxes[:, :2] + det.boxes[:, 2:]) / 2
-    inside = ((centres[:, 0] >= box[0]) & (centres[:, 0] <= box[2]) & (centres[:, 1] >= box[1])
-              & (centres[:, 1] <= box[3]))
+    inside = (
+        (centres[:, 0] >= box[0])
+        & (centres[:, 0] <= box[2])
+        & (centres[:, 1] >= box[1])
+        & (centres[:, 1] <= box[3])
+    )
     if not inside.any():
         return None
     dist = np.linalg.norm(centres - (box[:2] + box[2:]) / 2, axis=1)
@@ -130,8 +142,15 @@ def _face_in_box(det, box) -> int | None:
     return int(np.argmin(dist))
 
 
-def build_gallery(path: Path, clips: list[Clip], detector, recognizer, *, distractors: bool = True,
-                  identities_dir: Path | None = None) -> tuple:
+def build_gallery(
+    path: Path,
+    clips: list[Clip],
+    detector,
+    recognizer,
+    *,
+    distractors: bool = True,
+    identities_dir: Path | None = None,
+) -> tuple:
     """A new gallery at ``path``: three native enrolment frames per clip (the labelled face, detected and embedded
     exactly as the recogniser embeds any face) plus, with ``distractors``, every person of ``identities/`` (skipping
     ``unknown/``; photos with several faces enrol the largest, as ``jaxface enroll --multi-face largest``)."""
@@ -152,15 +171,23 @@ def build_gallery(path: Path, clips: list[Clip], detector, recognizer, *, distra
             if k is None:
                 report.skipped.append((source, "no detected face inside the labelled box"))
                 continue
-            emb = recognizer.embed_image(image, det.landmarks[k:k + 1])[0]
-            gallery.add_photo(clip.person, emb, source, box=det.boxes[k], det_score=float(det.scores[k]))
+            emb = recognizer.embed_image(image, det.landmarks[k : k + 1])[0]
+            gallery.add_photo(
+                clip.person, emb, source, box=det.boxes[k], det_score=float(det.scores[k])
+            )
             report.enrolled.setdefault(clip.person, []).append(source)
     if distractors:
         identities_dir = identities_dir or shared_path("data", "identities")
         if identities_dir is None:
             raise FileNotFoundError("identities/ not found in the shared folder")
-        result = enroll_folder(Path(identities_dir), gallery, detector, recognizer, multi_face="largest",
-                               out=io.StringIO())
+        result = enroll_folder(
+            Path(identities_dir),
+            gallery,
+            detector,
+            recognizer,
+            multi_face="largest",
+            out=io.StringIO(),
+        )
         report.distractors = {k: len(v) for k, v in result.enrolled.items()}
         report.skipped.extend((str(p), r) for p, r in getattr(result, "skipped", []))
     return gallery, report

@@ -25,7 +25,9 @@ from jaxface.recognizer import bucket_size
 
 from .scoring import UNKNOWN, Prediction, centre_inside
 
-STORE_MIN_SCORE = 0.1  # the per-frame mode keeps (and embeds) detections down to this score for the analysis
+STORE_MIN_SCORE = (
+    0.1  # the per-frame mode keeps (and embeds) detections down to this score for the analysis
+)
 
 
 def resize_area(frame: np.ndarray, hw: tuple[int, int]) -> np.ndarray:
@@ -47,7 +49,9 @@ def canvas_for(proc_hw: list[tuple[int, int]]) -> tuple[int, int]:
     return max(h for h, _ in proc_hw), max(w for _, w in proc_hw)
 
 
-def downscale_cameras(cameras: list[np.ndarray], scale: float) -> tuple[list[np.ndarray], list[np.ndarray]]:
+def downscale_cameras(
+    cameras: list[np.ndarray], scale: float
+) -> tuple[list[np.ndarray], list[np.ndarray]]:
     """Cameras resized to ``scale`` (area interpolation) and the factor (4,) that maps their boxes back."""
     out, back = [], []
     for cam in cameras:
@@ -58,8 +62,12 @@ def downscale_cameras(cameras: list[np.ndarray], scale: float) -> tuple[list[np.
     return out, back
 
 
-def camera_input(cameras: list[np.ndarray], scale: float, upsample: float | None = None,
-                 interpolation: str = "area") -> tuple[list[np.ndarray], list[np.ndarray] | None, float]:
+def camera_input(
+    cameras: list[np.ndarray],
+    scale: float,
+    upsample: float | None = None,
+    interpolation: str = "area",
+) -> tuple[list[np.ndarray], list[np.ndarray] | None, float]:
     """What the cameras deliver and what the pipeline is told, for one condition of the experiment.
 
     * ``upsample`` None: the native frames, and the pipeline's ``scale`` does the downscaling (the protocol);
@@ -80,14 +88,18 @@ def camera_input(cameras: list[np.ndarray], scale: float, upsample: float | None
     if interpolation != "linear":
         raise ValueError(f"interpolation must be 'area' or 'linear', got {interpolation!r}")
     big, back2 = [], []
-    for cam, b, native in zip(small, back, cameras):
+    for cam, _b, native in zip(small, back, cameras):
         hw = scaled_hw(cam.shape[1:3], upsample)
-        big.append(np.stack([cv2.resize(f, (hw[1], hw[0]), interpolation=cv2.INTER_LINEAR) for f in cam]))
+        big.append(
+            np.stack([cv2.resize(f, (hw[1], hw[0]), interpolation=cv2.INTER_LINEAR) for f in cam])
+        )
         back2.append(np.array([native.shape[2] / hw[1], native.shape[1] / hw[0]] * 2, np.float32))
     return big, back2, 1.0
 
 
-def backfill(rows: list[list], lengths: list[int], back: list[np.ndarray] | None = None) -> list[list[list[Prediction]]]:
+def backfill(
+    rows: list[list], lengths: list[int], back: list[np.ndarray] | None = None
+) -> list[list[list[Prediction]]]:
     """Prototype of an offline option: every row of a track gets the track's final identity (its last row's: the
     evidence only grows, so that is the name all of the track's recognitions vote for), instead of the identity
     known at the time of each frame. Returns predictions like :func:`run_tracking`'s."""
@@ -119,7 +131,9 @@ class Models:
         self._warm: set = set()
 
     def pipeline(self, gallery, config: PipelineConfig) -> FacePipeline:
-        pipe = FacePipeline(gallery=gallery, weights=self.weights, recognizer=self.recognizer_name, config=config)
+        pipe = FacePipeline(
+            gallery=gallery, weights=self.weights, recognizer=self.recognizer_name, config=config
+        )
         pipe.recognizer = self.recognizer  # share the compiled alignment + embedding across runs
         return pipe
 
@@ -132,7 +146,10 @@ class Models:
         c, h, w = canvas_shape
         frames = np.zeros((c, h, w, 3), np.uint8)
         for k in (1, 2, 4, 8):
-            lmk = np.tile(np.array([[30, 40], [60, 40], [45, 55], [33, 70], [57, 70]], np.float32), (c, k, 1, 1))
+            lmk = np.tile(
+                np.array([[30, 40], [60, 40], [45, 55], [33, 70], [57, 70]], np.float32),
+                (c, k, 1, 1),
+            )
             self.recognizer.embed(frames, lmk, np.ones((c, k), bool))
         return time.perf_counter() - t0
 
@@ -179,8 +196,14 @@ def person_similarities(gallery, embeddings: np.ndarray) -> tuple[np.ndarray, li
     return out, names
 
 
-def run_per_frame(models: Models, gallery, cameras: list[np.ndarray], scale: float = 1.0,
-                  back: list[np.ndarray] | None = None, min_face_score: float = 0.5) -> dict:
+def run_per_frame(
+    models: Models,
+    gallery,
+    cameras: list[np.ndarray],
+    scale: float = 1.0,
+    back: list[np.ndarray] | None = None,
+    min_face_score: float = 0.5,
+) -> dict:
     """The no-tracking mode. ``cameras``: (F, H, W, 3) uint8 BGR arrays; ``back``: per camera the factor (4,) from
     the cameras' pixels to the label pixels (default 1). Returns ``records`` (per camera, per frame
     :class:`FrameRecords`), ``people`` and the timing of the real mode (detect + embed + match of the faces above
@@ -192,8 +215,10 @@ def run_per_frame(models: Models, gallery, cameras: list[np.ndarray], scale: flo
     in_hw = [c.shape[1:3] for c in cameras]
     proc_hw = [scaled_hw(hw, scale) for hw in in_hw]
     canvas_hw = canvas_for(proc_hw)
-    to_input = [np.array([w / p[1], h / p[0], w / p[1], h / p[0]], np.float32) * b
-                for (h, w), p, b in zip(in_hw, proc_hw, back)]
+    to_input = [
+        np.array([w / p[1], h / p[0], w / p[1], h / p[0]], np.float32) * b
+        for (h, w), p, b in zip(in_hw, proc_hw, back)
+    ]
     steps = max(len(c) for c in cameras)
     models.warm_up((num, *canvas_hw))  # embedding buckets compiled before the clock starts
     records: list[list[FrameRecords]] = [[] for _ in range(num)]
@@ -202,8 +227,10 @@ def run_per_frame(models: Models, gallery, cameras: list[np.ndarray], scale: flo
     for t in range(steps):
         t0 = time.perf_counter()
         alive = np.array([t < len(c) for c in cameras])
-        frames = [resize_area(cameras[c][t], proc_hw[c]) if alive[c] else np.zeros((1, 1, 3), np.uint8)
-                  for c in range(num)]
+        frames = [
+            resize_area(cameras[c][t], proc_hw[c]) if alive[c] else np.zeros((1, 1, 3), np.uint8)
+            for c in range(num)
+        ]
         canvas, sizes = letterbox(frames, canvas_hw, det.model_config.mean_bgr)
         import jax
 
@@ -212,10 +239,14 @@ def run_per_frame(models: Models, gallery, cameras: list[np.ndarray], scale: flo
         strong = valid & (out.scores > min_face_score)
         emb = _embed_selected(rec, canvas, out.landmarks, strong)
         if emb:
-            gallery.match(np.stack(list(emb.values())))  # the real mode's matching cost (names derived below)
+            gallery.match(
+                np.stack(list(emb.values()))
+            )  # the real mode's matching cost (names derived below)
         step_times.append(time.perf_counter() - t0)
         camera_frames.append(int(alive.sum()))
-        emb.update(_embed_selected(rec, canvas, out.landmarks, valid & ~strong))  # analysis only, untimed
+        emb.update(
+            _embed_selected(rec, canvas, out.landmarks, valid & ~strong)
+        )  # analysis only, untimed
         truncated += int((out.num_candidates > det.config.pre_nms_topk).sum())
         for c in range(num):
             if not alive[c]:
@@ -225,19 +256,33 @@ def run_per_frame(models: Models, gallery, cameras: list[np.ndarray], scale: flo
                 sims, people = person_similarities(gallery, np.stack([emb[(c, s)] for s in slots]))
             else:
                 sims = np.zeros((0, len(gallery.embeddings()[2])), np.float32)
-            records[c].append(FrameRecords(out.boxes[c, slots].reshape(-1, 4) * to_input[c],
-                                           out.scores[c, slots].reshape(-1), sims))
+            records[c].append(
+                FrameRecords(
+                    out.boxes[c, slots].reshape(-1, 4) * to_input[c],
+                    out.scores[c, slots].reshape(-1),
+                    sims,
+                )
+            )
     people = people or gallery.embeddings()[2]
     steady = sum(step_times[1:])
     frames_steady = sum(camera_frames[1:])
-    return {"records": records, "people": people, "first_step_s": step_times[0],
-            "camera_frames": sum(camera_frames), "steady_s": steady,
-            "camera_frames_per_s": frames_steady / steady if steady > 0 else None,
-            "truncated_frames": truncated}
+    return {
+        "records": records,
+        "people": people,
+        "first_step_s": step_times[0],
+        "camera_frames": sum(camera_frames),
+        "steady_s": steady,
+        "camera_frames_per_s": frames_steady / steady if steady > 0 else None,
+        "truncated_frames": truncated,
+    }
 
 
-def per_frame_predictions(records: list[list[FrameRecords]], people: list[str], threshold: float,
-                          min_face_score: float = 0.5) -> list[list[list[Prediction]]]:
+def per_frame_predictions(
+    records: list[list[FrameRecords]],
+    people: list[str],
+    threshold: float,
+    min_face_score: float = 0.5,
+) -> list[list[list[Prediction]]]:
     """The no-tracking predictions at a threshold and detector score: best person by best cosine, 'unknown' below
     ``threshold`` (as ``Gallery.match``)."""
     out = []
@@ -249,15 +294,25 @@ def per_frame_predictions(records: list[list[FrameRecords]], people: list[str], 
                 if score <= min_face_score:
                     continue
                 p = int(np.argmax(sims))
-                preds.append(Prediction(tuple(float(v) for v in box), people[p] if sims[p] >= threshold else UNKNOWN))
+                preds.append(
+                    Prediction(
+                        tuple(float(v) for v in box), people[p] if sims[p] >= threshold else UNKNOWN
+                    )
+                )
             frames.append(preds)
         out.append(frames)
     return out
 
 
 # ---- tracking -----------------------------------------------------------------------------------------------
-def run_tracking(models: Models, gallery, cameras: list[np.ndarray], config: PipelineConfig,
-                 back: list[np.ndarray] | None = None, sort_min_hits: int | None = None) -> dict:
+def run_tracking(
+    models: Models,
+    gallery,
+    cameras: list[np.ndarray],
+    config: PipelineConfig,
+    back: list[np.ndarray] | None = None,
+    sort_min_hits: int | None = None,
+) -> dict:
     """The pipeline on the cameras (one batch of all cameras per step). Returns ``predictions`` (label pixels),
     ``rows`` (the pipeline's TrackRows) and the run ``report`` (timings).
 
@@ -273,7 +328,9 @@ def run_tracking(models: Models, gallery, cameras: list[np.ndarray], config: Pip
     proc = [scaled_hw(c.shape[1:3], config.scale) for c in cameras]
     models.warm_up((num, *canvas_for(proc)))
     sink = MemorySink()
-    report = run_job(pipe, cameras, sink, names=[f"camera{i}" for i in range(num)], fps=25.0, progress=False)
+    report = run_job(
+        pipe, cameras, sink, names=[f"camera{i}" for i in range(num)], fps=25.0, progress=False
+    )
     if report.get("status") != "complete":
         raise RuntimeError(f"pipeline run failed: {report} {sink.errors}")
     predictions, centres = [], []
@@ -284,29 +341,51 @@ def run_tracking(models: Models, gallery, cameras: list[np.ndarray], config: Pip
             box = tuple(float(v) for v in np.asarray(r.box_xyxy, np.float32) * back[c])
             frames[r.frame - 1].append(Prediction(box, r.identity))
             if r.landmarks is not None:
-                lmk[r.frame - 1].append(tuple(np.asarray(r.landmarks, np.float32).mean(axis=0) * back[c][:2]))
+                lmk[r.frame - 1].append(
+                    tuple(np.asarray(r.landmarks, np.float32).mean(axis=0) * back[c][:2])
+                )
         predictions.append(frames)
         centres.append(lmk)
-    return {"predictions": predictions, "landmark_centres": centres, "rows": sink.rows, "report": report, "threshold": pipe.threshold,
-            "back": back, "lengths": [len(c) for c in cameras]}
+    return {
+        "predictions": predictions,
+        "landmark_centres": centres,
+        "rows": sink.rows,
+        "report": report,
+        "threshold": pipe.threshold,
+        "back": back,
+        "lengths": [len(c) for c in cameras],
+    }
 
 
 # ---- where the recall goes -------------------------------------------------------------------------------------
 BREAKDOWN = (
     ("tp", "correct (TP)"),
     ("wrong", "wrong name (FP)"),
-    ("not_detected", "FN: no detection at all (score > %.1f): too small / not found" % STORE_MIN_SCORE),
+    (
+        "not_detected",
+        f"FN: no detection at all (score > {STORE_MIN_SCORE:.1f}): too small / not found",
+    ),
     ("low_score", "FN: detected only below min_face_score"),
     ("no_track", "FN: detected, but no reported track (min_hits / broken streak)"),
     ("box_off", "FN: reported, but the track's (Kalman) box centre falls outside the labelled box"),
     ("unknown_recognisable", "FN: track unknown, though this frame alone matches the right person"),
-    ("unknown_weak", "FN: track unknown, evidence too weak (this frame below threshold or another name)"),
+    (
+        "unknown_weak",
+        "FN: track unknown, evidence too weak (this frame below threshold or another name)",
+    ),
 )
 
 
-def breakdown(outcomes: list[list[str]], records: list[list[FrameRecords]], labels: list[np.ndarray],
-              persons: list[str], people: list[str], threshold: float, min_face_score: float,
-              landmark_centres: list[list[list]] | None = None) -> dict:
+def breakdown(
+    outcomes: list[list[str]],
+    records: list[list[FrameRecords]],
+    labels: list[np.ndarray],
+    persons: list[str],
+    people: list[str],
+    threshold: float,
+    min_face_score: float,
+    landmark_centres: list[list[list]] | None = None,
+) -> dict:
     """Classify every labelled face of a tracking run by what happened to it, using the per-frame records of the
     same scale (the same detector on the same frames) for what the frame alone would give. ``landmark_centres``
     (per camera and frame, the mean of the five landmarks of each reported row, label pixels) tells a face whose
@@ -323,7 +402,10 @@ def breakdown(outcomes: list[list[str]], records: list[list[FrameRecords]], labe
             strong = [i for i in inside if r.scores[i] > min_face_score]
             if strong:
                 lc = (box[:2] + box[2:]) / 2
-                i = min(strong, key=lambda j: float(np.linalg.norm((r.boxes[j, :2] + r.boxes[j, 2:]) / 2 - lc)))
+                i = min(
+                    strong,
+                    key=lambda j: float(np.linalg.norm((r.boxes[j, :2] + r.boxes[j, 2:]) / 2 - lc)),
+                )
                 sims = r.person_sims[i]
                 true_sims.append(float(sims[p_true]))
                 frame_ok = bool(sims[p_true] >= threshold and int(np.argmax(sims)) == p_true)
@@ -333,7 +415,10 @@ def breakdown(outcomes: list[list[str]], records: list[list[FrameRecords]], labe
                 key = "not_detected" if not inside else ("low_score" if not strong else "no_track")
                 if key == "no_track" and landmark_centres is not None:
                     f = len(clip_seen)
-                    if any(box[0] <= x <= box[2] and box[1] <= y <= box[3] for x, y in landmark_centres[c][f]):
+                    if any(
+                        box[0] <= x <= box[2] and box[1] <= y <= box[3]
+                        for x, y in landmark_centres[c][f]
+                    ):
                         key = "box_off"
             else:
                 key = "unknown_recognisable" if (strong and frame_ok) else "unknown_weak"
@@ -341,8 +426,12 @@ def breakdown(outcomes: list[list[str]], records: list[list[FrameRecords]], labe
             cats[key] += 1
             clip_seen.append(key)
         per_clip.append(clip)
-    return {"total": cats, "clips": per_clip, "true_person_similarity": true_sims,
-            "labels": dict(BREAKDOWN)}
+    return {
+        "total": cats,
+        "clips": per_clip,
+        "true_person_similarity": true_sims,
+        "labels": dict(BREAKDOWN),
+    }
 
 
 def with_overrides(config: PipelineConfig, **kw) -> PipelineConfig:

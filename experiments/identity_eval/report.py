@@ -17,13 +17,17 @@ def _f(v, digits: int = 3) -> str:
 
 def _row(name: str, t: dict, extra: str = "") -> str:
     lo = t.get("labelled_only", {})
-    return (f"| {name} | {_f(t['precision'])} | {_f(t['recall'])} | **{_f(t['f'])}** | {_f(t['recognition_rate'])} | "
-            f"{t['tp']} | {t['fp_wrong']} + {t['fp_extra']} | {t['fn_missed']} + {t['fn_unknown']} | "
-            f"{_f(lo.get('precision'))} / {_f(lo.get('recall'))} / {_f(lo.get('f'))} |{extra}")
+    return (
+        f"| {name} | {_f(t['precision'])} | {_f(t['recall'])} | **{_f(t['f'])}** | {_f(t['recognition_rate'])} | "
+        f"{t['tp']} | {t['fp_wrong']} + {t['fp_extra']} | {t['fn_missed']} + {t['fn_unknown']} | "
+        f"{_f(lo.get('precision'))} / {_f(lo.get('recall'))} / {_f(lo.get('f'))} |{extra}"
+    )
 
 
-HEADER = ("| setting | P | R | F | rate | TP | FP wrong + extra | FN missed + unknown | labelled-only P / R / F |{}\n"
-          "|---|---|---|---|---|---|---|---|---|{}")
+HEADER = (
+    "| setting | P | R | F | rate | TP | FP wrong + extra | FN missed + unknown | labelled-only P / R / F |{}\n"
+    "|---|---|---|---|---|---|---|---|---|{}"
+)
 
 
 def _fps(entry: dict) -> str:
@@ -33,104 +37,186 @@ def _fps(entry: dict) -> str:
 
 
 def markdown(results: dict) -> str:
-    lines = ["# Identity precision / recall / F with and without tracking (YouTube Faces, 4 clips as 4 cameras)", ""]
-    lines += ["Protocol, definitions and discussion: `docs/identity_eval.md`. Produced by "
-              "`python -m experiments.identity_eval`. FP = wrong name on the labelled face + named boxes on "
-              "unlabelled faces (*extra*); the labelled-only columns leave the extra ones out, which is how the "
-              "upstream calibration counted.", ""]
+    lines = [
+        "# Identity precision / recall / F with and without tracking (YouTube Faces, 4 clips as 4 cameras)",
+        "",
+    ]
+    lines += [
+        "Protocol, definitions and discussion: `docs/identity_eval.md`. Produced by "
+        "`python -m experiments.identity_eval`. FP = wrong name on the labelled face + named boxes on "
+        "unlabelled faces (*extra*); the labelled-only columns leave the extra ones out, which is how the "
+        "upstream calibration counted.",
+        "",
+    ]
     m = results["machine"]
-    lines += [f"Machine: {m['cores']} cores, JAX {m['jax']} ({m['backend']}), load average "
-              f"{m['load_avg_1m_start']:.1f} -> {m.get('load_avg_1m_end', float('nan')):.1f} (shared machine: "
-              f"throughput is indicative), {m['date']}; whole run {results.get('elapsed_s')} s.", ""]
-    clips = ", ".join(f"{c['name']} ({c['eval_frames']} evaluated of {c['frames']}, enrolled frames "
-                      f"{c['enrol_frames']})" for c in results["clips"])
-    lines += [f"Clips: {clips}. Gallery: {len(results['gallery']['people'])} people, threshold "
-              f"{results['threshold']}.", ""]
+    lines += [
+        f"Machine: {m['cores']} cores, JAX {m['jax']} ({m['backend']}), load average "
+        f"{m['load_avg_1m_start']:.1f} -> {m.get('load_avg_1m_end', float('nan')):.1f} (shared machine: "
+        f"throughput is indicative), {m['date']}; whole run {results.get('elapsed_s')} s.",
+        "",
+    ]
+    clips = ", ".join(
+        f"{c['name']} ({c['eval_frames']} evaluated of {c['frames']}, enrolled frames "
+        f"{c['enrol_frames']})"
+        for c in results["clips"]
+    )
+    lines += [
+        f"Clips: {clips}. Gallery: {len(results['gallery']['people'])} people, threshold "
+        f"{results['threshold']}.",
+        "",
+    ]
 
     lines += ["## Main table", "", HEADER.format(" camera-frames/s |", "---|")]
     for s in results["scales"]:
-        lines.append(_row(f"{s['label']}: per frame (no tracking)", s["per_frame"]["total"], f" {_fps(s['per_frame'])} |"))
-        lines.append(_row(f"{s['label']}: tracking (recognize_every=5)", s["tracking"]["total"],
-                          f" {_fps(s['tracking'])} |"))
+        lines.append(
+            _row(
+                f"{s['label']}: per frame (no tracking)",
+                s["per_frame"]["total"],
+                f" {_fps(s['per_frame'])} |",
+            )
+        )
+        lines.append(
+            _row(
+                f"{s['label']}: tracking (recognize_every=5)",
+                s["tracking"]["total"],
+                f" {_fps(s['tracking'])} |",
+            )
+        )
         if "backfill" in s["tracking"]:
-            lines.append(_row(f"{s['label']}: tracking + backfill [prototype, offline]", s["tracking"]["backfill"],
-                              " – |"))
+            lines.append(
+                _row(
+                    f"{s['label']}: tracking + backfill [prototype, offline]",
+                    s["tracking"]["backfill"],
+                    " – |",
+                )
+            )
         up = UPSTREAM.get(s["label"])
         if up:
             for mode, (p, r, f) in up.items():
-                lines.append(f"| {s['label']}: upstream torch, {mode} | {p:.3f} | {r:.3f} | {f:.3f} | | | | | | |")
+                lines.append(
+                    f"| {s['label']}: upstream torch, {mode} | {p:.3f} | {r:.3f} | {f:.3f} | | | | | | |"
+                )
     for mode, (p, r, f) in PAPER.items():
         lines.append(f"| paper, ChokePoint, {mode} | {p:.2f} | {r:.2f} | {f:.2f} | | | | | | |")
     lines.append("")
 
-    lines += ["## Per clip (F; labelled-only F in brackets)", "",
-              "| scale | clip | faces | per frame | tracking | tracking - per frame |", "|---|---|---|---|---|---|"]
+    lines += [
+        "## Per clip (F; labelled-only F in brackets)",
+        "",
+        "| scale | clip | faces | per frame | tracking | tracking - per frame |",
+        "|---|---|---|---|---|---|",
+    ]
     for s in results["scales"]:
         for c, a, b in zip(results["clips"], s["per_frame"]["clips"], s["tracking"]["clips"]):
             d = None if a["f"] is None or b["f"] is None else b["f"] - a["f"]
-            lines.append(f"| {s['label']} | {c['name']} | {a['faces']} | {_f(a['f'])} ({_f(a['labelled_only']['f'])}) | "
-                         f"{_f(b['f'])} ({_f(b['labelled_only']['f'])}) | {'–' if d is None else f'{d:+.3f}'} |")
+            lines.append(
+                f"| {s['label']} | {c['name']} | {a['faces']} | {_f(a['f'])} ({_f(a['labelled_only']['f'])}) | "
+                f"{_f(b['f'])} ({_f(b['labelled_only']['f'])}) | {'–' if d is None else f'{d:+.3f}'} |"
+            )
     lines.append("")
 
     if any("recognize_every_sweep" in s for s in results["scales"]):
-        lines += ["## recognize_every sweep (tracking)", "", HEADER.format(" camera-frames/s | faces embedded |",
-                                                                            "---|---|")]
+        lines += [
+            "## recognize_every sweep (tracking)",
+            "",
+            HEADER.format(" camera-frames/s | faces embedded |", "---|---|"),
+        ]
         for s in results["scales"]:
             for e in s.get("recognize_every_sweep", []):
-                lines.append(_row(f"{s['label']}: recognize_every={e['recognize_every']}", e["total"],
-                                  f" {_fps(e)} | {e['timing'].get('faces_embedded')} |"))
+                lines.append(
+                    _row(
+                        f"{s['label']}: recognize_every={e['recognize_every']}",
+                        e["total"],
+                        f" {_fps(e)} | {e['timing'].get('faces_embedded')} |",
+                    )
+                )
         lines.append("")
-        lines += ["## Threshold sweep", "",
-                  "| scale | threshold | per frame P / R / F | tracking P / R / F |", "|---|---|---|---|"]
+        lines += [
+            "## Threshold sweep",
+            "",
+            "| scale | threshold | per frame P / R / F | tracking P / R / F |",
+            "|---|---|---|---|",
+        ]
         for s in results["scales"]:
             pf = {round(e["threshold"], 3): e for e in s.get("per_frame_threshold_sweep", [])}
             for e in s.get("tracking_threshold_sweep", []):
                 a = pf.get(round(e["threshold"], 3))
-                pa = "–" if a is None else f"{_f(a['precision'])} / {_f(a['recall'])} / {_f(a['f'])}"
+                pa = (
+                    "–" if a is None else f"{_f(a['precision'])} / {_f(a['recall'])} / {_f(a['f'])}"
+                )
                 t = e["total"]
-                lines.append(f"| {s['label']} | {e['threshold']:.2f} | {pa} | "
-                             f"{_f(t['precision'])} / {_f(t['recall'])} / {_f(t['f'])} |")
+                lines.append(
+                    f"| {s['label']} | {e['threshold']:.2f} | {pa} | "
+                    f"{_f(t['precision'])} / {_f(t['recall'])} / {_f(t['f'])} |"
+                )
         lines.append("")
 
     lines += ["## Where the labelled faces go (tracking, recognize_every=5)", ""]
     for s in results["scales"]:
         bd = s["breakdown"]
-        lines += [f"**{s['label']}** ({sum(bd['total'].values())} faces; per-frame similarity to the right person of "
-                  f"the detected labelled faces: median {_f(bd['true_person_similarity_hist']['median'])}, "
-                  f"{bd['true_person_similarity_hist']['below_threshold']} of "
-                  f"{bd['true_person_similarity_hist']['n']} below the threshold)", "",
-                  "| category | " + " | ".join(c["name"] for c in results["clips"]) + " | total |",
-                  "|---|" + "---|" * (len(results["clips"]) + 1)]
+        lines += [
+            f"**{s['label']}** ({sum(bd['total'].values())} faces; per-frame similarity to the right person of "
+            f"the detected labelled faces: median {_f(bd['true_person_similarity_hist']['median'])}, "
+            f"{bd['true_person_similarity_hist']['below_threshold']} of "
+            f"{bd['true_person_similarity_hist']['n']} below the threshold)",
+            "",
+            "| category | " + " | ".join(c["name"] for c in results["clips"]) + " | total |",
+            "|---|" + "---|" * (len(results["clips"]) + 1),
+        ]
         for key, label in bd["labels"].items():
-            lines.append(f"| {label} | " + " | ".join(str(c[key]) for c in bd["clips"]) + f" | {bd['total'][key]} |")
+            lines.append(
+                f"| {label} | "
+                + " | ".join(str(c[key]) for c in bd["clips"])
+                + f" | {bd['total'][key]} |"
+            )
         lines.append("")
 
     for s in results["scales"]:
         if not s.get("variants"):
             continue
-        lines += [f"## Method variants at {s['label']} (tracking; everything else at the defaults)", "",
-                  "*upsample xN*: the camera frames arrive at this scale and the pipeline's own `scale=N` enlarges "
-                  "them (`INTER_AREA`); *[proto]*: a prototype of a library change, measured here (not an option).",
-                  "", HEADER.format(" camera-frames/s | F with backfill [proto] |", "---|---|")]
+        lines += [
+            f"## Method variants at {s['label']} (tracking; everything else at the defaults)",
+            "",
+            "*upsample xN*: the camera frames arrive at this scale and the pipeline's own `scale=N` enlarges "
+            "them (`INTER_AREA`); *[proto]*: a prototype of a library change, measured here (not an option).",
+            "",
+            HEADER.format(" camera-frames/s | F with backfill [proto] |", "---|---|"),
+        ]
         for v in s["variants"]:
             bf = v.get("backfill", {}).get("f")
             lines.append(_row(v["name"], v["total"], f" {_fps(v)} | {_f(bf)} |"))
         for e in s.get("per_frame_upsampled", []):
-            lines.append(_row(f"per frame (no tracking), upsample x{e['upsample']:g} ({e.get('interpolation', 'area')})",
-                              e["total"], f" {_fps(e)} | |"))
+            lines.append(
+                _row(
+                    f"per frame (no tracking), upsample x{e['upsample']:g} ({e.get('interpolation', 'area')})",
+                    e["total"],
+                    f" {_fps(e)} | |",
+                )
+            )
         lines.append("")
         keys = list(s["breakdown"]["labels"])
-        lines += ["Breakdown per variant (counts of labelled faces):", "",
-                  "| variant | " + " | ".join(keys) + " |", "|---|" + "---|" * len(keys)]
+        lines += [
+            "Breakdown per variant (counts of labelled faces):",
+            "",
+            "| variant | " + " | ".join(keys) + " |",
+            "|---|" + "---|" * len(keys),
+        ]
         for v in s["variants"]:
             if "breakdown" in v:
-                lines.append(f"| {v['name']} | " + " | ".join(str(v["breakdown"][k]) for k in keys) + " |")
+                lines.append(
+                    f"| {v['name']} | " + " | ".join(str(v["breakdown"][k]) for k in keys) + " |"
+                )
         lines.append("")
     rec = results.get("recommended_at_native")
     if rec:
-        lines += [f"## The best 1/3-scale variant at native ({rec['name']}"
-                  f"{', without upsampling' if rec.get('upsample_dropped') else ''})", "",
-                  HEADER.format(" camera-frames/s |", "---|"), _row(rec["name"], rec["total"], f" {_fps(rec)} |"), ""]
+        lines += [
+            f"## The best 1/3-scale variant at native ({rec['name']}"
+            f"{', without upsampling' if rec.get('upsample_dropped') else ''})",
+            "",
+            HEADER.format(" camera-frames/s |", "---|"),
+            _row(rec["name"], rec["total"], f" {_fps(rec)} |"),
+            "",
+        ]
     return "\n".join(lines) + "\n"
 
 
@@ -148,7 +234,9 @@ def make_plots(results: dict, out_dir: Path) -> list[Path]:
     scales = results["scales"]
 
     # 1. P/R/F per frame vs tracking, with the upstream calibration and the paper
-    fig, axes = plt.subplots(1, len(scales) + 1, figsize=(4.2 * (len(scales) + 1), 3.6), sharey=True)
+    fig, axes = plt.subplots(
+        1, len(scales) + 1, figsize=(4.2 * (len(scales) + 1), 3.6), sharey=True
+    )
     axes = list(axes) if hasattr(axes, "__len__") else [axes]
     width = 0.38
     for ax, s in zip(axes, scales):
@@ -158,14 +246,23 @@ def make_plots(results: dict, out_dir: Path) -> list[Path]:
             ax.bar([i + (j - 0.5) * width for i in range(3)], vals, width, label=f"jaxface {mode}")
             up = UPSTREAM.get(s["label"], {}).get(mode)
             if up:
-                ax.scatter([i + (j - 0.5) * width for i in range(3)], up, marker="_", s=300, color="k",
-                           zorder=3, label="upstream torch" if j == 0 else None)
+                ax.scatter(
+                    [i + (j - 0.5) * width for i in range(3)],
+                    up,
+                    marker="_",
+                    s=300,
+                    color="k",
+                    zorder=3,
+                    label="upstream torch" if j == 0 else None,
+                )
         ax.set_xticks(range(3), ["precision", "recall", "F"])
         ax.set_title(f"YouTube Faces, {s['label']}")
         ax.set_ylim(0, 1.05)
     ax = axes[-1]
     for j, (mode, vals) in enumerate(PAPER.items()):
-        ax.bar([i + (j - 0.5) * width for i in range(3)], vals, width, label=f"paper {mode}", alpha=0.6)
+        ax.bar(
+            [i + (j - 0.5) * width for i in range(3)], vals, width, label=f"paper {mode}", alpha=0.6
+        )
     ax.set_xticks(range(3), ["precision", "recall", "F"])
     ax.set_title("paper (ChokePoint)")
     for a in axes:
@@ -183,10 +280,20 @@ def make_plots(results: dict, out_dir: Path) -> list[Path]:
             sw = s.get("recognize_every_sweep", [])
             n = [e["recognize_every"] for e in sw]
             ax.plot(n, [e["total"]["f"] for e in sw], "o-", label=f"F, {s['label']}")
-            ax2.plot(n, [e["timing"].get("steady_camera_frames_per_s") or 0 for e in sw], "s--", alpha=0.6,
-                     label=f"camera-frames/s, {s['label']}")
-            ax.axhline(s["per_frame"]["total"]["f"] or 0, ls=":", lw=1, color=ax.lines[-1].get_color(),
-                       label=f"F per frame, {s['label']}")
+            ax2.plot(
+                n,
+                [e["timing"].get("steady_camera_frames_per_s") or 0 for e in sw],
+                "s--",
+                alpha=0.6,
+                label=f"camera-frames/s, {s['label']}",
+            )
+            ax.axhline(
+                s["per_frame"]["total"]["f"] or 0,
+                ls=":",
+                lw=1,
+                color=ax.lines[-1].get_color(),
+                label=f"F per frame, {s['label']}",
+            )
         ax.set_xscale("log", base=2)
         ax.set_xticks(RECOGNIZE_EVERY_TICKS, [str(v) for v in RECOGNIZE_EVERY_TICKS])
         ax.set_xlabel("--recognize-every (frames)")
@@ -206,13 +313,27 @@ def make_plots(results: dict, out_dir: Path) -> list[Path]:
         for s in scales:
             pf = s.get("per_frame_threshold_sweep", [])
             tr = s.get("tracking_threshold_sweep", [])
-            line, = ax.plot([e["recall"] or 0 for e in pf], [e["precision"] or 1 for e in pf], "-",
-                            label=f"per frame, {s['label']}")
-            ax.plot([e["total"]["recall"] or 0 for e in tr], [e["total"]["precision"] or 1 for e in tr], "o-",
-                    color=line.get_color(), alpha=0.7, label=f"tracking, {s['label']}")
+            (line,) = ax.plot(
+                [e["recall"] or 0 for e in pf],
+                [e["precision"] or 1 for e in pf],
+                "-",
+                label=f"per frame, {s['label']}",
+            )
+            ax.plot(
+                [e["total"]["recall"] or 0 for e in tr],
+                [e["total"]["precision"] or 1 for e in tr],
+                "o-",
+                color=line.get_color(),
+                alpha=0.7,
+                label=f"tracking, {s['label']}",
+            )
             for e in tr:
                 if abs(e["threshold"] - s["threshold"]) < 1e-9:
-                    ax.annotate(f"{e['threshold']:.2f}", (e["total"]["recall"], e["total"]["precision"]), fontsize=7)
+                    ax.annotate(
+                        f"{e['threshold']:.2f}",
+                        (e["total"]["recall"], e["total"]["precision"]),
+                        fontsize=7,
+                    )
             for e in pf:
                 if abs(e["threshold"] - s["threshold"]) < 1e-9:
                     ax.plot([e["recall"]], [e["precision"]], "x", color=line.get_color())
@@ -269,10 +390,16 @@ def make_plots(results: dict, out_dir: Path) -> list[Path]:
 
 
 RECOGNIZE_EVERY_TICKS = (1, 2, 5, 10)
-SHORT_LABELS = {"tp": "correct", "wrong": "wrong name (FP)", "not_detected": "FN: not detected at all",
-                "low_score": "FN: detected < min_face_score", "no_track": "FN: no reported track",
-                "box_off": "FN: reported box off the label",
-                "unknown_recognisable": "FN: unknown, frame alone right", "unknown_weak": "FN: unknown, weak evidence"}
+SHORT_LABELS = {
+    "tp": "correct",
+    "wrong": "wrong name (FP)",
+    "not_detected": "FN: not detected at all",
+    "low_score": "FN: detected < min_face_score",
+    "no_track": "FN: no reported track",
+    "box_off": "FN: reported box off the label",
+    "unknown_recognisable": "FN: unknown, frame alone right",
+    "unknown_weak": "FN: unknown, weak evidence",
+}
 
 
 def write_report(results: dict, out_dir: Path, *, plots: bool = True, log=print) -> list[Path]:
@@ -288,4 +415,3 @@ def write_report(results: dict, out_dir: Path, *, plots: bool = True, log=print)
             log("matplotlib not installed (pip install 'jaxface[report]'): plots skipped")
         written += pngs
     return written
-

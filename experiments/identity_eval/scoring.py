@@ -51,7 +51,9 @@ def match_label(label_box, predictions: list[Prediction]) -> int | None:
     return best
 
 
-def score_frame(label_box, person: str, predictions: list[Prediction]) -> tuple[str, int, int | None]:
+def score_frame(
+    label_box, person: str, predictions: list[Prediction]
+) -> tuple[str, int, int | None]:
     """(outcome of the labelled face, number of extra named boxes, index of the matched prediction)."""
     k = match_label(label_box, predictions)
     if k is None:
@@ -87,16 +89,30 @@ class Counts:
         return self.missed + self.unknown
 
     def __add__(self, other: "Counts") -> "Counts":
-        return Counts(self.tp + other.tp, self.wrong + other.wrong, self.missed + other.missed,
-                      self.unknown + other.unknown, self.extra + other.extra)
+        return Counts(
+            self.tp + other.tp,
+            self.wrong + other.wrong,
+            self.missed + other.missed,
+            self.unknown + other.unknown,
+            self.extra + other.extra,
+        )
 
     def metrics(self) -> dict:
         return metrics(self.tp, self.fp, self.fn, self.faces)
 
     def to_json(self) -> dict:
-        return {"faces": self.faces, "tp": self.tp, "fp": self.fp, "fn": self.fn, "fp_wrong": self.wrong,
-                "fp_extra": self.extra, "fn_missed": self.missed, "fn_unknown": self.unknown,
-                **self.metrics(), "labelled_only": metrics(self.tp, self.wrong, self.fn, self.faces)}
+        return {
+            "faces": self.faces,
+            "tp": self.tp,
+            "fp": self.fp,
+            "fn": self.fn,
+            "fp_wrong": self.wrong,
+            "fp_extra": self.extra,
+            "fn_missed": self.missed,
+            "fn_unknown": self.unknown,
+            **self.metrics(),
+            "labelled_only": metrics(self.tp, self.wrong, self.fn, self.faces),
+        }
 
 
 def _ratio(a: float, b: float):
@@ -119,10 +135,14 @@ class ClipScore:
     matched: list[int | None] = field(default_factory=list)
 
 
-def score_clip(label_boxes, person: str, predictions_per_frame: list[list[Prediction]]) -> ClipScore:
+def score_clip(
+    label_boxes, person: str, predictions_per_frame: list[list[Prediction]]
+) -> ClipScore:
     """Score one clip: ``label_boxes`` (F, 4), ``predictions_per_frame`` F lists (a frame without predictions: [])."""
     if len(predictions_per_frame) != len(label_boxes):
-        raise ValueError(f"{len(label_boxes)} labelled frames but predictions for {len(predictions_per_frame)}")
+        raise ValueError(
+            f"{len(label_boxes)} labelled frames but predictions for {len(predictions_per_frame)}"
+        )
     c = Counter()
     outcomes, matched = [], []
     extra = 0
@@ -136,9 +156,14 @@ def score_clip(label_boxes, person: str, predictions_per_frame: list[list[Predic
     return ClipScore(counts, outcomes, matched)
 
 
-def score_all(clips_labels: list[tuple[np.ndarray, str]], predictions: list[list[list[Prediction]]]) -> dict:
+def score_all(
+    clips_labels: list[tuple[np.ndarray, str]], predictions: list[list[list[Prediction]]]
+) -> dict:
     """Score every clip; returns ``{"total": Counts, "clips": [ClipScore, ...]}``."""
-    scores = [score_clip(boxes, person, preds) for (boxes, person), preds in zip(clips_labels, predictions)]
+    scores = [
+        score_clip(boxes, person, preds)
+        for (boxes, person), preds in zip(clips_labels, predictions)
+    ]
     total = Counts()
     for s in scores:
         total = total + s.counts

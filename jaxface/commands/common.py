@@ -24,9 +24,13 @@ def expand_inputs(inputs: list[Path]) -> tuple[list[Path], list[tuple[str, str]]
     files, errors = [], []
     for path in inputs:
         if path.is_dir():
-            found = sorted(p for p in path.iterdir() if p.is_file() and p.suffix.lower() in IMAGE_SUFFIXES)
+            found = sorted(
+                p for p in path.iterdir() if p.is_file() and p.suffix.lower() in IMAGE_SUFFIXES
+            )
             if not found:
-                errors.append((str(path), f"{path}: folder holds no images ({', '.join(IMAGE_SUFFIXES)})"))
+                errors.append(
+                    (str(path), f"{path}: folder holds no images ({', '.join(IMAGE_SUFFIXES)})")
+                )
             files.extend(found)
         else:
             files.append(path)

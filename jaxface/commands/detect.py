@@ -6,15 +6,38 @@ from pathlib import Path
 
 from jaxface.commands.common import add_weights_argument, expand_inputs, weights_dir
 
+
 def add_parser(sub) -> None:
     p = sub.add_parser("detect", help="detect faces in images (box, score, five landmarks)")
-    p.add_argument("inputs", nargs="+", type=Path, metavar="IMAGE_OR_DIR", help="image files or folders of images")
+    p.add_argument(
+        "inputs",
+        nargs="+",
+        type=Path,
+        metavar="IMAGE_OR_DIR",
+        help="image files or folders of images",
+    )
     add_weights_argument(p)
-    p.add_argument("--detector", default="retinaface", help="name of the converted detector (default: retinaface)")
-    p.add_argument("--json", type=Path, default=None, metavar="OUT", help="write the results as JSON to OUT")
-    p.add_argument("--min-score", type=float, default=0.5, help="minimum face score, 0-1 (default: 0.5)")
-    p.add_argument("--draw", type=Path, default=None, metavar="OUTDIR", help="save annotated copies of the images")
-    p.add_argument("--batch-size", type=int, default=4, help="images per compiled batch (default: 4)")
+    p.add_argument(
+        "--detector",
+        default="retinaface",
+        help="name of the converted detector (default: retinaface)",
+    )
+    p.add_argument(
+        "--json", type=Path, default=None, metavar="OUT", help="write the results as JSON to OUT"
+    )
+    p.add_argument(
+        "--min-score", type=float, default=0.5, help="minimum face score, 0-1 (default: 0.5)"
+    )
+    p.add_argument(
+        "--draw",
+        type=Path,
+        default=None,
+        metavar="OUTDIR",
+        help="save annotated copies of the images",
+    )
+    p.add_argument(
+        "--batch-size", type=int, default=4, help="images per compiled batch (default: 4)"
+    )
     p.set_defaults(run=run)
 
 
@@ -25,8 +48,12 @@ def draw_detections(image, det, min_score: float = 0.0):
     for box, score, lmk in zip(det.boxes, det.scores, det.landmarks):
         x1, y1, x2, y2 = (int(round(v)) for v in box)
         cv2.rectangle(out, (x1, y1), (x2, y2), (0, 255, 0), 2)
-        cv2.putText(out, f"{score:.2f}", (x1, max(0, y1 - 4)), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (0, 255, 0), 1)
-        for (x, y), colour in zip(lmk, [(255, 0, 0), (0, 0, 255), (0, 255, 255), (255, 0, 255), (0, 255, 0)]):
+        cv2.putText(
+            out, f"{score:.2f}", (x1, max(0, y1 - 4)), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (0, 255, 0), 1
+        )
+        for (x, y), colour in zip(
+            lmk, [(255, 0, 0), (0, 0, 255), (0, 255, 255), (255, 0, 255), (0, 255, 0)]
+        ):
             cv2.circle(out, (int(round(x)), int(round(y))), 2, colour, -1)
     return out
 
@@ -37,7 +64,9 @@ def run(args) -> int:
 
     try:
         config = DetectorConfig(min_score=args.min_score)
-        detector = FaceDetector(weights_dir(args), args.detector, config, batch_size=args.batch_size)
+        detector = FaceDetector(
+            weights_dir(args), args.detector, config, batch_size=args.batch_size
+        )
     except (WeightsError, ValueError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
@@ -49,14 +78,19 @@ def run(args) -> int:
         for box, score in zip(det.boxes, det.scores):
             print(f"  box {box[0]:.1f} {box[1]:.1f} {box[2]:.1f} {box[3]:.1f}  score {score:.3f}")
         if det.truncated:
-            print(f"  warning: more faces than the capacity of {config.max_faces}; the lowest scores were dropped")
-    for source, message in errors:
+            print(
+                f"  warning: more faces than the capacity of {config.max_faces}; the lowest scores were dropped"
+            )
+    for _source, message in errors:
         print(f"error: {message}", file=sys.stderr)
     failed_writes = 0
     if args.json is not None:
-        payload = {"detector": args.detector, "min_score": args.min_score,
-                   "images": [d.to_json() for d in results],
-                   "errors": [{"source": s, "error": m} for s, m in errors]}
+        payload = {
+            "detector": args.detector,
+            "min_score": args.min_score,
+            "images": [d.to_json() for d in results],
+            "errors": [{"source": s, "error": m} for s, m in errors],
+        }
         try:
             tmp = args.json.with_name(args.json.name + ".partial")
             tmp.write_text(json.dumps(payload, indent=2))

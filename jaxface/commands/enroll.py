@@ -29,28 +29,75 @@ from jaxface.video import IMAGE_SUFFIXES
 
 
 def add_parser(sub) -> None:
-    p = sub.add_parser("enroll", help="enrol people (one sub-folder of photos each) into a gallery file",
-                       description=__doc__.split("\n\n")[0])
-    p.add_argument("people_dir", type=Path, nargs="?", metavar="PEOPLE_DIR",
-                   help="folder with one sub-folder per person, named after the person, holding their photos")
-    p.add_argument("--gallery", type=Path, required=True, metavar="FILE",
-                   help="gallery file (SQLite); created if missing, updated otherwise")
+    p = sub.add_parser(
+        "enroll",
+        help="enrol people (one sub-folder of photos each) into a gallery file",
+        description=__doc__.split("\n\n")[0],
+    )
+    p.add_argument(
+        "people_dir",
+        type=Path,
+        nargs="?",
+        metavar="PEOPLE_DIR",
+        help="folder with one sub-folder per person, named after the person, holding their photos",
+    )
+    p.add_argument(
+        "--gallery",
+        type=Path,
+        required=True,
+        metavar="FILE",
+        help="gallery file (SQLite); created if missing, updated otherwise",
+    )
     add_weights_argument(p)
-    p.add_argument("--recognizer", default=None, metavar="NAME",
-                   help="converted recogniser in the weights directory (default: the gallery's own, else "
-                        "mobilefacenet)")
-    p.add_argument("--detector", default="retinaface", metavar="NAME", help="converted detector (default: retinaface)")
-    p.add_argument("--min-score", type=float, default=0.5, help="minimum face detection score, 0-1 (default: 0.5)")
-    p.add_argument("--multi-face", choices=("skip", "largest"), default="skip",
-                   help="photos with several faces: skip them (default) or enrol the largest face")
-    p.add_argument("--threshold", type=float, default=None,
-                   help="store this matching threshold (cosine) in the gallery (default: the variant's documented "
-                        "default, see docs)")
-    p.add_argument("--list", action="store_true", help="print the gallery's contents and exit (no PEOPLE_DIR)")
-    p.add_argument("--remove", metavar="NAME", action="append", default=[],
-                   help="remove a person and their photos from the gallery (repeatable; no PEOPLE_DIR needed)")
-    p.add_argument("--report", type=Path, default=None, metavar="OUT.json",
-                   help="also write what was enrolled and skipped as JSON")
+    p.add_argument(
+        "--recognizer",
+        default=None,
+        metavar="NAME",
+        help="converted recogniser in the weights directory (default: the gallery's own, else "
+        "mobilefacenet)",
+    )
+    p.add_argument(
+        "--detector",
+        default="retinaface",
+        metavar="NAME",
+        help="converted detector (default: retinaface)",
+    )
+    p.add_argument(
+        "--min-score",
+        type=float,
+        default=0.5,
+        help="minimum face detection score, 0-1 (default: 0.5)",
+    )
+    p.add_argument(
+        "--multi-face",
+        choices=("skip", "largest"),
+        default="skip",
+        help="photos with several faces: skip them (default) or enrol the largest face",
+    )
+    p.add_argument(
+        "--threshold",
+        type=float,
+        default=None,
+        help="store this matching threshold (cosine) in the gallery (default: the variant's documented "
+        "default, see docs)",
+    )
+    p.add_argument(
+        "--list", action="store_true", help="print the gallery's contents and exit (no PEOPLE_DIR)"
+    )
+    p.add_argument(
+        "--remove",
+        metavar="NAME",
+        action="append",
+        default=[],
+        help="remove a person and their photos from the gallery (repeatable; no PEOPLE_DIR needed)",
+    )
+    p.add_argument(
+        "--report",
+        type=Path,
+        default=None,
+        metavar="OUT.json",
+        help="also write what was enrolled and skipped as JSON",
+    )
     p.set_defaults(run=run)
 
 
@@ -58,7 +105,9 @@ def add_parser(sub) -> None:
 class EnrollReport:
     enrolled: dict[str, list[str]] = field(default_factory=dict)  # name -> photo paths
     skipped: list[tuple[str, str]] = field(default_factory=list)  # (path, reason)
-    already: list[tuple[str, str]] = field(default_factory=list)  # (path, person) enrolled by an earlier run
+    already: list[tuple[str, str]] = field(
+        default_factory=list
+    )  # (path, person) enrolled by an earlier run
     new_people: list[str] = field(default_factory=list)
 
     def skip(self, path, reason: str) -> None:
@@ -69,10 +118,14 @@ class EnrollReport:
         return sum(len(v) for v in self.enrolled.values())
 
     def to_json(self) -> dict:
-        return {"enrolled": self.enrolled, "new_people": self.new_people,
-                "skipped": [{"path": p, "reason": r} for p, r in self.skipped],
-                "already_enrolled": [{"path": p, "name": n} for p, n in self.already],
-                "num_enrolled": self.num_enrolled, "num_skipped": len(self.skipped)}
+        return {
+            "enrolled": self.enrolled,
+            "new_people": self.new_people,
+            "skipped": [{"path": p, "reason": r} for p, r in self.skipped],
+            "already_enrolled": [{"path": p, "name": n} for p, n in self.already],
+            "num_enrolled": self.num_enrolled,
+            "num_skipped": len(self.skipped),
+        }
 
 
 def file_sha256(path: Path) -> str:
@@ -87,7 +140,10 @@ def person_folders(people_dir: Path, report: EnrollReport) -> list[tuple[str, Pa
         if entry.name.startswith("."):
             continue
         if not entry.is_dir():
-            report.skip(entry, "not inside a person's sub-folder (PEOPLE_DIR must hold one folder per person)")
+            report.skip(
+                entry,
+                "not inside a person's sub-folder (PEOPLE_DIR must hold one folder per person)",
+            )
             continue
         name = " ".join(entry.name.split())
         key = name.casefold()
@@ -98,8 +154,11 @@ def person_folders(people_dir: Path, report: EnrollReport) -> list[tuple[str, Pa
             report.skip(entry, "'unknown' is reserved for unmatched faces; rename the folder")
             continue
         if key in seen:
-            report.skip(entry, f"duplicate name: '{name}' is the same person as folder {seen[key]} (names compare "
-                               "case-insensitively); merge or rename the folders")
+            report.skip(
+                entry,
+                f"duplicate name: '{name}' is the same person as folder {seen[key]} (names compare "
+                "case-insensitively); merge or rename the folders",
+            )
             continue
         seen[key] = entry
         files = sorted(p for p in entry.rglob("*") if p.is_file() and not p.name.startswith("."))
@@ -115,8 +174,16 @@ def _largest(boxes) -> int:
     return int(areas.argmax())
 
 
-def enroll_folder(people_dir: Path, gallery, detector, recognizer, *, min_score: float = 0.5,
-                  multi_face: str = "skip", out=None) -> EnrollReport:
+def enroll_folder(
+    people_dir: Path,
+    gallery,
+    detector,
+    recognizer,
+    *,
+    min_score: float = 0.5,
+    multi_face: str = "skip",
+    out=None,
+) -> EnrollReport:
     """Enrol every usable photo of ``people_dir`` into ``gallery``; returns what was enrolled and skipped."""
     out = out if out is not None else sys.stdout
     import numpy as np
@@ -129,7 +196,9 @@ def enroll_folder(people_dir: Path, gallery, detector, recognizer, *, min_score:
         images, sources, hashes = [], [], []
         for path in files:
             if path.suffix.lower() not in IMAGE_SUFFIXES:
-                report.skip(path, f"not an image file (expected one of {', '.join(IMAGE_SUFFIXES)})")
+                report.skip(
+                    path, f"not an image file (expected one of {', '.join(IMAGE_SUFFIXES)})"
+                )
                 continue
             try:
                 image, _ = read_image(path)
@@ -139,7 +208,9 @@ def enroll_folder(people_dir: Path, gallery, detector, recognizer, *, min_score:
             digest = file_sha256(path)
             owners = gallery.find_photo(digest)
             if digest in hashes:
-                report.skip(path, f"same photo as {sources[hashes.index(digest)]} (identical content)")
+                report.skip(
+                    path, f"same photo as {sources[hashes.index(digest)]} (identical content)"
+                )
                 continue
             if owners:
                 who, src = owners[0]
@@ -163,10 +234,13 @@ def enroll_folder(people_dir: Path, gallery, detector, recognizer, *, min_score:
                 report.skip(path, f"no face found (detection score >= {min_score})")
                 continue
             if n > 1 and multi_face == "skip":
-                report.skip(path, f"{n} faces found; a photo must show one face (or use --multi-face largest)")
+                report.skip(
+                    path,
+                    f"{n} faces found; a photo must show one face (or use --multi-face largest)",
+                )
                 continue
             i = _largest(det.boxes) if n > 1 else 0
-            crops.append(recognizer.align_image(image, det.landmarks[i:i + 1])[0])
+            crops.append(recognizer.align_image(image, det.landmarks[i : i + 1])[0])
             chosen.append((path, digest, det.boxes[i], float(det.scores[i])))
         if not crops:
             continue
@@ -185,9 +259,15 @@ def enroll_folder(people_dir: Path, gallery, detector, recognizer, *, min_score:
 def print_gallery(gallery, out=None) -> None:
     out = out if out is not None else sys.stdout
     info = gallery.summary()
-    print(f"gallery {info['path']}: {info['num_people']} people, {info['num_photos']} photos", file=out)
-    print(f"  recognizer {info.get('recognizer')} ({info.get('variant')}, {info.get('embedding_size')}-d), "
-          f"threshold {info['threshold_in_use']:.3f}, created {info.get('created_at')}", file=out)
+    print(
+        f"gallery {info['path']}: {info['num_people']} people, {info['num_photos']} photos",
+        file=out,
+    )
+    print(
+        f"  recognizer {info.get('recognizer')} ({info.get('variant')}, {info.get('embedding_size')}-d), "
+        f"threshold {info['threshold_in_use']:.3f}, created {info.get('created_at')}",
+        file=out,
+    )
     for person in info["people"]:
         print(f"  {person['name']}: {person['photos']} photo(s)", file=out)
 
@@ -217,8 +297,10 @@ def run(args) -> int:
         print("error: PEOPLE_DIR is required (or use --list / --remove)", file=sys.stderr)
         return 2
     if not args.people_dir.is_dir():
-        print(f"error: {args.people_dir} is not a folder (expected one sub-folder of photos per person)",
-              file=sys.stderr)
+        print(
+            f"error: {args.people_dir} is not a folder (expected one sub-folder of photos per person)",
+            file=sys.stderr,
+        )
         return 2
     if not 0.0 <= args.min_score <= 1.0:
         print(f"error: --min-score must be in [0, 1], got {args.min_score}", file=sys.stderr)
@@ -234,13 +316,21 @@ def run(args) -> int:
             gallery.set_threshold(args.threshold)
         from jaxface.detector import DetectorConfig, FaceDetector
 
-        detector = FaceDetector(weights_dir(args), args.detector, DetectorConfig(min_score=args.min_score))
+        detector = FaceDetector(
+            weights_dir(args), args.detector, DetectorConfig(min_score=args.min_score)
+        )
     except (GalleryError, WeightsError, ValueError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     with gallery:
-        report = enroll_folder(args.people_dir, gallery, detector, recognizer, min_score=args.min_score,
-                               multi_face=args.multi_face)
+        report = enroll_folder(
+            args.people_dir,
+            gallery,
+            detector,
+            recognizer,
+            min_score=args.min_score,
+            multi_face=args.multi_face,
+        )
         for person, photos in report.enrolled.items():
             tag = " (new)" if person in report.new_people else " (added to existing person)"
             print(f"enrolled {person}: {len(photos)} photo(s){tag}")
@@ -249,8 +339,10 @@ def run(args) -> int:
         if report.already:
             print(f"{len(report.already)} photo(s) were already enrolled (unchanged)")
         info = gallery.summary()
-        print(f"gallery {args.gallery}: {info['num_people']} people, {info['num_photos']} photos "
-              f"({report.num_enrolled} enrolled now, {len(report.skipped)} skipped)")
+        print(
+            f"gallery {args.gallery}: {info['num_people']} people, {info['num_photos']} photos "
+            f"({report.num_enrolled} enrolled now, {len(report.skipped)} skipped)"
+        )
     if args.report is not None:
         args.report.write_text(json.dumps(report.to_json(), indent=2))
     if report.num_enrolled == 0 and (report.skipped or not report.already):

@@ -16,23 +16,60 @@ from jaxface.commands.common import add_weights_argument, expand_inputs, weights
 
 
 def add_parser(sub) -> None:
-    p = sub.add_parser("identify", help="name the faces in images using a gallery of enrolled people",
-                       description=__doc__.split("\n\n")[0])
-    p.add_argument("inputs", nargs="+", type=Path, metavar="IMAGE", help="image files or folders of images")
-    p.add_argument("--gallery", type=Path, required=True, metavar="FILE", help="gallery made by `jaxface enroll`")
+    p = sub.add_parser(
+        "identify",
+        help="name the faces in images using a gallery of enrolled people",
+        description=__doc__.split("\n\n")[0],
+    )
+    p.add_argument(
+        "inputs", nargs="+", type=Path, metavar="IMAGE", help="image files or folders of images"
+    )
+    p.add_argument(
+        "--gallery",
+        type=Path,
+        required=True,
+        metavar="FILE",
+        help="gallery made by `jaxface enroll`",
+    )
     add_weights_argument(p)
-    p.add_argument("--recognizer", default=None, metavar="NAME",
-                   help="converted recogniser (default: the one that made the gallery)")
-    p.add_argument("--detector", default="retinaface", metavar="NAME", help="converted detector (default: retinaface)")
-    p.add_argument("--threshold", type=float, default=None,
-                   help="cosine similarity below which a face is 'unknown' (default: the gallery's threshold, else "
-                        "the variant's documented default)")
-    p.add_argument("--min-score", type=float, default=0.5, help="minimum face detection score, 0-1 (default: 0.5)")
-    p.add_argument("--json", type=Path, default=None, metavar="OUT", help="also write the results as JSON to OUT")
+    p.add_argument(
+        "--recognizer",
+        default=None,
+        metavar="NAME",
+        help="converted recogniser (default: the one that made the gallery)",
+    )
+    p.add_argument(
+        "--detector",
+        default="retinaface",
+        metavar="NAME",
+        help="converted detector (default: retinaface)",
+    )
+    p.add_argument(
+        "--threshold",
+        type=float,
+        default=None,
+        help="cosine similarity below which a face is 'unknown' (default: the gallery's threshold, else "
+        "the variant's documented default)",
+    )
+    p.add_argument(
+        "--min-score",
+        type=float,
+        default=0.5,
+        help="minimum face detection score, 0-1 (default: 0.5)",
+    )
+    p.add_argument(
+        "--json",
+        type=Path,
+        default=None,
+        metavar="OUT",
+        help="also write the results as JSON to OUT",
+    )
     p.set_defaults(run=run)
 
 
-def identify_images(images, sources, detector, recognizer, gallery, threshold=None, min_score=0.5) -> list[dict]:
+def identify_images(
+    images, sources, detector, recognizer, gallery, threshold=None, min_score=0.5
+) -> list[dict]:
     """One record per image: {'source', 'faces': [{'box', 'score', 'name', 'similarity', 'known', 'closest'}]}."""
     records = []
     detections = detector.detect(images, sources, min_score=min_score)
@@ -42,14 +79,16 @@ def identify_images(images, sources, detector, recognizer, gallery, threshold=No
             emb = recognizer.embed_image(image, det.landmarks)
             match = gallery.match(emb, threshold)
             for i in range(len(det)):
-                faces.append({
-                    "box": [round(float(v), 1) for v in det.boxes[i]],
-                    "score": round(float(det.scores[i]), 4),
-                    "name": match.names[i],
-                    "similarity": round(float(match.similarity[i]), 4),
-                    "known": bool(match.known[i]),
-                    "closest": match.best_names[i],
-                })
+                faces.append(
+                    {
+                        "box": [round(float(v), 1) for v in det.boxes[i]],
+                        "score": round(float(det.scores[i]), 4),
+                        "name": match.names[i],
+                        "similarity": round(float(match.similarity[i]), 4),
+                        "known": bool(match.known[i]),
+                        "closest": match.best_names[i],
+                    }
+                )
         records.append({"source": source, "faces": faces})
     return records
 
@@ -65,10 +104,15 @@ def run(args) -> int:
         return 2
     try:
         gallery = Gallery.open(args.gallery)
-        recognizer = Recognizer(weights_dir(args), args.recognizer or gallery.identity["recognizer"],
-                                buckets=CLI_BUCKETS)
+        recognizer = Recognizer(
+            weights_dir(args),
+            args.recognizer or gallery.identity["recognizer"],
+            buckets=CLI_BUCKETS,
+        )
         gallery.check_compatible(recognizer.identity)
-        detector = FaceDetector(weights_dir(args), args.detector, DetectorConfig(min_score=args.min_score))
+        detector = FaceDetector(
+            weights_dir(args), args.detector, DetectorConfig(min_score=args.min_score)
+        )
     except (GalleryError, WeightsError, ValueError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
@@ -85,7 +129,9 @@ def run(args) -> int:
         images.append(image)
         sources.append(str(path))
     with gallery:
-        records = identify_images(images, sources, detector, recognizer, gallery, threshold, args.min_score)
+        records = identify_images(
+            images, sources, detector, recognizer, gallery, threshold, args.min_score
+        )
     for rec in records:
         print(f"{rec['source']}: {len(rec['faces'])} face(s)")
         for face in rec["faces"]:
@@ -99,7 +145,12 @@ def run(args) -> int:
     for message in errors:
         print(f"error: {message}", file=sys.stderr)
     if args.json is not None:
-        payload = {"gallery": str(args.gallery), "recognizer": recognizer.name, "threshold": threshold,
-                   "images": records, "errors": errors}
+        payload = {
+            "gallery": str(args.gallery),
+            "recognizer": recognizer.name,
+            "threshold": threshold,
+            "images": records,
+            "errors": errors,
+        }
         args.json.write_text(json.dumps(payload, indent=2))
     return 1 if errors else 0

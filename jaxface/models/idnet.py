@@ -103,20 +103,33 @@ class IdNetConfig:
             if int(getattr(self, name)) < 1:
                 problems.append(f"{name}: expected >= 1, received {getattr(self, name)}")
         if not self.res_channels or min(self.res_channels) < 1:
-            problems.append(f"res_channels: expected one or more positive ints, received {self.res_channels}")
+            problems.append(
+                f"res_channels: expected one or more positive ints, received {self.res_channels}"
+            )
         if len(self.res_strides) != len(self.res_channels):
             problems.append(
                 f"res_strides: expected {len(self.res_channels)} entries (one per residual unit), "
                 f"received {self.res_strides}"
             )
         if any(s not in (1, 2) for s in self.res_strides) or self.res_strides.count(2) != 2:
-            problems.append(f"res_strides: expected 1s and exactly two 2s (1/8 output), received {self.res_strides}")
+            problems.append(
+                f"res_strides: expected 1s and exactly two 2s (1/8 output), received {self.res_strides}"
+            )
         if not self.mix_channels or min(self.mix_channels) < 1:
-            problems.append(f"mix_channels: expected one or more positive ints, received {self.mix_channels}")
+            problems.append(
+                f"mix_channels: expected one or more positive ints, received {self.mix_channels}"
+            )
         if self.num_parts < 0 or self.num_limbs < 0 or self.num_parts + self.num_limbs == 0:
-            problems.append(f"num_parts, num_limbs: expected >= 0 and not both 0, received "
-                            f"{self.num_parts}, {self.num_limbs}")
-        for name in ("part_sigma_cells", "paf_width_cells", "body_width_factor", "body_height_factor"):
+            problems.append(
+                f"num_parts, num_limbs: expected >= 0 and not both 0, received "
+                f"{self.num_parts}, {self.num_limbs}"
+            )
+        for name in (
+            "part_sigma_cells",
+            "paf_width_cells",
+            "body_width_factor",
+            "body_height_factor",
+        ):
             if not float(getattr(self, name)) > 0:
                 problems.append(f"{name}: expected > 0, received {getattr(self, name)}")
         for name in ("part_threshold", "paf_threshold"):
@@ -146,15 +159,19 @@ class IdNetConfig:
         return cls(**{**base, **override})
 
     def to_dict(self) -> dict[str, Any]:
-        return {f.name: (list(v) if isinstance(v := getattr(self, f.name), tuple) else v)
-                for f in dataclasses.fields(self)}
+        return {
+            f.name: (list(v) if isinstance(v := getattr(self, f.name), tuple) else v)
+            for f in dataclasses.fields(self)
+        }
 
     @classmethod
     def from_dict(cls, record: dict[str, Any]) -> "IdNetConfig":
         known = {f.name for f in dataclasses.fields(cls)}
         unknown = sorted(set(record) - known)
         if unknown:
-            raise ValueError(f"IdNetConfig: unknown fields {unknown}; expected a subset of {sorted(known)}")
+            raise ValueError(
+                f"IdNetConfig: unknown fields {unknown}; expected a subset of {sorted(known)}"
+            )
         return cls(**record)
 
     @classmethod
@@ -162,8 +179,12 @@ class IdNetConfig:
         """Infer the channel counts from a params tree (thresholds and rendering settings from ``override``)."""
         try:
             low, mix = params["low_level"], params["mixing"]
-            units = sorted((k for k in low if k.startswith("unit_")), key=lambda k: int(k.split("_")[1]))
-            convs = sorted((k for k in mix if k.startswith("conv_")), key=lambda k: int(k.split("_")[1]))
+            units = sorted(
+                (k for k in low if k.startswith("unit_")), key=lambda k: int(k.split("_")[1])
+            )
+            convs = sorted(
+                (k for k in mix if k.startswith("conv_")), key=lambda k: int(k.split("_")[1])
+            )
             stem = int(low["stem_a"]["kernel"].shape[-1])
             res = tuple(int(low[u]["conv_b"]["kernel"].shape[-1]) for u in units)
             mix_ch = tuple(int(mix[c]["kernel"].shape[-1]) for c in convs)
@@ -171,7 +192,9 @@ class IdNetConfig:
             in_ch = int(mix[convs[0]]["kernel"].shape[-2])
         except (KeyError, IndexError, TypeError) as exc:
             raise ValueError(f"from_params: not an IdentityNet params tree ({exc!r})") from exc
-        cfg = cls(stem_channels=stem, res_channels=res, mix_channels=mix_ch, id_channels=idc, **override)
+        cfg = cls(
+            stem_channels=stem, res_channels=res, mix_channels=mix_ch, id_channels=idc, **override
+        )
         if in_ch != cfg.low_level_channels + cfg.part_map_channels:
             raise ValueError(
                 f"from_params: mixing input has {in_ch} channels, expected {cfg.low_level_channels} low-level + "
@@ -266,10 +289,14 @@ class IdentityNet(nn.Module):
         if images.ndim != 4 or images.shape[-1] != 3:
             raise ValueError(f"images: expected shape (B, H, W, 3), received {images.shape}")
         if tuple(part_maps.shape) != expected:
-            raise ValueError(f"part_maps: expected shape {expected} for images {images.shape}, "
-                             f"received {part_maps.shape}")
+            raise ValueError(
+                f"part_maps: expected shape {expected} for images {images.shape}, "
+                f"received {part_maps.shape}"
+            )
         if person_mask is not None and tuple(person_mask.shape) != expected[:3] + (1,):
-            raise ValueError(f"person_mask: expected shape {expected[:3] + (1,)}, received {person_mask.shape}")
+            raise ValueError(
+                f"person_mask: expected shape {expected[:3] + (1,)}, received {person_mask.shape}"
+            )
         low, inter = LowLevelNet(cfg, name="low_level")(images)
         identity_map, mix_inter = MixingNet(cfg, name="mixing")(low, part_maps, person_mask)
         return identity_map, {**inter, "low_level": low, **mix_inter}
@@ -290,7 +317,9 @@ def idnet_param_shapes(config: IdNetConfig, image_hw: tuple[int, int] = (64, 64)
     return jax.eval_shape(IdentityNet(config).init, jax.random.key(0), images, part_maps)["params"]
 
 
-def init_idnet(config: IdNetConfig, key: jax.Array | int = 0, image_hw: tuple[int, int] = (64, 64)) -> dict:
+def init_idnet(
+    config: IdNetConfig, key: jax.Array | int = 0, image_hw: tuple[int, int] = (64, 64)
+) -> dict:
     """Fresh parameters (a plain nested dict of float32 jax arrays) for ``config``; independent of image size.
 
     The values follow the distributions of Flax's default ``nn.Conv`` initialisers (LeCun normal: truncated to two
@@ -349,7 +378,9 @@ def embed_boxes(
     Both give the same values.
     """
     if frames_uint8.ndim != 4 or frames_uint8.shape[-1] != 3:
-        raise ValueError(f"frames_uint8: expected shape (C, H, W, 3), received {frames_uint8.shape}")
+        raise ValueError(
+            f"frames_uint8: expected shape (C, H, W, 3), received {frames_uint8.shape}"
+        )
     c, h, w, _ = frames_uint8.shape
     problems = []
     if boxes_xyxy.ndim != 3 or boxes_xyxy.shape[0] != c or boxes_xyxy.shape[2] != 4:
@@ -357,9 +388,13 @@ def embed_boxes(
     elif valid.shape != boxes_xyxy.shape[:2]:
         problems.append(f"valid: expected {boxes_xyxy.shape[:2]}, received {valid.shape}")
     if landmarks5 is not None and landmarks5.shape != (*boxes_xyxy.shape[:2], 5, 2):
-        problems.append(f"landmarks5: expected {(*boxes_xyxy.shape[:2], 5, 2)}, received {landmarks5.shape}")
+        problems.append(
+            f"landmarks5: expected {(*boxes_xyxy.shape[:2], 5, 2)}, received {landmarks5.shape}"
+        )
     if landmarks_valid is not None and landmarks_valid.shape != valid.shape:
-        problems.append(f"landmarks_valid: expected {valid.shape}, received {landmarks_valid.shape}")
+        problems.append(
+            f"landmarks_valid: expected {valid.shape}, received {landmarks_valid.shape}"
+        )
     if problems:
         raise ValueError("embed_boxes: " + "; ".join(problems))
     image_hw = (h, w)
@@ -368,11 +403,15 @@ def embed_boxes(
     boxes_xyxy = boxes_xyxy.astype(jnp.float32)
     if face_boxes:
         parse_boxes = face_to_body_boxes(
-            boxes_xyxy, width_factor=config.body_width_factor, height_factor=config.body_height_factor
+            boxes_xyxy,
+            width_factor=config.body_width_factor,
+            height_factor=config.body_height_factor,
         )
     else:
         parse_boxes = boxes_xyxy
-    mask = jax.vmap(box_mask, in_axes=(0, 0, None, None))(parse_boxes, valid, image_hw, grid)[..., None]
+    mask = jax.vmap(box_mask, in_axes=(0, 0, None, None))(parse_boxes, valid, image_hw, grid)[
+        ..., None
+    ]
     if landmarks5 is None:
         part_maps = jnp.zeros((c, *grid, config.part_map_channels), jnp.float32)
     else:
@@ -407,10 +446,14 @@ def embed_boxes(
 
     images = preprocess(frames_uint8)
     if camera_loop and c > 1:
-        identity_map = jax.lax.map(lambda a: network(a[0][None], a[1][None], a[2][None])[0], (images, part_maps, mask))
+        identity_map = jax.lax.map(
+            lambda a: network(a[0][None], a[1][None], a[2][None])[0], (images, part_maps, mask)
+        )
     else:
         identity_map = network(images, part_maps, mask)
-    raw = jax.vmap(parse_identities, in_axes=(0, 0, 0, None))(identity_map, parse_boxes, valid, image_hw)
+    raw = jax.vmap(parse_identities, in_axes=(0, 0, 0, None))(
+        identity_map, parse_boxes, valid, image_hw
+    )
     embeddings = jnp.where(valid[..., None], l2_normalise(raw), 0.0)
     aux = {
         "identity_map": identity_map,
@@ -457,14 +500,25 @@ def idnet_embed(
         (C, K, id_channels) float32 embeddings, unit length for valid slots, zero for invalid ones.
     """
     return embed_boxes(
-        params, config, frames_uint8, boxes_xyxy, valid, landmarks5, face_boxes=face_boxes, camera_loop=camera_loop
+        params,
+        config,
+        frames_uint8,
+        boxes_xyxy,
+        valid,
+        landmarks5,
+        face_boxes=face_boxes,
+        camera_loop=camera_loop,
     )[0]
 
 
-idnet_embed = jax.jit(idnet_embed, static_argnums=(1,), static_argnames=("face_boxes", "camera_loop"))
+idnet_embed = jax.jit(
+    idnet_embed, static_argnums=(1,), static_argnames=("face_boxes", "camera_loop")
+)
 
 
-def save_idnet(path: str | Path, params: dict, config: IdNetConfig, meta: dict | None = None) -> Path:
+def save_idnet(
+    path: str | Path, params: dict, config: IdNetConfig, meta: dict | None = None
+) -> Path:
     """Export trained params for inference: ``path/idnet.json`` (format, config, meta) and ``path/params`` (orbax).
 
     An existing export at ``path`` is replaced.

@@ -24,9 +24,16 @@ class Conv(nn.Module):
     @nn.compact
     def __call__(self, x):
         kernel = self.param(
-            "kernel", nn.initializers.lecun_normal(), (*self.kernel_size, x.shape[-1], self.features), x.dtype
+            "kernel",
+            nn.initializers.lecun_normal(),
+            (*self.kernel_size, x.shape[-1], self.features),
+            x.dtype,
         )
-        bias = self.param("bias", nn.initializers.zeros, (self.features,), x.dtype) if self.use_bias else None
+        bias = (
+            self.param("bias", nn.initializers.zeros, (self.features,), x.dtype)
+            if self.use_bias
+            else None
+        )
         return conv2d(x, kernel, bias, stride=self.stride, padding=_pad(self.padding))
 
 
@@ -41,7 +48,9 @@ class DepthwiseConv(nn.Module):
     @nn.compact
     def __call__(self, x):
         c = x.shape[-1]
-        kernel = self.param("kernel", nn.initializers.lecun_normal(), (*self.kernel_size, 1, c), x.dtype)
+        kernel = self.param(
+            "kernel", nn.initializers.lecun_normal(), (*self.kernel_size, 1, c), x.dtype
+        )
         bias = self.param("bias", nn.initializers.zeros, (c,), x.dtype) if self.use_bias else None
         return depthwise_conv2d(x, kernel, bias, stride=self.stride, padding=_pad(self.padding))
 

@@ -89,11 +89,15 @@ class MobileFaceNetConfig:
             )
         h, w = self.input_size
         if h % 16 or w % 16 or h <= 0 or w <= 0:
-            raise ValueError(f"input_size must be positive multiples of 16 (4 stride-2 stages), got {self.input_size}")
+            raise ValueError(
+                f"input_size must be positive multiples of 16 (4 stride-2 stages), got {self.input_size}"
+            )
         if self.embedding_size <= 0:
             raise ValueError(f"embedding_size must be positive, got {self.embedding_size}")
         if len(self.mean_bgr) != 3 or len(self.std_bgr) != 3 or min(self.std_bgr) <= 0:
-            raise ValueError(f"mean_bgr/std_bgr must be 3 values (std > 0), got {self.mean_bgr}, {self.std_bgr}")
+            raise ValueError(
+                f"mean_bgr/std_bgr must be 3 values (std > 0), got {self.mean_bgr}, {self.std_bgr}"
+            )
 
     @property
     def gdc_kernel(self) -> tuple[int, int]:
@@ -164,13 +168,17 @@ class MobileFaceNetConfig:
         fields = {f.name for f in dataclasses.fields(cls)}
         unknown = sorted(set(record) - fields)
         if unknown:
-            raise ValueError(f"unknown MobileFaceNetConfig fields {unknown}; expected a subset of {sorted(fields)}")
+            raise ValueError(
+                f"unknown MobileFaceNetConfig fields {unknown}; expected a subset of {sorted(fields)}"
+            )
         values = dict(record)
         for key in ("input_size", "mean_bgr", "std_bgr"):
             if key in values:
                 values[key] = tuple(values[key])
         if "bottlenecks" in values:
-            values["bottlenecks"] = tuple(tuple(int(v) for v in row) for row in values["bottlenecks"])
+            values["bottlenecks"] = tuple(
+                tuple(int(v) for v in row) for row in values["bottlenecks"]
+            )
         return cls(**values)
 
 
@@ -192,7 +200,9 @@ class PointwiseConv(nn.Module):
 
     @nn.compact
     def __call__(self, x):
-        kernel = self.param("kernel", nn.initializers.lecun_normal(), (1, 1, x.shape[-1], self.features), x.dtype)
+        kernel = self.param(
+            "kernel", nn.initializers.lecun_normal(), (1, 1, x.shape[-1], self.features), x.dtype
+        )
         bias = self.param("bias", nn.initializers.zeros, (self.features,), x.dtype)
         return jnp.einsum("nhwc,cd->nhwd", x, kernel[0, 0]) + bias
 
@@ -238,7 +248,15 @@ class Bottleneck(nn.Module):
         in_channels = x.shape[-1]
         hidden = in_channels * self.expansion
         y = ConvBlock(hidden, (1, 1), activation=self.activation, name="expand")(x)
-        y = ConvBlock(hidden, (3, 3), self.stride, 1, depthwise=True, activation=self.activation, name="depthwise")(y)
+        y = ConvBlock(
+            hidden,
+            (3, 3),
+            self.stride,
+            1,
+            depthwise=True,
+            activation=self.activation,
+            name="depthwise",
+        )(y)
         y = ConvBlock(self.out_channels, (1, 1), activation=None, name="project")(y)
         if self.stride == 1 and in_channels == self.out_channels:
             y = x + y
@@ -262,7 +280,9 @@ class GlobalDepthwiseConv(nn.Module):
                 f"GDC expects a {self.kernel_size} feature map (input {16 * self.kernel_size[0]}x"
                 f"{16 * self.kernel_size[1]}), got {tuple(x.shape[1:3])}"
             )
-        kernel = self.param("kernel", nn.initializers.lecun_normal(), (*self.kernel_size, 1, c), jnp.float32)
+        kernel = self.param(
+            "kernel", nn.initializers.lecun_normal(), (*self.kernel_size, 1, c), jnp.float32
+        )
         bias = self.param("bias", nn.initializers.zeros, (c,), jnp.float32)
         # multiply + spatial sum: XLA:CPU ran this 5-7x faster than the equivalent einsum (a batched dot)
         return jnp.sum(x * kernel[:, :, 0, :], axis=(1, 2)) + bias
@@ -282,22 +302,44 @@ class MobileFaceNet(nn.Module):
     def __call__(self, x):
         cfg = self.config
         if tuple(x.shape[1:]) != (*cfg.input_size, 3):
-            raise ValueError(f"MobileFaceNet {cfg.name} expects (N, {cfg.input_size[0]}, {cfg.input_size[1]}, 3) "
-                             f"input, got {tuple(x.shape)}")
+            raise ValueError(
+                f"MobileFaceNet {cfg.name} expects (N, {cfg.input_size[0]}, {cfg.input_size[1]}, 3) "
+                f"input, got {tuple(x.shape)}"
+            )
         x = ConvBlock(cfg.stem_channels, (3, 3), 2, 1, activation=cfg.activation, name="conv1")(x)
         if cfg.stem_pointwise:
-            x = ConvBlock(cfg.stem_channels, (3, 3), 1, 1, depthwise=True, activation=cfg.stem_activation,
-                          name="conv2_dw")(x)
-            x = ConvBlock(cfg.stem_channels, (1, 1), activation=cfg.stem_activation, name="conv2_pw")(x)
+            x = ConvBlock(
+                cfg.stem_channels,
+                (3, 3),
+                1,
+                1,
+                depthwise=True,
+                activation=cfg.stem_activation,
+                name="conv2_dw",
+            )(x)
+            x = ConvBlock(
+                cfg.stem_channels, (1, 1), activation=cfg.stem_activation, name="conv2_pw"
+            )(x)
         else:
-            x = ConvBlock(cfg.stem_channels, (3, 3), 1, 1, depthwise=True, activation=cfg.activation,
-                          name="conv2_dw")(x)
+            x = ConvBlock(
+                cfg.stem_channels,
+                (3, 3),
+                1,
+                1,
+                depthwise=True,
+                activation=cfg.activation,
+                name="conv2_dw",
+            )(x)
         index = 0
         for t, c, n, s in cfg.bottlenecks:
             for i in range(n):
-                x = Bottleneck(c, t, s if i == 0 else 1, cfg.activation, name=f"bottleneck_{index}")(x)
+                x = Bottleneck(
+                    c, t, s if i == 0 else 1, cfg.activation, name=f"bottleneck_{index}"
+                )(x)
                 index += 1
-        features = ConvBlock(cfg.last_channels, (1, 1), activation=cfg.activation, name="conv_6_sep")(x)
+        features = ConvBlock(
+            cfg.last_channels, (1, 1), activation=cfg.activation, name="conv_6_sep"
+        )(x)
         gdc = GlobalDepthwiseConv(cfg.gdc_kernel, name="conv_6_dw")(features)
         embedding = nn.Dense(cfg.embedding_size, name="linear")(gdc)
         return embedding, {"features": features, "gdc": gdc}

@@ -51,7 +51,9 @@ class PFLDConfig:
 
     def __post_init__(self):
         if self.input_size != 112:
-            raise ValueError(f"PFLD's pooling and 7x7 conv8 fix the input to 112x112, got input_size={self.input_size}")
+            raise ValueError(
+                f"PFLD's pooling and 7x7 conv8 fix the input to 112x112, got input_size={self.input_size}"
+            )
         if min(self.num_landmarks, self.crop_scale, self.width_factor, self.pixel_divisor) <= 0:
             raise ValueError(
                 f"num_landmarks, crop_scale, width_factor and pixel_divisor must be positive, got "
@@ -71,7 +73,9 @@ class PFLDConfig:
         fields = {f.name for f in dataclasses.fields(cls)}
         unknown = sorted(set(record) - fields)
         if unknown:
-            raise ValueError(f"unknown PFLDConfig fields {unknown}; expected a subset of {sorted(fields)}")
+            raise ValueError(
+                f"unknown PFLDConfig fields {unknown}; expected a subset of {sorted(fields)}"
+            )
         return cls(**record)
 
 
@@ -153,8 +157,12 @@ class PFLD(nn.Module):
         s1 = jnp.mean(x, axis=(1, 2))  # AvgPool2d(14)
         x = _conv_bn_relu(32 * w, 3, 2, "conv7")(x)  # 7x7
         s2 = jnp.mean(x, axis=(1, 2))  # AvgPool2d(7)
-        s3 = jnp.maximum(Conv(128 * w, (7, 7), 1, 0, name="conv8")(x), 0.0)[:, 0, 0, :]  # bn8 unused upstream
-        landmarks = nn.Dense(2 * cfg.num_landmarks, name="fc")(jnp.concatenate([s1, s2, s3], axis=-1))
+        s3 = jnp.maximum(Conv(128 * w, (7, 7), 1, 0, name="conv8")(x), 0.0)[
+            :, 0, 0, :
+        ]  # bn8 unused upstream
+        landmarks = nn.Dense(2 * cfg.num_landmarks, name="fc")(
+            jnp.concatenate([s1, s2, s3], axis=-1)
+        )
         angles = AuxiliaryNet(name="auxiliarynet")(features)
         return PFLDOutput(landmarks, angles), {"features": features}
 

@@ -22,7 +22,14 @@ class RetinaFaceConfig:
     # MobileNetV1 x0.25: (out_channels, stride) of each depthwise-separable block, per stage
     stem_channels: int = 8
     stage1: tuple[tuple[int, int], ...] = ((16, 1), (32, 2), (32, 1), (64, 2), (64, 1))
-    stage2: tuple[tuple[int, int], ...] = ((128, 2), (128, 1), (128, 1), (128, 1), (128, 1), (128, 1))
+    stage2: tuple[tuple[int, int], ...] = (
+        (128, 2),
+        (128, 1),
+        (128, 1),
+        (128, 1),
+        (128, 1),
+        (128, 1),
+    )
     stage3: tuple[tuple[int, int], ...] = ((256, 2), (256, 1))
     out_channels: int = 64  # FPN / SSH width ("out_channel" in cfg_mnet)
     # upstream uses LeakyReLU(0.1) in the backbone, and in FPN/SSH because out_channels <= 64
@@ -35,9 +42,13 @@ class RetinaFaceConfig:
 
     def __post_init__(self):
         if len(self.min_sizes) != len(self.steps) or len(self.steps) != 3:
-            raise ValueError(f"min_sizes and steps need one entry per FPN level (3), got {self.min_sizes}, {self.steps}")
+            raise ValueError(
+                f"min_sizes and steps need one entry per FPN level (3), got {self.min_sizes}, {self.steps}"
+            )
         if any(len(m) != self.num_anchors for m in self.min_sizes):
-            raise ValueError(f"each level needs num_anchors={self.num_anchors} min sizes, got {self.min_sizes}")
+            raise ValueError(
+                f"each level needs num_anchors={self.num_anchors} min sizes, got {self.min_sizes}"
+            )
 
     @classmethod
     def mobilenet025(cls, **override) -> "RetinaFaceConfig":
@@ -65,7 +76,9 @@ class ConvBNAct(nn.Module):
     @nn.compact
     def __call__(self, x):
         pad = self.kernel_size // 2
-        x = Conv(self.features, (self.kernel_size, self.kernel_size), self.stride, pad, name="conv")(x)
+        x = Conv(
+            self.features, (self.kernel_size, self.kernel_size), self.stride, pad, name="conv"
+        )(x)
         return x if self.slope is None else leaky_relu(x, self.slope)
 
 
@@ -89,8 +102,17 @@ class MobileNetV1(nn.Module):
     def __call__(self, x):
         c = self.config
         feats = []
-        for stage_name, blocks in (("stage1", c.stage1), ("stage2", c.stage2), ("stage3", c.stage3)):
-            stage = Stage(blocks, c.stem_channels if stage_name == "stage1" else 0, c.leaky_slope, name=stage_name)
+        for stage_name, blocks in (
+            ("stage1", c.stage1),
+            ("stage2", c.stage2),
+            ("stage3", c.stage3),
+        ):
+            stage = Stage(
+                blocks,
+                c.stem_channels if stage_name == "stage1" else 0,
+                c.leaky_slope,
+                name=stage_name,
+            )
             x = stage(x)
             feats.append(x)
         return feats
@@ -116,8 +138,14 @@ def upsample_nearest_to(x, size: tuple[int, int]):
     """torch ``F.interpolate(mode='nearest', size=size)``: source index floor(dst * in / out), float32 scale."""
     in_h, in_w = x.shape[1], x.shape[2]
     out_h, out_w = size
-    rows = np.minimum(np.floor(np.arange(out_h, dtype=np.float32) * np.float32(in_h / out_h)).astype(np.int32), in_h - 1)
-    cols = np.minimum(np.floor(np.arange(out_w, dtype=np.float32) * np.float32(in_w / out_w)).astype(np.int32), in_w - 1)
+    rows = np.minimum(
+        np.floor(np.arange(out_h, dtype=np.float32) * np.float32(in_h / out_h)).astype(np.int32),
+        in_h - 1,
+    )
+    cols = np.minimum(
+        np.floor(np.arange(out_w, dtype=np.float32) * np.float32(in_w / out_w)).astype(np.int32),
+        in_w - 1,
+    )
     return x[:, rows][:, :, cols]
 
 
@@ -177,12 +205,23 @@ class RetinaFace(nn.Module):
         feats = MobileNetV1(c, name="body")(x)
         fpn = FPN(c.out_channels, c.leaky_slope, name="fpn")(feats)
         ssh = [SSH(c.out_channels, c.leaky_slope, name=f"ssh{i + 1}")(f) for i, f in enumerate(fpn)]
-        loc = jnp.concatenate([Head(c.num_anchors, 4, name=f"BboxHead_{i}")(f) for i, f in enumerate(ssh)], axis=1)
-        conf = jnp.concatenate([Head(c.num_anchors, 2, name=f"ClassHead_{i}")(f) for i, f in enumerate(ssh)], axis=1)
-        landms = jnp.concatenate([Head(c.num_anchors, 10, name=f"LandmarkHead_{i}")(f) for i, f in enumerate(ssh)], axis=1)
+        loc = jnp.concatenate(
+            [Head(c.num_anchors, 4, name=f"BboxHead_{i}")(f) for i, f in enumerate(ssh)], axis=1
+        )
+        conf = jnp.concatenate(
+            [Head(c.num_anchors, 2, name=f"ClassHead_{i}")(f) for i, f in enumerate(ssh)], axis=1
+        )
+        landms = jnp.concatenate(
+            [Head(c.num_anchors, 10, name=f"LandmarkHead_{i}")(f) for i, f in enumerate(ssh)],
+            axis=1,
+        )
         if softmax:
             conf = jax.nn.softmax(conf, axis=-1)
-        return {"loc": loc, "conf": conf, "landms": landms}, {"backbone": feats, "fpn": fpn, "ssh": ssh}
+        return {"loc": loc, "conf": conf, "landms": landms}, {
+            "backbone": feats,
+            "fpn": fpn,
+            "ssh": ssh,
+        }
 
 
 def prior_boxes(config: RetinaFaceConfig, height: int, width: int) -> np.ndarray:
@@ -195,6 +234,10 @@ def prior_boxes(config: RetinaFaceConfig, height: int, width: int) -> np.ndarray
         cy = (rows + 0.5) * step / height
         for_level = []
         for m in sizes:
-            for_level.append(np.stack([cx, cy, np.full_like(cx, m / width), np.full_like(cy, m / height)], axis=-1))
+            for_level.append(
+                np.stack(
+                    [cx, cy, np.full_like(cx, m / width), np.full_like(cy, m / height)], axis=-1
+                )
+            )
         out.append(np.stack(for_level, axis=2).reshape(-1, 4))
     return np.concatenate(out, axis=0).astype(np.float32)

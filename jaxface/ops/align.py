@@ -17,10 +17,9 @@ mouth corner, image-left first) and the 112x96 variant, the same points shifted 
 SphereFace/CosFace and Xiaoccer's MobileFaceNet).
 """
 
-import numpy as np
-
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 # insightface ``arcface_dst`` (recognition/common/face_align.py), the reference five points for a 112x112 crop.
 ARCFACE_TEMPLATE_112x112 = np.array(
@@ -44,7 +43,9 @@ def template_for(crop_hw: tuple[int, int]) -> np.ndarray:
         return ARCFACE_TEMPLATE_112x112
     if crop_hw == (112, 96):
         return ARCFACE_TEMPLATE_112x96
-    raise ValueError(f"no alignment template for crop size {crop_hw}; expected (112, 112) or (112, 96)")
+    raise ValueError(
+        f"no alignment template for crop size {crop_hw}; expected (112, 112) or (112, 96)"
+    )
 
 
 def similarity_transform(src, dst, weights=None):
@@ -65,7 +66,11 @@ def similarity_transform(src, dst, weights=None):
     """
     src = jnp.asarray(src, jnp.float32)
     dst = jnp.asarray(dst, jnp.float32)
-    w = jnp.ones(src.shape[:1], jnp.float32) if weights is None else jnp.asarray(weights, jnp.float32)
+    w = (
+        jnp.ones(src.shape[:1], jnp.float32)
+        if weights is None
+        else jnp.asarray(weights, jnp.float32)
+    )
     wsum = jnp.maximum(jnp.sum(w), 1e-12)
     mu_s = jnp.sum(src * w[:, None], axis=0) / wsum
     mu_d = jnp.sum(dst * w[:, None], axis=0) / wsum
@@ -100,7 +105,14 @@ def transform_points(matrix, points):
     return points @ matrix[:, :2].T + matrix[:, 2]
 
 
-def warp_affine(image, matrix, out_hw: tuple[int, int], *, subpixel_bits: int | None = None, round_output: bool = True):
+def warp_affine(
+    image,
+    matrix,
+    out_hw: tuple[int, int],
+    *,
+    subpixel_bits: int | None = None,
+    round_output: bool = True,
+):
     """Bilinear warp of one image to a crop, with ``cv2.warpAffine(img, M, (w, h), INTER_LINEAR, borderValue=0)``
     conventions.
 
@@ -156,8 +168,16 @@ def estimate_alignment(landmarks5, template):
     return matrices.reshape(*batch, 2, 3), ok.reshape(batch)
 
 
-def align_faces(frames, landmarks5, valid, *, crop_hw: tuple[int, int] = (112, 112), template=None,
-                subpixel_bits: int | None = None, round_output: bool = True):
+def align_faces(
+    frames,
+    landmarks5,
+    valid,
+    *,
+    crop_hw: tuple[int, int] = (112, 112),
+    template=None,
+    subpixel_bits: int | None = None,
+    round_output: bool = True,
+):
     """Align every face of every camera at once.
 
     Args:
@@ -185,8 +205,11 @@ def align_faces(frames, landmarks5, valid, *, crop_hw: tuple[int, int] = (112, 1
     valid = valid & ok
 
     def per_camera(frame, cam_matrices):
-        return jax.vmap(lambda m: warp_affine(frame, m, crop_hw, subpixel_bits=subpixel_bits,
-                                              round_output=round_output))(cam_matrices)
+        return jax.vmap(
+            lambda m: warp_affine(
+                frame, m, crop_hw, subpixel_bits=subpixel_bits, round_output=round_output
+            )
+        )(cam_matrices)
 
     crops = jax.vmap(per_camera)(frames, matrices)
     crops = jnp.where(valid[..., None, None, None], crops, 0.0)
@@ -211,6 +234,12 @@ def landmarks98_to_5(landmarks98):
     left_eye = jnp.mean(lm[..., WFLW_LEFT_EYE, :], axis=-2)
     right_eye = jnp.mean(lm[..., WFLW_RIGHT_EYE, :], axis=-2)
     return jnp.stack(
-        [left_eye, right_eye, lm[..., WFLW_NOSE_TIP, :], lm[..., WFLW_MOUTH_LEFT, :], lm[..., WFLW_MOUTH_RIGHT, :]],
+        [
+            left_eye,
+            right_eye,
+            lm[..., WFLW_NOSE_TIP, :],
+            lm[..., WFLW_MOUTH_LEFT, :],
+            lm[..., WFLW_MOUTH_RIGHT, :],
+        ],
         axis=-2,
     )

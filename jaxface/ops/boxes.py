@@ -26,7 +26,11 @@ def iou_matrix(a_xyxy, b_xyxy, pixel_offset: float = 0.0):
     rb = jnp.minimum(a_xyxy[:, None, 2:], b_xyxy[None, :, 2:])
     wh = jnp.maximum(rb - lt + pixel_offset, 0.0)
     inter = wh[..., 0] * wh[..., 1]
-    area_a = (a_xyxy[:, 2] - a_xyxy[:, 0] + pixel_offset) * (a_xyxy[:, 3] - a_xyxy[:, 1] + pixel_offset)
-    area_b = (b_xyxy[:, 2] - b_xyxy[:, 0] + pixel_offset) * (b_xyxy[:, 3] - b_xyxy[:, 1] + pixel_offset)
+    area_a = (a_xyxy[:, 2] - a_xyxy[:, 0] + pixel_offset) * (
+        a_xyxy[:, 3] - a_xyxy[:, 1] + pixel_offset
+    )
+    area_b = (b_xyxy[:, 2] - b_xyxy[:, 0] + pixel_offset) * (
+        b_xyxy[:, 3] - b_xyxy[:, 1] + pixel_offset
+    )
     union = area_a[:, None] + area_b[None, :] - inter
     return jnp.where(union > 0, inter / jnp.where(union > 0, union, 1.0), 0.0)

@@ -68,18 +68,25 @@ def depthwise_conv2d_shift(x, kernel, *, stride=1, padding: Padding = ((1, 1), (
             terms.append(patch * taps[i, j])
     # pairwise summation: a shallower rounding tree than a running sum (closer to a library convolution)
     while len(terms) > 1:
-        terms = [terms[k] + terms[k + 1] if k + 1 < len(terms) else terms[k] for k in range(0, len(terms), 2)]
+        terms = [
+            terms[k] + terms[k + 1] if k + 1 < len(terms) else terms[k]
+            for k in range(0, len(terms), 2)
+        ]
     return terms[0]
 
 
-def depthwise_conv2d(x, kernel, bias=None, *, stride=1, padding: Padding = ((1, 1), (1, 1)), impl: str | None = None):
+def depthwise_conv2d(
+    x, kernel, bias=None, *, stride=1, padding: Padding = ((1, 1), (1, 1)), impl: str | None = None
+):
     """Depthwise 2-D convolution (one filter per channel), NHWC input, (kh, kw, 1, C) kernel.
 
     ``impl`` is 'shift' (CPU default) or 'grouped' (``feature_group_count``, the GPU default).
     """
     impl = impl or depthwise_impl()
     if x.shape[-1] != kernel.shape[-1] or kernel.shape[2] != 1:
-        raise ValueError(f"depthwise kernel must be (kh, kw, 1, C={x.shape[-1]}), got {kernel.shape}")
+        raise ValueError(
+            f"depthwise kernel must be (kh, kw, 1, C={x.shape[-1]}), got {kernel.shape}"
+        )
     if impl == "shift":
         y = depthwise_conv2d_shift(x, kernel, stride=stride, padding=padding)
     elif impl == "grouped":

@@ -58,11 +58,14 @@ def parse_identities(
         last = table.shape[0] - 1
         top = table[jnp.clip(y0, 0, last)]
         bottom = table[jnp.clip(y1 - 2**l, 0, last)]
-        by_col = jnp.where((level == l)[:, None, None], jnp.maximum(top, bottom), by_col)  # (K, gw, D)
+        by_col = jnp.where(
+            (level == l)[:, None, None], jnp.maximum(top, bottom), by_col
+        )  # (K, gw, D)
     cols = jnp.arange(gw, dtype=jnp.int32)
     col_in = (cols[None, :] >= x0[:, None]) & (cols[None, :] < x1[:, None])
     pooled = jnp.max(jnp.where(col_in[:, :, None], by_col, lowest), axis=1)  # (K, D)
     return jnp.where(valid[:, None], pooled, 0.0)
+
 
 @functools.partial(jax.jit, static_argnames=("image_hw",))
 def parse_identities_cameras(
@@ -82,4 +85,6 @@ def parse_identities_cameras(
     Returns:
         (C, K, D) raw identity vectors, 0 for invalid slots.
     """
-    return jax.vmap(parse_identities, in_axes=(0, 0, 0, None))(identity_maps, boxes_xyxy, valid, tuple(image_hw))
+    return jax.vmap(parse_identities, in_axes=(0, 0, 0, None))(
+        identity_maps, boxes_xyxy, valid, tuple(image_hw)
+    )

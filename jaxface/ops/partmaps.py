@@ -38,7 +38,11 @@ NUM_PART_MAP_CHANNELS = NUM_PARTS + 2 * NUM_LIMBS  # 56
 NOSE, NECK, R_EYE, L_EYE = 0, 1, 14, 15
 # The parts and limbs that the face source renders.
 FACE_PARTS: tuple[int, ...] = (NOSE, NECK, R_EYE, L_EYE)
-FACE_LIMBS: tuple[int, ...] = (LIMBS.index((NECK, NOSE)), LIMBS.index((NOSE, R_EYE)), LIMBS.index((NOSE, L_EYE)))
+FACE_LIMBS: tuple[int, ...] = (
+    LIMBS.index((NECK, NOSE)),
+    LIMBS.index((NOSE, R_EYE)),
+    LIMBS.index((NOSE, L_EYE)),
+)
 
 
 def grid_hw(image_hw: tuple[int, int]) -> tuple[int, int]:
@@ -47,8 +51,12 @@ def grid_hw(image_hw: tuple[int, int]) -> tuple[int, int]:
     The low-level network max-pools 2x2 (floor) and then subsamples twice with stride-2 convolutions padded by one
     (ceil), so the grid is ``ceil(ceil(floor(n / 2) / 2) / 2)``: exactly ``n / 8`` when ``n`` is a multiple of 8.
     """
+
+    def ceil_half(m: int) -> int:
+        return -(-m // 2)
+
     def one(n: int) -> int:
-        return -(-(-(-(n // 2) // 2)) // 2)
+        return ceil_half(ceil_half(n // 2))
 
     h, w = (int(v) for v in image_hw)
     if h < 2 or w < 2:
@@ -172,10 +180,14 @@ def render_part_maps(
         (gh, gw, 56) float32: 18 confidence channels then 19 x 2 PAF channels.
     """
     if keypoints_xy.shape[1] != len(parts):
-        raise ValueError(f"keypoints_xy: expected {len(parts)} keypoints per person, received {keypoints_xy.shape}")
+        raise ValueError(
+            f"keypoints_xy: expected {len(parts)} keypoints per person, received {keypoints_xy.shape}"
+        )
     missing = [LIMBS[l] for l in limbs if LIMBS[l][0] not in parts or LIMBS[l][1] not in parts]
     if missing:
-        raise ValueError(f"limbs: every limb's parts must be rendered; parts {parts} lack those of limbs {missing}")
+        raise ValueError(
+            f"limbs: every limb's parts must be rendered; parts {parts} lack those of limbs {missing}"
+        )
     sy, sx = _scales(image_hw, grid)
     kp = keypoints_xy * jnp.asarray([sx, sy], jnp.float32)  # (K, P, 2) in cells
     centres = _cell_centres(image_hw, grid)  # (gh, gw, 2)
@@ -183,7 +195,9 @@ def render_part_maps(
     diff = centres[None, None] - kp[:, :, None, None, :]  # (K, P, gh, gw, 2)
     peaks = jnp.exp(-jnp.sum(diff * diff, axis=-1) / (2.0 * sigma_cells * sigma_cells))
     peaks = jnp.where(keypoint_valid[:, :, None, None], peaks, 0.0)
-    peaks = jnp.max(peaks, axis=0) if peaks.shape[0] else jnp.zeros(peaks.shape[1:], jnp.float32)  # (P, gh, gw)
+    peaks = (
+        jnp.max(peaks, axis=0) if peaks.shape[0] else jnp.zeros(peaks.shape[1:], jnp.float32)
+    )  # (P, gh, gw)
     conf = jnp.zeros((NUM_PARTS, *grid), jnp.float32)
     conf = conf.at[jnp.asarray(parts)].set(peaks)
 
@@ -196,12 +210,16 @@ def render_part_maps(
         unit = seg / jnp.maximum(length, 1e-6)[:, None]
         rel = centres[None] - a[:, None, None, :]  # (K, gh, gw, 2)
         along = jnp.sum(rel * unit[:, None, None, :], axis=-1)
-        across = jnp.abs(rel[..., 0] * unit[:, None, None, 1] - rel[..., 1] * unit[:, None, None, 0])
+        across = jnp.abs(
+            rel[..., 0] * unit[:, None, None, 1] - rel[..., 1] * unit[:, None, None, 0]
+        )
         on = (along >= 0.0) & (along <= length[:, None, None]) & (across <= paf_width_cells)
         present = keypoint_valid[:, a_col] & keypoint_valid[:, b_col] & (length > 1e-6)
         on = on & present[:, None, None]
         count = jnp.sum(on, axis=0).astype(jnp.float32)  # (gh, gw)
-        total = jnp.sum(jnp.where(on[..., None], unit[:, None, None, :], 0.0), axis=0)  # (gh, gw, 2)
+        total = jnp.sum(
+            jnp.where(on[..., None], unit[:, None, None, :], 0.0), axis=0
+        )  # (gh, gw, 2)
         mean = total / jnp.maximum(count, 1.0)[..., None]
         paf = paf.at[limb].set(jnp.moveaxis(mean, -1, 0))
     paf = paf.reshape(2 * NUM_LIMBS, *grid)
@@ -236,7 +254,9 @@ def render_face_part_maps(
         raise ValueError(f"landmarks5: expected shape (K, 5, 2), received {landmarks5.shape}")
     kp = face_keypoints(landmarks5, neck_offset)
     kp_valid = jnp.broadcast_to(valid[:, None], kp.shape[:2])
-    return render_part_maps(kp, kp_valid, FACE_PARTS, FACE_LIMBS, image_hw, grid, sigma_cells, paf_width_cells)
+    return render_part_maps(
+        kp, kp_valid, FACE_PARTS, FACE_LIMBS, image_hw, grid, sigma_cells, paf_width_cells
+    )
 
 
 def person_mask(
@@ -267,7 +287,9 @@ def person_mask(
     if num_parts:
         on = on | (jnp.max(part_maps[..., :num_parts], axis=-1, keepdims=True) > part_threshold)
     if channels > num_parts:
-        paf = part_maps[..., num_parts:].reshape(*part_maps.shape[:-1], (channels - num_parts) // 2, 2)
+        paf = part_maps[..., num_parts:].reshape(
+            *part_maps.shape[:-1], (channels - num_parts) // 2, 2
+        )
         magnitude = jnp.sqrt(jnp.sum(paf * paf, axis=-1))
         on = on | (jnp.max(magnitude, axis=-1, keepdims=True) > paf_threshold)
     return on.astype(jnp.float32)
@@ -291,4 +313,3 @@ def face_to_body_boxes(
     top = face_boxes_xyxy[..., 1]
     half = 0.5 * width_factor * w
     return jnp.stack([cx - half, top, cx + half, top + height_factor * h], axis=-1)
-
