@@ -49,8 +49,8 @@ STORE_NAME = "tracks.db"
 
 MAX_THUMBS_PER_LABEL = 6
 MAX_THUMB_BYTES = 64 * 1024
-THUMB_BUDGET_BYTES = 8 * 1024 * 1024
-TIMELINE_BINS = 400
+THUMB_BUDGET_BYTES = 4 * 1024 * 1024
+TIMELINE_BINS = 250
 MAX_TRACK_IDS = 30
 MAX_PROBLEMS_SHOWN = 50
 
@@ -426,14 +426,18 @@ def _jpeg_ok(data: bytes) -> bool:
 def _fill_thumbnails(
     store: Store, entries: list[Entry], problems: list[str], notes: list[str]
 ) -> None:
-    """Picks each card's thumbnails (page order) within the per-card and the page budget."""
+    """Picks each card's thumbnails within the per-card cap and the page budget.
+
+    Two passes in page order: first one crop per card, then the rest up to ``MAX_THUMBS_PER_LABEL``, so a budget
+    that runs out leaves later cards with one face rather than none.
+    """
     budget = THUMB_BUDGET_BYTES
-    too_big = []
-    not_jpeg = []
-    cut_cards = 0
+    too_big: list[str] = []
+    not_jpeg: list[str] = []
+    pending: dict[int, list] = {}
     for e in entries:
-        # candidates: every crop of the card's tracks, best crop of each track first, then by quality
-        # (a track named differently in the store, e.g. an online "unknown" later named, is left to its final card)
+        # every crop of the card's tracks: the best crop of each track first, then by quality; a track the store
+        # names differently (an online "unknown" later named) shows its crops on its final card only
         cands = []
         for cam, span in e.cameras.items():
             for tid in span.track_ids:
@@ -444,31 +448,34 @@ def _fill_thumbnails(
                     cands.append((rank, q, cam, tid, frame, size, rowid))
         cands.sort(key=lambda c: c[:2])
         e.thumbs_available = len(cands)
-        for rank, _, cam, tid, frame, size, rowid in cands:
-            if len(e.thumbs) >= MAX_THUMBS_PER_LABEL:
-                break
-            if size > MAX_THUMB_BYTES:
-                too_big.append(f"{cam} track {tid} rank {rank} ({size} bytes)")
-                continue
-            if size > budget:
-                e.thumbs_cut_by_budget = True
-                break
-            try:
-                row = store.con.execute(
-                    "SELECT jpeg, quality FROM thumbnails WHERE rowid = ?", (rowid,)
-                ).fetchone()
-            except sqlite3.Error as exc:
-                problems.append(f"{STORE_NAME}: reading a thumbnail failed ({exc}); left out")
-                return
-            data = row[0] if row else None
-            if not isinstance(data, bytes) or not _jpeg_ok(data):
-                not_jpeg.append(f"{cam} track {tid} rank {rank}")
-                continue
-            quality = row[1] if _finite(row[1]) else None
-            e.thumbs.append(Thumb(cam, tid, rank, frame, quality, data))
-            budget -= len(data)
-        if e.thumbs_cut_by_budget:
-            cut_cards += 1
+        pending[id(e)] = cands
+    for limit in (1, MAX_THUMBS_PER_LABEL):
+        for e in entries:
+            cands = pending[id(e)]
+            while cands and len(e.thumbs) < limit:
+                rank, _, cam, tid, frame, size, rowid = cands[0]
+                if size > MAX_THUMB_BYTES:
+                    too_big.append(f"{cam} track {tid} rank {rank} ({size} bytes)")
+                    cands.pop(0)
+                    continue
+                if size > budget:
+                    e.thumbs_cut_by_budget = True
+                    break
+                cands.pop(0)
+                try:
+                    row = store.con.execute(
+                        "SELECT jpeg, quality FROM thumbnails WHERE rowid = ?", (rowid,)
+                    ).fetchone()
+                except sqlite3.Error as exc:
+                    problems.append(f"{STORE_NAME}: reading a thumbnail failed ({exc}); left out")
+                    return
+                data = row[0] if row else None
+                if not isinstance(data, bytes) or not _jpeg_ok(data):
+                    not_jpeg.append(f"{cam} track {tid} rank {rank}")
+                    continue
+                quality = row[1] if _finite(row[1]) else None
+                e.thumbs.append(Thumb(cam, tid, rank, frame, quality, data))
+                budget -= len(data)
     if too_big:
         problems.append(
             f"{STORE_NAME}: {len(too_big)} thumbnail(s) larger than {MAX_THUMB_BYTES} bytes left out "
@@ -479,9 +486,10 @@ def _fill_thumbnails(
             f"{STORE_NAME}: {len(not_jpeg)} thumbnail(s) are not decodable JPEG data, left out "
             f"(e.g. {not_jpeg[0]})"
         )
+    cut_cards = sum(1 for e in entries if e.thumbs_cut_by_budget)
     if cut_cards:
         notes.append(
-            f"the page holds at most {THUMB_BUDGET_BYTES // (1024 * 1024)} MiB of thumbnails: "
+            f"the page holds at most {THUMB_BUDGET_BYTES / (1024 * 1024):g} MiB of thumbnails: "
             f"{cut_cards} card(s) show fewer thumbnails than available"
         )
 
@@ -503,6 +511,7 @@ th, td { border: 1px solid var(--line); padding: 0.2em 0.5em; text-align: left; 
 th { background: #eee; white-space: nowrap; overflow-wrap: normal; }
 td.n { text-align: right; font-variant-numeric: tabular-nums; white-space: nowrap;
   overflow-wrap: normal; }
+td.w { white-space: nowrap; overflow-wrap: normal; }
 details table th { white-space: normal; }
 .banner { padding: 0.6em 0.9em; border-radius: 4px; margin: 0.6em 0; }
 .warn { background: #fff3cd; border: 1px solid #e0c060; }
@@ -524,9 +533,9 @@ details table th { white-space: normal; }
   white-space: nowrap; padding-right: 0.5em; }
 .lane .track { position: relative; flex: 1; height: 16px; background: #eef1f5;
   border-left: 1px solid #999; border-right: 1px solid #999; }
-.bar { position: absolute; top: 1px; bottom: 1px; min-width: 2px; background: var(--bar); }
-.group .bar { background: var(--group); }
-.unknown .bar { background: var(--unk); }
+.track i { position: absolute; top: 1px; bottom: 1px; min-width: 2px; background: var(--bar); }
+.group .track i { background: var(--group); }
+.unknown .track i { background: var(--unk); }
 .axis { position: relative; margin-left: var(--label); height: 1.6em; border-top: 1px solid #999;
   color: #555; }
 .axis span { position: absolute; top: 0; transform: translateX(-50%); white-space: nowrap;
@@ -548,6 +557,11 @@ def _stat(label: str, value: str) -> str:
 
 def _timeline(e: Entry, cameras: list[str], axis_s: float) -> str:
     res = axis_s / TIMELINE_BINS
+    hours = axis_s >= 3600
+
+    def when(t: float) -> str:
+        return f"{t:.1f} s" if axis_s < 600 else _clock(t, hours)
+
     lanes = []
     for cam in cameras:
         span = e.cameras.get(cam)
@@ -556,10 +570,9 @@ def _timeline(e: Entry, cameras: list[str], axis_s: float) -> str:
             for a, b in _merge(span.ranges, res):
                 left = 100.0 * min(a, axis_s) / axis_s
                 width = 100.0 * (min(b, axis_s) - min(a, axis_s)) / axis_s
-                tip = f"{cam}: {_duration(a)} to {_duration(b)}"
+                # one short element per bar: a lane holds up to TIMELINE_BINS + 1 of them
                 bars.append(
-                    f'<span class="bar" style="left:{left:.3f}%;width:{width:.3f}%" '
-                    f'title="{_esc(tip)}"></span>'
+                    f'<i style="left:{left:.2f}%;width:{width:.2f}%" title="{when(a)}-{when(b)}"></i>'
                 )
         lanes.append(
             f'<div class="lane"><span class="cam" title="{_esc(cam)}">{_esc(cam)}</span>'
@@ -689,7 +702,7 @@ def _camera_table(
         rows.append(
             "<tr>"
             f"<td>{_esc(name)}</td><td>{_esc(info.get('path', '?'))}</td>"
-            f"<td>{_esc(info.get('kind', '?'))}</td><td class=n>{_esc(size_text)}</td>"
+            f"<td class=w>{_esc(info.get('kind', '?'))}</td><td class=n>{_esc(size_text)}</td>"
             f"<td class=n>{_esc(f'{fps:.2f}' if _finite(fps) else '?')}</td>"
             f"<td class=n>{_esc(frames if _int(frames) else '?')}</td>"
             f"<td class=n>{_esc(_duration(secs) if secs is not None else '?')}</td>"

@@ -4,6 +4,7 @@ Every run folder here is made by hand in tmp_path: a summary.json as jaxface.run
 tracks.db in the shared contract's schema, and small JPEG thumbnails generated at run time (solid colours).
 """
 
+import base64
 import json
 import os
 import re
@@ -234,6 +235,26 @@ def test_page_budget_bounds_the_images(tmp_path, monkeypatch):
     assert rep.html.count("the page budget for images is used up") == 7
 
 
+def test_a_small_budget_gives_every_card_one_face_before_a_second(tmp_path, monkeypatch):
+    summary = base_summary()
+    summary["identities"] = {
+        "many": entry({"cam0": span([(0.0, 50.0)], [1, 2, 3, 4, 5])}),
+        "one": entry({"cam0": span([(60.0, 61.0)], [6])}),
+    }
+    summary["groups"] = {"unknown-1": entry({"cam0": span([(70.0, 71.0)], [7])})}
+    out = make_run(tmp_path, summary, store=False)
+    crop = jpeg(GREEN_BGR)
+    write_store(
+        out / "tracks.db",
+        [("cam0", t, "many") for t in range(1, 6)] + [("cam0", 6, "one"), ("cam0", 7, "unknown-1")],
+        [("cam0", t, 0, t, 1.0 - t / 10, crop) for t in range(1, 8)],
+    )
+    monkeypatch.setattr(rp, "THUMB_BUDGET_BYTES", 4 * len(crop))
+    page = build_report(out).html
+    per_card = [len(Dom(c).tags("img")) for c in re.split(r'<section class="card', page)[1:]]
+    assert per_card == [2, 1, 1]
+
+
 def test_timeline_bar_positions_and_axis(tmp_path):
     summary = base_summary()
     # alice's cam0 ranges on a 120 s axis: 0-30 s and 60-90 s
@@ -243,11 +264,11 @@ def test_timeline_bar_positions_and_axis(tmp_path):
         r'<div class="lane"><span class="cam" title="([^"]*)">.*?</div></div>', alice
     )
     assert lanes == ["cam0", "cam1"]  # one lane per camera of the run
-    bars = re.findall(r'class="bar" style="left:([0-9.]+)%;width:([0-9.]+)%"', alice)
-    assert [(float(a), float(b)) for a, b in bars] == [
-        (0.0, 25.0),
-        (50.0, 25.0),
-        (pytest.approx(8.333, abs=1e-3), pytest.approx(8.333, abs=1e-3)),
+    bars = re.findall(r'<i style="left:([0-9.]+)%;width:([0-9.]+)%" title="([^"]*)"></i>', alice)
+    assert [(float(a), float(b), t) for a, b, t in bars] == [
+        (0.0, 25.0, "0.0 s-30.0 s"),
+        (50.0, 25.0, "60.0 s-90.0 s"),
+        (pytest.approx(8.333, abs=0.01), pytest.approx(8.333, abs=0.01), "10.0 s-20.0 s"),
     ]
     ticks = re.findall(r'<span(?: class="\w+")? style="left:[0-9.]+%">([0-9:]+)</span>', alice)
     assert ticks[0] == "0:00" and ticks[-1] == "2:00" and "1:00" in ticks
@@ -274,10 +295,11 @@ def test_hours_of_footage_and_many_ranges_stay_bounded(tmp_path):
     page = write_report(out).read_text()
     assert len(card_titles(page)) == 150
     for lane in re.findall(r'<div class="track"[^>]*>(.*?)</div>', page):
-        assert lane.count('class="bar"') <= rp.TIMELINE_BINS + 1
+        assert lane.count("<i ") <= rp.TIMELINE_BINS + 1
     assert "3:00:00" in page  # the axis reads h:mm:ss
-    # 150 people x 4 lanes of at most 401 bars: far below 150 x 4 x 400 ranges written out
-    assert len(page.encode()) < 150 * 4 * (rp.TIMELINE_BINS + 1) * 120
+    # bounded by the lanes (150 people x 4 cameras x at most TIMELINE_BINS + 1 short bars), not by the
+    # 240,000 ranges in the summary
+    assert len(page.encode()) < 150 * 4 * (rp.TIMELINE_BINS + 1) * 70
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -567,3 +589,32 @@ def test_page_in_headless_chromium(tmp_path):
         assert len(got) == len(want), got
         for (a, b), (wa, wb) in zip(got, want):
             assert abs(a - wa) < 0.01 and abs(b - wb) < 0.01, (got, want)
+
+
+def test_a_track_shows_its_crops_on_its_final_card_only(tmp_path):
+    # track 7 was "unknown" online, then named alice: the summary lists it under both labels
+    summary = base_summary()
+    summary["identities"]["unknown"]["cameras"]["cam1"] = span([(10.0, 12.0)], [7])
+    out = make_run(tmp_path, summary)
+    page = write_report(out).read_text()
+    unknown = page[page.index('<h2 id="unknown">') :]
+    assert Dom(unknown).tags("img") == []
+    alice = page[page.index("<h3>alice</h3>") : page.index("<h3>bob</h3>")]
+    assert any("track 7" in a["alt"] for a in Dom(alice).tags("img"))
+
+
+def test_unranked_crops_with_repeated_ranks_are_each_shown_once(tmp_path):
+    out = make_run(tmp_path, store=False)
+    write_store(
+        out / "tracks.db",
+        [("cam0", 1, "alice")],
+        [("cam0", 1, 0, f, 0.1 * f, jpeg((0, 60 * f, 0))) for f in (1, 2, 3)],
+    )
+    imgs = Dom(build_report(out).html).tags("img")
+    assert [re.search(r"frame (\d+)", a["alt"]).group(1) for a in imgs] == ["3", "2", "1"]
+    # each figure holds its own crop (not one row fetched three times)
+    crops = [a["src"] for a in imgs]
+    assert crops == [
+        "data:image/jpeg;base64," + base64.b64encode(jpeg((0, 60 * f, 0))).decode()
+        for f in (3, 2, 1)
+    ]
