@@ -1,30 +1,33 @@
 """The run folder's report page: ``OUTDIR/report.html``, one self-contained file.
 
-``write_report(out_dir)`` reads only ``OUTDIR/summary.json`` (required) and ``OUTDIR/tracks.db`` (optional: without it
-the page has no face thumbnails and counts tracks from the summary) and writes ``OUTDIR/report.html`` atomically
-(a temporary file in the same folder, then a rename).
+``write_report(out_dir)`` reads only ``OUTDIR/summary.json`` (required) and ``OUTDIR/tracks.db``
+(optional: without it the page has no face thumbnails and counts tracks from the summary) and
+writes ``OUTDIR/report.html`` atomically (a temporary file in the same folder, then a rename).
 
-The page is plain HTML with inline CSS and no JavaScript at all, so it reads the same with scripting off; a
-Content-Security-Policy meta tag forbids every fetch except ``data:`` images, so it never touches the network and
-a string that slipped through escaping still could not run. Every string taken from the data (names, camera names,
-paths, error messages, run metadata) goes through :func:`_esc`.
+The page is plain HTML with inline CSS and no JavaScript at all, so it reads the same with
+scripting off; a Content-Security-Policy meta tag forbids every fetch except ``data:`` images, so
+it never touches the network and a string that slipped through escaping still could not run.
+Every string taken from the data (names, camera names, paths, errors, metadata) goes through
+:func:`_esc`.
 
-Layout: the run (status, metadata, errors, problems met while reading), a table per camera (frames, duration,
-tracks, people and groups seen, errors), then one card per gallery person, per group of unenrolled people
-(``unknown-<k>``) and for the faces left ``unknown``: total time, cameras, face thumbnails and a timeline with
-one lane per camera, one bar per time range (``time_ranges_s``), on an axis shared by the whole page.
+Layout: the run (status, metadata, errors, problems met while reading), a table of cameras
+(frames, duration, tracks, people and groups seen, errors), then one card per gallery person, per
+group of unenrolled people (``unknown-<k>``) and for the faces left ``unknown``: total time,
+cameras, face thumbnails and a timeline with one lane per camera and one bar per time range
+(``time_ranges_s``), on one axis for the whole page.
 
 Bounded size, whatever the length of the footage or the number of tracks:
 
-* thumbnails: at most ``MAX_THUMBS_PER_LABEL`` per card (the best crop of each track first, by rank then quality,
-  so several tracks and cameras are shown before a second crop of one track), each at most ``MAX_THUMB_BYTES``
-  of JPEG, and at most ``THUMB_BUDGET_BYTES`` of JPEG on the whole page (cards are filled in page order; later
-  cards say that their thumbnails were left out);
-* timelines: ranges closer than 1/``TIMELINE_BINS`` of the axis are drawn as one bar, so a lane has at most
-  ``TIMELINE_BINS + 1`` bars;
+* thumbnails: at most ``MAX_THUMBS_PER_LABEL`` per card (the best crop of each track first, by
+  rank then quality, so several tracks and cameras come before a second crop of one track), each
+  at most ``MAX_THUMB_BYTES`` of JPEG, and at most ``THUMB_BUDGET_BYTES`` of JPEG on the page:
+  every card gets its first crop (in page order) before any card gets a second, and a card cut
+  short by the budget says so;
+* timelines: ranges closer than 1/``TIMELINE_BINS`` of the axis are drawn as one bar, so a lane
+  has at most ``TIMELINE_BINS + 1`` bars (about 65 bytes each);
 * track ids: at most ``MAX_TRACK_IDS`` listed per card and camera, then a count.
 
-So the page grows with the number of labels and cameras only (a few hundred bytes per lane), plus at most
+So the page grows with the number of labels times cameras (lanes), plus at most
 ``THUMB_BUDGET_BYTES * 4 / 3`` of embedded images.
 """
 
@@ -59,10 +62,10 @@ _CONTROL_RE = re.compile("[\x00-\x08\x0b\x0c\x0e-\x1f\x7f\ud800-\udfff]")
 
 
 class ReportError(Exception):
-    """The report could not be made at all (no usable summary.json, or the page could not be written)."""
+    """No report at all: no usable summary.json, or the page could not be written."""
 
 
-# ---------------------------------------------------------------------------------------------------------------
+# ------------------------------------------------------------------------------------------------
 # parsed data
 
 
@@ -128,21 +131,21 @@ class Store:
 
 @dataclass
 class Report:
-    """The page and what went wrong while making it (each problem names the file and what was wrong)."""
+    """The page and what went wrong making it (each problem names the file and the fault)."""
 
     html: str
     problems: list[str]
     notes: list[str]
 
 
-# ---------------------------------------------------------------------------------------------------------------
+# ------------------------------------------------------------------------------------------------
 # small helpers
 
 
 def _esc(value) -> str:
     """Any value as HTML text safe in element content and in quoted attributes."""
     text = value if isinstance(value, str) else str(value)
-    # lone surrogates (json allows "\\ud800") cannot be written as UTF-8; control characters are not text
+    # lone surrogates (json allows "\\ud800") cannot be written as UTF-8; controls are not text
     text = _CONTROL_RE.sub("\ufffd", text)
     return html.escape(text, quote=True)
 
@@ -200,7 +203,7 @@ def _group_number(label: str) -> int | None:
     return int(m.group(1)) if m else None
 
 
-# ---------------------------------------------------------------------------------------------------------------
+# ------------------------------------------------------------------------------------------------
 # reading summary.json
 
 
@@ -284,7 +287,8 @@ def _parse_entries(summary: dict, problems: list[str]) -> list[Entry]:
             continue
         if not isinstance(block, dict):
             problems.append(
-                f"summary.json: {section}: expected an object of labels, got {_short(block)}; left out"
+                f"summary.json: {section}: expected an object of labels, got {_short(block)}; "
+                "left out"
             )
             continue
         for label, raw in block.items():
@@ -338,7 +342,8 @@ def _cameras(summary: dict, entries: list[Entry], problems: list[str]) -> dict[s
         for cam in e.cameras:
             if cam not in cams:
                 problems.append(
-                    f"summary.json: {e.label!r} was seen on camera {cam!r}, which cameras does not list"
+                    f"summary.json: {e.label!r} was seen on camera {cam!r}, which cameras does "
+                    "not list"
                 )
                 cams[cam] = {}
     return cams
@@ -351,7 +356,7 @@ def _camera_seconds(info: dict) -> float | None:
     return None
 
 
-# ---------------------------------------------------------------------------------------------------------------
+# ------------------------------------------------------------------------------------------------
 # reading tracks.db
 
 
@@ -389,7 +394,7 @@ def _open_store(path: Path, problems: list[str], notes: list[str]) -> Store | No
             problems.append(f"{what}has no tracks table; track counts from {SUMMARY_NAME}")
         if "thumbnails" in tables:
             store.has_thumbnails = True
-            # rowid picks one crop even where ranks repeat (a store whose batch pass has not ranked them)
+            # rowid picks one crop even where ranks repeat (crops the batch pass has not ranked)
             rows = con.execute(
                 "SELECT camera, track_id, rank, quality, frame, length(jpeg), rowid FROM thumbnails"
             )
@@ -428,16 +433,17 @@ def _fill_thumbnails(
 ) -> None:
     """Picks each card's thumbnails within the per-card cap and the page budget.
 
-    Two passes in page order: first one crop per card, then the rest up to ``MAX_THUMBS_PER_LABEL``, so a budget
-    that runs out leaves later cards with one face rather than none.
+    Two passes in page order: first one crop per card, then the rest up to
+    ``MAX_THUMBS_PER_LABEL``, so a budget that runs out leaves later cards one face, not none.
     """
     budget = THUMB_BUDGET_BYTES
     too_big: list[str] = []
     not_jpeg: list[str] = []
     pending: dict[int, list] = {}
     for e in entries:
-        # every crop of the card's tracks: the best crop of each track first, then by quality; a track the store
-        # names differently (an online "unknown" later named) shows its crops on its final card only
+        # every crop of the card's tracks: the best crop of each track first, then by quality; a
+        # track the store names differently (an online "unknown" later named) shows its crops on
+        # its final card only
         cands = []
         for cam, span in e.cameras.items():
             for tid in span.track_ids:
@@ -478,7 +484,8 @@ def _fill_thumbnails(
                 budget -= len(data)
     if too_big:
         problems.append(
-            f"{STORE_NAME}: {len(too_big)} thumbnail(s) larger than {MAX_THUMB_BYTES} bytes left out "
+            f"{STORE_NAME}: {len(too_big)} thumbnail(s) larger than {MAX_THUMB_BYTES} bytes "
+            "left out "
             f"(e.g. {too_big[0]})"
         )
     if not_jpeg:
@@ -494,7 +501,7 @@ def _fill_thumbnails(
         )
 
 
-# ---------------------------------------------------------------------------------------------------------------
+# ------------------------------------------------------------------------------------------------
 # rendering
 
 _CSS = """
@@ -572,7 +579,8 @@ def _timeline(e: Entry, cameras: list[str], axis_s: float) -> str:
                 width = 100.0 * (min(b, axis_s) - min(a, axis_s)) / axis_s
                 # one short element per bar: a lane holds up to TIMELINE_BINS + 1 of them
                 bars.append(
-                    f'<i style="left:{left:.2f}%;width:{width:.2f}%" title="{when(a)}-{when(b)}"></i>'
+                    f'<i style="left:{left:.2f}%;width:{width:.2f}%" '
+                    f'title="{when(a)}-{when(b)}"></i>'
                 )
         lanes.append(
             f'<div class="lane"><span class="cam" title="{_esc(cam)}">{_esc(cam)}</span>'
@@ -598,7 +606,8 @@ def _axis(axis_s: float) -> str:
         parts.append(f'<span{cls} style="left:{100.0 * t / axis_s:.3f}%">{_clock(t, hours)}</span>')
     parts.append(f'<span class="last" style="left:100%">{_clock(axis_s, hours)}</span>')
     unit = "h:mm:ss" if hours else "min:s"
-    return f'<div class="axis" title="time from the start of each camera ({unit})">{"".join(parts)}</div>'
+    tip = f"time from the start of each camera ({unit})"
+    return f'<div class="axis" title="{tip}">{"".join(parts)}</div>'
 
 
 def _card(e: Entry, index: int, cameras: list[str], axis_s: float, store: Store | None) -> str:
@@ -606,7 +615,7 @@ def _card(e: Entry, index: int, cameras: list[str], axis_s: float, store: Store 
     if e.kind == "person":
         kind = "gallery person"
     elif e.kind == "group":
-        kind = "group of faces not in the gallery (one unenrolled person, as far as the grouping can tell)"
+        kind = "group of faces not in the gallery (one unenrolled person, as grouped)"
     else:
         kind = "faces that could not be named or grouped (no usable face)"
     seen_on = [c for c in cameras if c in e.cameras]
@@ -648,14 +657,16 @@ def _card(e: Entry, index: int, cameras: list[str], axis_s: float, store: Store 
             if t.quality is not None:
                 tip += f", quality {t.quality:.2f}"
             figs.append(
-                f'<figure><img src="{uri}" alt="{_esc(tip)}" title="{_esc(tip)}" width="96" height="96">'
+                f'<figure><img src="{uri}" alt="{_esc(tip)}" title="{_esc(tip)}" '
+                'width="96" height="96">'
                 f"<figcaption>{_esc(cap)}</figcaption></figure>"
             )
         more = ""
         if e.thumbs_available > len(e.thumbs):
             why = "page budget reached" if e.thumbs_cut_by_budget else "best first"
             more = (
-                f'<p class="muted">{len(e.thumbs)} of {e.thumbs_available} face crops shown ({why}; '
+                f'<p class="muted">{len(e.thumbs)} of {e.thumbs_available} face crops shown '
+                f"({why}; "
                 f"at most {MAX_THUMBS_PER_LABEL} per card, the best crop of each track first)</p>"
             )
         thumbs = f'<div class="thumbs">{"".join(figs)}</div>{more}'
@@ -738,7 +749,8 @@ def _errors_table(errors: list[dict]) -> str:
     if not errors:
         return ""
     rows = "".join(
-        f"<tr><td>{_esc(x.get('camera', '?'))}</td><td>{'yes' if x.get('fatal') is True else 'no'}</td>"
+        f"<tr><td>{_esc(x.get('camera', '?'))}</td>"
+        f"<td>{'yes' if x.get('fatal') is True else 'no'}</td>"
         f"<td>{_esc(x.get('error', x))}</td></tr>"
         for x in errors[:500]
     )
@@ -867,7 +879,7 @@ def _ordered(entries: list[Entry]) -> list[Entry]:
     return people + groups + [e for e in entries if e.kind == "unknown"]
 
 
-# ---------------------------------------------------------------------------------------------------------------
+# ------------------------------------------------------------------------------------------------
 # the entry points
 
 
@@ -893,9 +905,10 @@ def build_report(out_dir) -> Report:
 def write_report(out_dir, *, problems: list[str] | None = None, warn=True) -> Path:
     """Writes ``OUTDIR/report.html`` atomically and returns its path.
 
-    Problems in the data (a malformed entry, a corrupt tracks.db, a thumbnail that is not a JPEG) do not stop the
-    page: they are listed at its top, printed on stderr as warnings (``warn=True``) and appended to ``problems``
-    when a list is given, so the caller can turn them into its exit code.
+    Problems in the data (a malformed entry, a corrupt tracks.db, a thumbnail that is not a JPEG)
+    do not stop the page: they are listed at its top, printed on stderr as warnings
+    (``warn=True``) and appended to ``problems`` when a list is given, so the caller can turn
+    them into its exit code.
 
     Raises:
         ReportError: summary.json is missing or unusable, or the page could not be written (nothing

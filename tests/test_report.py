@@ -1,7 +1,8 @@
-"""OUTDIR/report.html: content, escaping, bounds, bad inputs, atomic writing, and the page in headless Chromium.
+"""OUTDIR/report.html: content, escaping, bounds, bad inputs, atomic writing, headless Chromium.
 
-Every run folder here is made by hand in tmp_path: a summary.json as jaxface.runner writes it (plus ``groups``), a
-tracks.db in the shared contract's schema, and small JPEG thumbnails generated at run time (solid colours).
+Every run folder here is made by hand in tmp_path: a summary.json as jaxface.runner writes it
+(plus ``groups``), a tracks.db in the shared contract's schema, and small JPEG thumbnails made at
+run time (solid colours).
 """
 
 import base64
@@ -82,10 +83,12 @@ def base_summary():
 
 
 def write_store(path, tracks, thumbs, meta=None):
-    """tracks: [(camera, track_id, identity)]; thumbs: [(camera, track_id, rank, frame, quality, bytes)]."""
+    """tracks: [(camera, track_id, identity)];
+    thumbs: [(camera, track_id, rank, frame, quality, jpeg bytes)]."""
     con = sqlite3.connect(path)
     con.execute(
-        "CREATE TABLE tracks(camera TEXT, track_id INTEGER, first_frame INTEGER, last_frame INTEGER,"
+        "CREATE TABLE tracks(camera TEXT, track_id INTEGER, first_frame INTEGER,"
+        " last_frame INTEGER,"
         " num_rows INTEGER, online_identity TEXT, identity TEXT, similarity REAL,"
         " PRIMARY KEY (camera, track_id))"
     )
@@ -159,7 +162,7 @@ def card_titles(page: str) -> list[str]:
     ]
 
 
-# ---------------------------------------------------------------------------------------------------------------
+# ------------------------------------------------------------------------------------------------
 # content
 
 
@@ -177,7 +180,7 @@ def test_page_has_every_label_camera_counts_and_thumbnails(tmp_path):
     # alice: two crops of track 1 and one of track 7; bob one; the group one; unknown none
     assert len(imgs) == 5
     assert all(a["src"].startswith("data:image/jpeg;base64,") for a in imgs)
-    # per-camera table: cam0 has tracks 1-4 in the store, people alice; cam1 tracks 7, 8, people alice+bob
+    # per camera: cam0 has tracks 1-4 in the store, person alice; cam1 tracks 7-8, alice and bob
     cameras = page[page.index('<h2 id="cameras">') : page.index('<h2 id="errors">')]
     rows = re.findall(r"<tr><td>(cam\d)</td>(.*?)</tr>", cameras)
     cells = {
@@ -297,12 +300,12 @@ def test_hours_of_footage_and_many_ranges_stay_bounded(tmp_path):
     for lane in re.findall(r'<div class="track"[^>]*>(.*?)</div>', page):
         assert lane.count("<i ") <= rp.TIMELINE_BINS + 1
     assert "3:00:00" in page  # the axis reads h:mm:ss
-    # bounded by the lanes (150 people x 4 cameras x at most TIMELINE_BINS + 1 short bars), not by the
-    # 240,000 ranges in the summary
+    # bounded by the lanes (150 people x 4 cameras x at most TIMELINE_BINS + 1 short bars), not by
+    # the 240,000 ranges in the summary
     assert len(page.encode()) < 150 * 4 * (rp.TIMELINE_BINS + 1) * 70
 
 
-# ---------------------------------------------------------------------------------------------------------------
+# ------------------------------------------------------------------------------------------------
 # escaping and offline
 
 
@@ -343,7 +346,7 @@ def test_page_is_offline_and_script_free(tmp_path):
     assert "img-src data:" in csp[0]["content"]
 
 
-# ---------------------------------------------------------------------------------------------------------------
+# ------------------------------------------------------------------------------------------------
 # missing and bad inputs
 
 
@@ -469,7 +472,7 @@ def test_empty_run(tmp_path):
     assert "People (0)" in page
 
 
-# ---------------------------------------------------------------------------------------------------------------
+# ------------------------------------------------------------------------------------------------
 # atomic writing
 
 
@@ -499,7 +502,7 @@ def test_output_folder_that_cannot_be_written(tmp_path):
     assert not [p for p in os.listdir(out) if p.startswith(".report.")]
 
 
-# ---------------------------------------------------------------------------------------------------------------
+# ------------------------------------------------------------------------------------------------
 # the page in a real browser
 
 
