@@ -12,6 +12,7 @@ Identity on tracks, as the framework does it: a track is recognised when it is b
 again every ``recognize_every`` frames, and in between the identity is read from the track.
 """
 
+import math
 import time
 from collections import defaultdict
 from dataclasses import asdict, dataclass, field
@@ -29,6 +30,13 @@ from jaxface.recognizer import Recognizer, bucket_size
 
 UNKNOWN = "unknown"
 EMBED_BUCKETS = (1, 2, 4, 8, 16, 32, 64, 128)
+# Capacity bounds of the compiled step. NMS compares the 4 x max_faces best candidates pairwise, so its memory grows
+# with max_faces squared: XLA's temporary buffers per camera (memory_analysis of detect_track_step, max_tracks 64)
+# measured 7 MB at max_faces 32 / 256, 37 MB at 1024 and 147 MB at 2048 on 640x360 frames, 68 MB at 1024 and
+# 588 MB at 4096 on 1920x1080 (65536 would need ~150 GB per camera). 1024 keeps a batch of 8 full-HD cameras
+# under 1 GB; max_tracks is bounded alike (the tracker's cost matrix is max_tracks x max_faces).
+MAX_FACES_LIMIT = 1024
+MAX_TRACKS_LIMIT = 1024
 
 
 @dataclass(frozen=True)
@@ -62,13 +70,39 @@ class PipelineConfig:
     def __post_init__(self):
         for name in ("recognize_every", "detect_every", "max_faces", "max_tracks"):
             value = getattr(self, name)
-            if not isinstance(value, int) or value < 1:
+            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
                 raise ValueError(f"{name} must be an integer >= 1, got {value!r}")
-        if not isinstance(self.min_hits, int) or self.min_hits < 0:
+        for name, limit in (("max_faces", MAX_FACES_LIMIT), ("max_tracks", MAX_TRACKS_LIMIT)):
+            if getattr(self, name) > limit:
+                raise ValueError(
+                    f"{name} must be at most {limit} (the compiled step's memory grows with its square), "
+                    f"got {getattr(self, name)}"
+                )
+        for name in ("min_face_score", "nms_iou", "iou_threshold", "scale", "idnet_link_threshold"):
+            value = getattr(self, name)
+            if (
+                isinstance(value, bool)
+                or not isinstance(value, (int, float))
+                or not math.isfinite(value)
+            ):
+                raise ValueError(f"{name} must be a finite number, got {value!r}")
+        if self.threshold is not None and (
+            isinstance(self.threshold, bool)
+            or not isinstance(self.threshold, (int, float))
+            or not math.isfinite(self.threshold)
+        ):
+            raise ValueError(f"threshold must be a finite number or None, got {self.threshold!r}")
+        if not 0.0 < self.nms_iou <= 1.0:
+            raise ValueError(f"nms_iou must be in (0, 1], got {self.nms_iou}")
+        if (
+            isinstance(self.min_hits, bool)
+            or not isinstance(self.min_hits, int)
+            or self.min_hits < 0
+        ):
             raise ValueError(
                 f"min_hits must be an integer >= 0 (0 reports tracks from birth), got {self.min_hits!r}"
             )
-        if not isinstance(self.max_age, int) or self.max_age < 0:
+        if isinstance(self.max_age, bool) or not isinstance(self.max_age, int) or self.max_age < 0:
             raise ValueError(f"max_age must be an integer >= 0, got {self.max_age!r}")
         if not 0.0 <= self.min_face_score <= 1.0:
             raise ValueError(f"min_face_score must be in [0, 1], got {self.min_face_score}")
@@ -330,6 +364,10 @@ class FacePipeline:
         self.sort_config = config.sort_config()
         self.timings = defaultdict(float)
         self.idnet = None
+        # the track store's hook (jaxface.trackstore.StoreSink): called with (step, [(camera, track id, detection
+        # index)], embeddings (N, D), host detections) after every recognition; while set, faces are embedded even
+        # without a gallery
+        self.on_recognition = None
         if config.idnet is not None:
             from jaxface.models.idnet import load_idnet
 
@@ -387,7 +425,8 @@ class FacePipeline:
         detector_ran: bool,
     ) -> int:
         """Embed and match the faces whose tracks need recognition on this step; returns how many were embedded."""
-        if not detector_ran or self.gallery is None:
+        hook = getattr(self, "on_recognition", None)
+        if not detector_ran or (self.gallery is None and hook is None):
             return 0
         full = step_index % self.config.recognize_every == 0
         num_cams = tracks.ids.shape[0]
@@ -419,6 +458,17 @@ class FacePipeline:
         t0 = time.perf_counter()
         emb = self._embed_gathered(frames_device, cams, lmk, valid)[:, 0]
         self.timings["embed_s"] += time.perf_counter() - t0
+        if hook is not None:
+            hook(
+                step_index,
+                [(c, int(tracks.ids[c, slot]), d) for c, slot, d in flat],
+                emb[: len(flat)],
+                detections,
+            )
+        if self.gallery is None:  # embedded for the store only: seen, no name
+            for c, slot, _ in flat:
+                identities.add(c, int(tracks.ids[c, slot]), UNKNOWN, -1.0, False)
+            return len(flat)
         result = self.gallery.match(emb[: len(flat)], self.threshold)
         for (c, slot, _), name, sim, known in zip(
             flat, result.names, result.similarity, result.known

@@ -1,0 +1,592 @@
+"""The batch pass over a finished run: final names from whole tracks, unenrolled people grouped across cameras,
+relabelling against a changed gallery and enrolment from a run (docs/batch.md).
+
+Everything here reads the run folder only (``tracks.db``, the CSVs, ``summary.json``): no frame is decoded and no
+network runs, so it takes seconds for hours of footage.
+
+* **Final names** (:func:`decide_name`): every stored recognition of a track is matched against the gallery; each
+  match above the threshold votes for its person with weight ``quality x similarity`` (quality: detection score x
+  size x frontalness, :func:`jaxface.trackstore.face_quality`); the person with the largest vote names the whole
+  track, every row of it.
+* **Groups** (:func:`group_tracks`): the tracks left without a name are clustered over all cameras by their
+  quality-weighted mean embedding with SciPy's average-linkage hierarchical clustering (cosine distance), cut at
+  ``1 - group_threshold``; two tracks seen in the same frame of the same camera get an infinite distance
+  (cannot-link), so they never share a group. Groups are labelled ``unknown-1``, ``unknown-2``, ... in order of first
+  appearance; plain ``unknown`` is left for a track with no recognition at all.
+* **Writing** (:func:`finalize`): new CSVs and ``summary.json`` are written into ``.jaxface_batch/``, then the
+  ``tracks`` table and the batch id commit in one SQLite transaction (the commit point), then the files are moved
+  into place. An interrupted pass is rolled forward (committed) or back (not committed) by the next one, so the
+  CSVs, the summary and the store always agree.
+"""
+
+import json
+import os
+import shutil
+import sqlite3
+import time
+import uuid
+from collections import defaultdict
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from jaxface.trackstore import (
+    STORE_FILE,
+    THUMBNAILS_PER_TRACK,
+    StoreError,
+    open_store,
+    store_meta,
+)
+
+UNKNOWN = "unknown"
+GROUP_PREFIX = "unknown-"
+PENDING_DIR = ".jaxface_batch"
+CANNOT_LINK_DISTANCE = (
+    1e9  # average linkage can never bring a cluster pair holding such a pair under the cut
+)
+
+
+class BatchError(ValueError):
+    """A run folder cannot be relabelled as asked (names the file or the label and the problem)."""
+
+
+def default_group_threshold(variant: str) -> float:
+    """The grouping cut, as a cosine similarity: the recogniser's gallery threshold (calibrated on the photos of
+    ../shared/data/identities by experiments/eval_recognition.py), i.e. two tracks' mean faces must be as similar
+    as a photo must be to an enrolled one to be named."""
+    from jaxface.gallery import default_threshold
+
+    return float(default_threshold(variant))
+
+
+# ---- evidence ------------------------------------------------------------------------------------------------------
+@dataclass
+class TrackEvidence:
+    camera: str
+    track_id: int
+    steps: list = field(default_factory=list)
+    frames: list = field(default_factory=list)
+    quality: list = field(default_factory=list)
+    embeddings: list = field(default_factory=list)
+
+    def template(self) -> np.ndarray:
+        """Quality-weighted mean of the unit embeddings, normalised (uniform weights when every quality is 0)."""
+        emb = np.stack(self.embeddings).astype(np.float64)
+        emb /= np.maximum(np.linalg.norm(emb, axis=1, keepdims=True), 1e-12)
+        w = np.asarray(self.quality, np.float64)
+        if not w.sum() > 0:
+            w = np.ones_like(w)
+        mean = (w[:, None] * emb).sum(0)
+        return mean / max(np.linalg.norm(mean), 1e-12)
+
+
+def load_evidence(db: sqlite3.Connection) -> dict[tuple[str, int], TrackEvidence]:
+    """Every stored recognition, per (camera, track id), in step order."""
+    size = int(store_meta(db).get("embedding_size", 0))
+    out: dict[tuple[str, int], TrackEvidence] = {}
+    rows = db.execute(
+        "SELECT camera, track_id, step, frame, quality, embedding FROM recognitions "
+        "ORDER BY camera, track_id, step"
+    )
+    for cam, tid, step, frame, quality, blob in rows:
+        vec = np.frombuffer(blob, "<f4")
+        if size and vec.shape[0] != size:
+            raise StoreError(f"a stored embedding has {vec.shape[0]} values, the store says {size}")
+        ev = out.setdefault((cam, int(tid)), TrackEvidence(cam, int(tid)))
+        ev.steps.append(int(step))
+        ev.frames.append(int(frame))
+        ev.quality.append(float(quality))
+        ev.embeddings.append(vec)
+    return out
+
+
+@dataclass
+class CsvTracks:
+    """What the CSVs say about the tracks: span and rows per track, and which tracks shared a frame."""
+
+    first: dict = field(default_factory=dict)  # (camera, tid) -> first frame
+    last: dict = field(default_factory=dict)
+    rows: dict = field(default_factory=lambda: defaultdict(int))
+    together: set = field(default_factory=set)  # {((cam, a), (cam, b))} with a < b
+
+
+def _parse(line: str, path: Path, number: int) -> list[str]:
+    fields = line.rstrip("\n").split(",")
+    if len(fields) != 12:
+        raise BatchError(
+            f"{path} line {number}: expected 12 comma-separated columns "
+            f"(frame,track_id,left,top,width,height,score,-1,-1,-1,identity,similarity), found {len(fields)}"
+        )
+    return fields
+
+
+def read_csv_tracks(out_dir: Path, cameras: dict) -> CsvTracks:
+    out = CsvTracks()
+    for cam, info in cameras.items():
+        path = out_dir / info["csv"]
+        if not path.is_file():
+            raise BatchError(f"{path}: the CSV of camera {cam} listed in summary.json is missing")
+        frame_ids: dict[int, list[int]] = defaultdict(list)
+        with open(path, encoding="utf-8") as f:
+            for number, line in enumerate(f, 1):
+                fields = _parse(line, path, number)
+                try:
+                    frame, tid = int(fields[0]), int(fields[1])
+                except ValueError as exc:
+                    raise BatchError(
+                        f"{path} line {number}: frame and track id must be integers"
+                    ) from exc
+                key = (cam, tid)
+                out.first.setdefault(key, frame)
+                out.last[key] = max(out.last.get(key, frame), frame)
+                out.first[key] = min(out.first[key], frame)
+                out.rows[key] += 1
+                frame_ids[frame].append(tid)
+        for ids in frame_ids.values():
+            ids = sorted(set(ids))
+            for i, a in enumerate(ids):
+                for b in ids[i + 1 :]:
+                    out.together.add(((cam, a), (cam, b)))
+    return out
+
+
+# ---- names ---------------------------------------------------------------------------------------------------------
+def decide_name(
+    names, similarity, known, quality, weighted: bool = True
+) -> tuple[str | None, float]:
+    """The final name of one track from all its recognitions (in step order): every known match votes for its
+    person with ``weight x similarity`` (weight = face quality, or 1 with ``weighted=False`` or when every quality
+    is 0); the largest vote wins (ties: the person voted first). Returns (name or None, weighted mean similarity
+    of the winner's votes)."""
+    q = np.asarray(quality, np.float64)
+    w = q if (weighted and q.sum() > 0) else np.ones_like(q)
+    votes: dict[str, float] = {}
+    weights: dict[str, float] = {}
+    for n, s, k, wi in zip(names, similarity, known, w):
+        if k and wi > 0:
+            votes[n] = votes.get(n, 0.0) + float(wi) * float(s)
+            weights[n] = weights.get(n, 0.0) + float(wi)
+    if not votes:
+        return None, -1.0
+    best = max(votes, key=votes.get)
+    return best, votes[best] / weights[best]
+
+
+def online_name(names, similarity, known) -> tuple[str, float]:
+    """The online rule of ``jaxface.pipeline.TrackIdentities`` over the whole track (similarity summed per name)."""
+    name, sim = decide_name(names, similarity, known, np.ones(len(names)), weighted=False)
+    if name is None:
+        return UNKNOWN, float(similarity[-1]) if len(similarity) else -1.0
+    return name, sim
+
+
+# ---- groups --------------------------------------------------------------------------------------------------------
+def group_tracks(templates: np.ndarray, cannot_link, threshold: float) -> np.ndarray:
+    """Cluster unit templates (N, D) by average-linkage hierarchical clustering on cosine distance (SciPy), cut at
+    distance ``1 - threshold``; pairs (i, j) in ``cannot_link`` never end in one cluster. Returns (N,) cluster
+    indices 0..K-1 (arbitrary order)."""
+    from scipy.cluster.hierarchy import fcluster, linkage
+    from scipy.spatial.distance import squareform
+
+    n = len(templates)
+    if n == 0:
+        return np.zeros((0,), np.int64)
+    if n == 1:
+        return np.zeros((1,), np.int64)
+    t = np.asarray(templates, np.float64)
+    dist = np.clip(1.0 - t @ t.T, 0.0, 2.0)
+    for i, j in cannot_link:
+        dist[i, j] = dist[j, i] = CANNOT_LINK_DISTANCE
+    np.fill_diagonal(dist, 0.0)
+    z = linkage(squareform(dist, checks=False), method="average")
+    labels = fcluster(z, t=1.0 - threshold, criterion="distance")
+    return labels.astype(np.int64) - 1
+
+
+# ---- the pass ------------------------------------------------------------------------------------------------------
+@dataclass
+class Decision:
+    identity: str
+    similarity: float
+    online_identity: str
+    online_similarity: float
+
+
+def decide(
+    evidence: dict,
+    csv_tracks: CsvTracks,
+    gallery,
+    threshold: float,
+    group_threshold: float,
+    camera_order: list[str],
+    weighted: bool = True,
+) -> dict[tuple[str, int], Decision]:
+    """Final label of every reported track (a gallery name, ``unknown-<k>`` or ``unknown``)."""
+    keys = sorted(csv_tracks.rows, key=lambda k: (camera_order.index(k[0]), k[1]))
+    out: dict[tuple[str, int], Decision] = {}
+    unnamed = []
+    for key in keys:
+        ev = evidence.get(key)
+        if ev is None:
+            out[key] = Decision(UNKNOWN, -1.0, UNKNOWN, -1.0)
+            continue
+        if gallery is not None:
+            m = gallery.match(np.stack(ev.embeddings), threshold)
+            sims, known, names = m.similarity, m.known, m.names
+            on_name, on_sim = online_name(names, sims, known)
+            name, sim = decide_name(names, sims, known, ev.quality, weighted)
+        else:
+            on_name, on_sim, name, sim = UNKNOWN, -1.0, None, -1.0
+        if name is None:
+            best = -1.0
+            if gallery is not None:
+                best = float(gallery.match(ev.template()[None], threshold).similarity[0])
+            out[key] = Decision("", best, on_name, on_sim)
+            unnamed.append(key)
+        else:
+            out[key] = Decision(name, sim, on_name, on_sim)
+    if unnamed:
+        index = {k: i for i, k in enumerate(unnamed)}
+        links = [(index[a], index[b]) for a, b in csv_tracks.together if a in index and b in index]
+        labels = group_tracks(
+            np.stack([evidence[k].template() for k in unnamed]), links, group_threshold
+        )
+        first_seen = {}
+        for k, lab in zip(unnamed, labels):
+            order = (csv_tracks.first[k], camera_order.index(k[0]), k[1])
+            first_seen[lab] = min(first_seen.get(lab, order), order)
+        rank = {lab: r + 1 for r, lab in enumerate(sorted(first_seen, key=first_seen.get))}
+        for k, lab in zip(unnamed, labels):
+            out[k].identity = f"{GROUP_PREFIX}{rank[lab]}"
+    return out
+
+
+class _Row:
+    __slots__ = ("frame", "track_id", "identity")
+
+    def __init__(self, frame, track_id, identity):
+        self.frame, self.track_id, self.identity = frame, track_id, identity
+
+
+def _fsync_write(path: Path, data: str) -> None:
+    with open(path, "w", encoding="utf-8") as f:
+        f.write(data)
+        f.flush()
+        os.fsync(f.fileno())
+
+
+def recover(out_dir: str | Path) -> str | None:
+    """Finish or undo an interrupted batch pass: roll forward when its batch id was committed in the store, else
+    remove its pending files. Returns 'rolled forward', 'rolled back' or None (nothing pending)."""
+    out_dir = Path(out_dir)
+    pending = out_dir / PENDING_DIR
+    if not pending.exists():
+        return None
+    committed = None
+    if (out_dir / STORE_FILE).is_file():
+        db = open_store(out_dir)
+        committed = store_meta(db).get("batch_id")
+        db.close()
+    try:
+        plan = json.loads((pending / "batch.json").read_text())
+    except (OSError, ValueError):
+        plan = None
+    if plan is not None and plan.get("id") == committed:
+        for name in plan["files"]:
+            src = pending / name
+            if src.exists():
+                os.replace(src, out_dir / name)
+        shutil.rmtree(pending)
+        return "rolled forward"
+    shutil.rmtree(pending)
+    return "rolled back"
+
+
+def finalize(
+    out_dir: str | Path,
+    gallery=None,
+    threshold: float | None = None,
+    online: bool = False,
+    group_threshold: float | None = None,
+    weighted: bool = True,
+) -> dict:
+    """Decide every track's label from the store, write the ``tracks`` table and rewrite the CSVs and
+    ``summary.json`` with the final labels (atomically as a whole; see the module docstring). With
+    ``online=True`` only the ``tracks`` table is written, with the online names. Returns what it did."""
+    t0 = time.perf_counter()
+    out_dir = Path(out_dir)
+    recover(out_dir)
+    summary_path = out_dir / "summary.json"
+    try:
+        summary = json.loads(summary_path.read_text())
+    except (OSError, ValueError) as exc:
+        raise BatchError(f"{summary_path}: cannot read the run's summary ({exc})") from exc
+    cameras = summary.get("cameras")
+    if not isinstance(cameras, dict):
+        raise BatchError(f"{summary_path}: no 'cameras' entry; not a jaxface run folder")
+    db = open_store(out_dir, write=True)
+    try:
+        meta = store_meta(db)
+        if gallery is not None:
+            gallery.check_compatible(json.loads(meta["recognizer_identity"]))
+        if threshold is None:
+            threshold = gallery.threshold if gallery is not None else float(meta["threshold"])
+        if group_threshold is None:
+            group_threshold = float(meta["group_threshold"])
+        evidence = load_evidence(db)
+        csv_tracks = read_csv_tracks(out_dir, cameras)
+        order = list(cameras)
+        decisions = decide(
+            evidence, csv_tracks, gallery, threshold, group_threshold, order, weighted
+        )
+        if online:
+            for d in decisions.values():
+                d.identity, d.similarity = d.online_identity, d.online_similarity
+        batch_id = uuid.uuid4().hex
+        files = []
+        pending = out_dir / PENDING_DIR
+        if not online:
+            pending.mkdir()
+            from jaxface.runner import SummaryBuilder
+
+            builder = SummaryBuilder()
+            for cam, info in cameras.items():
+                src = out_dir / info["csv"]
+                lines = []
+                with open(src, encoding="utf-8") as f:
+                    for number, line in enumerate(f, 1):
+                        fields = _parse(line, src, number)
+                        d = decisions[(cam, int(fields[1]))]
+                        fields[10] = d.identity.replace(",", "_")
+                        fields[11] = f"{d.similarity:.4f}"
+                        lines.append(",".join(fields) + "\n")
+                        builder.add(
+                            cam,
+                            info.get("fps") or 25.0,
+                            _Row(int(fields[0]), int(fields[1]), d.identity),
+                        )
+                _fsync_write(pending / info["csv"], "".join(lines))
+                files.append(info["csv"])
+            people = builder.to_json({c: i.get("fps") or 25.0 for c, i in cameras.items()})
+            summary["identities"] = {
+                k: v for k, v in people.items() if not k.startswith(GROUP_PREFIX)
+            }
+            summary["groups"] = {
+                k: v
+                for k, v in sorted(
+                    people.items(),
+                    key=lambda kv: (
+                        int(kv[0][len(GROUP_PREFIX) :]) if kv[0].startswith(GROUP_PREFIX) else 0
+                    ),
+                )
+                if k.startswith(GROUP_PREFIX)
+            }
+        info = {
+            "names": "online" if online else "final",
+            "id": batch_id,
+            "gallery": None if gallery is None else str(Path(gallery.path).resolve()),
+            "threshold": threshold,
+            "group_threshold": group_threshold,
+            "quality_weighted": weighted,
+            "clustering": "scipy.cluster.hierarchy average linkage, cosine distance, cannot-link by co-occurrence",
+            "tracks": len(decisions),
+            "named_tracks": sum(
+                1
+                for d in decisions.values()
+                if d.identity not in ("", UNKNOWN) and not d.identity.startswith(GROUP_PREFIX)
+            ),
+            "groups": len(
+                {d.identity for d in decisions.values() if d.identity.startswith(GROUP_PREFIX)}
+            ),
+            "recognitions": sum(len(e.steps) for e in evidence.values()),
+            "elapsed_s": round(time.perf_counter() - t0, 3),
+        }
+        if not online:
+            summary.setdefault("run", {})["batch"] = info
+            _fsync_write(pending / "summary.json", json.dumps(summary, indent=2, default=str))
+            files.append("summary.json")
+            _fsync_write(pending / "batch.json", json.dumps({"id": batch_id, "files": files}))
+        thumbs = list(
+            db.execute(
+                "SELECT rowid, camera, track_id FROM thumbnails ORDER BY camera, track_id, quality DESC, step"
+            )
+        )
+        with db:  # the commit point
+            db.execute("DELETE FROM tracks")
+            db.executemany(
+                "INSERT INTO tracks VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+                [
+                    (
+                        cam,
+                        tid,
+                        csv_tracks.first[(cam, tid)],
+                        csv_tracks.last[(cam, tid)],
+                        csv_tracks.rows[(cam, tid)],
+                        d.online_identity,
+                        d.identity,
+                        d.similarity,
+                        len(evidence[(cam, tid)].steps) if (cam, tid) in evidence else 0,
+                        max(evidence[(cam, tid)].quality) if (cam, tid) in evidence else None,
+                    )
+                    for (cam, tid), d in decisions.items()
+                ],
+            )
+            ranks, drop, seen = [], [], defaultdict(int)
+            for rowid, cam, tid in thumbs:
+                r = seen[(cam, tid)]
+                seen[(cam, tid)] += 1
+                if r < THUMBNAILS_PER_TRACK and (cam, tid) in decisions:
+                    ranks.append((r, rowid))
+                else:
+                    drop.append((rowid,))
+            db.executemany("UPDATE thumbnails SET rank = ? WHERE rowid = ?", ranks)
+            db.executemany("DELETE FROM thumbnails WHERE rowid = ?", drop)
+            db.executemany(
+                "INSERT OR REPLACE INTO meta(key, value) VALUES (?, ?)",
+                [("batch_id", batch_id), ("batch", json.dumps(info))],
+            )
+    finally:
+        db.close()
+    if not online:
+        recover(out_dir)  # moves the committed files into place
+    _write_report(out_dir)
+    return info
+
+
+def _write_report(out_dir: Path) -> None:
+    try:
+        from jaxface.report import (
+            write_report,
+        )  # another module's (the report page); optional until it lands
+    except ImportError:
+        return
+    try:
+        write_report(out_dir)
+    except Exception as exc:  # the report is a view; a failure there must not undo the names
+        print(f"warning: writing the report page failed: {exc}")
+
+
+# ---- relabel and enrol from a run ------------------------------------------------------------------------------
+def _check_run(out_dir: Path) -> dict:
+    path = out_dir / "summary.json"
+    if not out_dir.is_dir():
+        raise BatchError(f"{out_dir} is not a run folder (no such folder)")
+    try:
+        summary = json.loads(path.read_text())
+    except OSError as exc:
+        raise BatchError(
+            f"{out_dir} is not a run folder: no readable summary.json ({exc.strerror})"
+        ) from exc
+    except ValueError as exc:
+        raise BatchError(f"{path} is not valid JSON ({exc})") from exc
+    if summary.get("status") != "complete":
+        raise BatchError(
+            f"{out_dir}: the run's status is {summary.get('status')!r}, not 'complete'; finish it with "
+            "`jaxface track ... --resume` first"
+        )
+    return summary
+
+
+def store_identity(out_dir: str | Path) -> dict:
+    db = open_store(out_dir)
+    try:
+        return json.loads(store_meta(db)["recognizer_identity"])
+    finally:
+        db.close()
+
+
+def relabel(
+    out_dir: str | Path,
+    gallery: str | Path | None = None,
+    threshold: float | None = None,
+    no_gallery: bool = False,
+    group_threshold: float | None = None,
+) -> dict:
+    """Re-match a finished run's stored embeddings against ``gallery`` (default: the run's own gallery), regroup and
+    rewrite its outputs; what a fresh run with that gallery would write, without decoding a frame."""
+    from jaxface.gallery import Gallery
+
+    out_dir = Path(out_dir)
+    _check_run(out_dir)
+    recover(out_dir)
+    identity = store_identity(out_dir)
+    if threshold is not None and not -1.0 <= threshold <= 1.0:
+        raise BatchError(f"threshold must be a cosine similarity in [-1, 1], got {threshold}")
+    if group_threshold is not None and not -1.0 <= group_threshold <= 1.0:
+        raise BatchError(
+            f"group threshold must be a cosine similarity in [-1, 1], got {group_threshold}"
+        )
+    g = None
+    if not no_gallery:
+        if gallery is None:
+            db = open_store(out_dir)
+            gallery = store_meta(db).get("gallery") or None
+            db.close()
+        if gallery is not None:
+            g = Gallery.open(gallery, identity)
+    try:
+        return finalize(out_dir, g, threshold, group_threshold=group_threshold)
+    finally:
+        if g is not None:
+            g.close()
+
+
+def enroll_from_run(
+    out_dir: str | Path, group: str, name: str, gallery: str | Path, faces: int = 5
+) -> dict:
+    """Add the best ``faces`` recognitions (by face quality) of the tracks labelled ``group`` in a finished run to
+    ``gallery`` as ``name`` (the gallery is created for the run's recogniser when missing). Returns
+    {'added', 'already_enrolled', 'tracks'}. Run ``jaxface relabel OUTDIR --gallery FILE`` afterwards."""
+    from jaxface.gallery import Gallery
+
+    out_dir = Path(out_dir)
+    _check_run(out_dir)
+    recover(out_dir)
+    identity = store_identity(out_dir)
+    if Path(gallery).exists():  # another recogniser's gallery is refused before anything else
+        Gallery.open(gallery, identity).close()
+    db = open_store(out_dir)
+    try:
+        tracks = list(
+            db.execute("SELECT camera, track_id FROM tracks WHERE identity = ?", (group,))
+        )
+        if not tracks:
+            labels = sorted(
+                (r[0] for r in db.execute("SELECT DISTINCT identity FROM tracks")),
+                key=lambda s: (not s.startswith(GROUP_PREFIX), len(s), s),
+            )
+            raise BatchError(
+                f"{out_dir}: no track is labelled {group!r}; labels in this run: {', '.join(labels) or 'none'}"
+            )
+        rows = []
+        for cam, tid in tracks:
+            rows += db.execute(
+                "SELECT camera, track_id, frame, quality, det_score, x1, y1, x2, y2, embedding FROM recognitions "
+                "WHERE camera = ? AND track_id = ?",
+                (cam, tid),
+            ).fetchall()
+        run_id = store_meta(db).get("started", "")
+    finally:
+        db.close()
+    rows.sort(key=lambda r: -r[3])
+    g = Gallery.open_or_create(gallery, identity)
+    added = 0
+    try:
+        for cam, tid, frame, _q, score, x1, y1, x2, y2, blob in rows[:faces]:
+            source = f"{out_dir.resolve()}/{cam}.csv#track={tid}&frame={frame}"
+            added += g.add_photo(
+                name,
+                np.frombuffer(blob, "<f4"),
+                source,
+                sha256=f"run:{run_id}:{cam}:{tid}:{frame}",
+                box=(x1, y1, x2, y2),
+                det_score=score,
+            )
+    finally:
+        g.close()
+    return {
+        "added": added,
+        "already_enrolled": min(faces, len(rows)) - added,
+        "tracks": len(tracks),
+    }

@@ -1,0 +1,356 @@
+"""The track store: ``OUTDIR/tracks.db``, one SQLite file written by the job next to its CSVs (schema in
+docs/batch.md).
+
+During the job every recognition the job makes (a track's birth, then every ``recognize_every`` frames) is appended
+to ``recognitions`` with its step, embedding, detection score, box, landmarks and face quality, and a face crop is
+JPEG-encoded whenever it is among the best few of its track so far (``thumbnails``, unranked until the end). The
+rows are committed at each checkpoint of the job; ``--resume`` deletes every row whose step is at or after the
+checkpoint's step, so a resumed run holds exactly the rows of an uninterrupted one. At the end of a complete job
+:func:`jaxface.batch.finalize` decides the final names from the whole tracks, groups the unnamed tracks and fills
+``tracks``.
+
+:class:`StoreSink` wraps the job's output sink (``jaxface.runner.DirectorySink``): same interface (begin / write /
+error / checkpoint / finish), every call passed on, the store written beside it.
+"""
+
+import json
+import sqlite3
+import sys
+from pathlib import Path
+
+import numpy as np
+
+STORE_FILE = "tracks.db"
+SCHEMA_VERSION = "1"
+THUMBNAILS_PER_TRACK = 3
+THUMBNAIL_SIZE = 112  # px, square
+
+_SCHEMA = """
+CREATE TABLE IF NOT EXISTS meta (key TEXT PRIMARY KEY, value TEXT);
+CREATE TABLE IF NOT EXISTS cameras (
+    camera TEXT PRIMARY KEY, camera_index INTEGER, path TEXT, fps REAL, width INTEGER, height INTEGER,
+    scale_x REAL, scale_y REAL
+);
+CREATE TABLE IF NOT EXISTS recognitions (
+    camera TEXT NOT NULL, track_id INTEGER NOT NULL, step INTEGER NOT NULL, frame INTEGER NOT NULL,
+    det_score REAL, x1 REAL, y1 REAL, x2 REAL, y2 REAL, face_px REAL, landmarks BLOB, frontal REAL,
+    quality REAL, embedding BLOB NOT NULL
+);
+CREATE INDEX IF NOT EXISTS recognitions_track ON recognitions (camera, track_id, step);
+CREATE TABLE IF NOT EXISTS thumbnails (
+    camera TEXT NOT NULL, track_id INTEGER NOT NULL, rank INTEGER NOT NULL, frame INTEGER NOT NULL,
+    quality REAL NOT NULL, jpeg BLOB NOT NULL, step INTEGER NOT NULL
+);
+CREATE TABLE IF NOT EXISTS tracks (
+    camera TEXT, track_id INTEGER, first_frame INTEGER, last_frame INTEGER, num_rows INTEGER,
+    online_identity TEXT, identity TEXT, similarity REAL, num_recognitions INTEGER, best_quality REAL,
+    PRIMARY KEY (camera, track_id)
+);
+"""
+
+
+class StoreError(ValueError):
+    """A track store is missing, from another version or unusable."""
+
+
+# ---- face quality (pure numpy) -----------------------------------------------------------------------------------
+def frontalness(landmarks5) -> np.ndarray:
+    """How frontal each face is, from its five points (eyes, nose, mouth corners): 1 when the nose lies on the
+    perpendicular bisector of the eyes, falling linearly to 0 when it reaches an eye (a profile). Roll-invariant.
+
+    landmarks5: (..., 5, 2) -> (...,) in [0, 1].
+    """
+    lm = np.asarray(landmarks5, np.float64)
+    left, right, nose = lm[..., 0, :], lm[..., 1, :], lm[..., 2, :]
+    axis = right - left
+    dist = np.linalg.norm(axis, axis=-1)
+    unit = axis / np.maximum(dist, 1e-9)[..., None]
+    offset = np.sum((nose - (left + right) / 2) * unit, axis=-1) / np.maximum(dist / 2, 1e-9)
+    return np.clip(1.0 - np.abs(offset), 0.0, 1.0)
+
+
+def size_term(face_px) -> np.ndarray:
+    """0 for faces of 12 px or less (side of the box, in the pixels the recogniser saw), 1 from 64 px up, linear
+    between: MobileFaceNet works on 112 px crops, and faces under about 20 px are rarely recognised."""
+    return np.clip((np.asarray(face_px, np.float64) - 12.0) / (64.0 - 12.0), 0.0, 1.0)
+
+
+def face_quality(det_score, face_px, landmarks5) -> np.ndarray:
+    """Quality of a face for recognition in [0, 1]: detection score x size term x frontalness."""
+    return (
+        np.clip(np.asarray(det_score, np.float64), 0, 1)
+        * size_term(face_px)
+        * frontalness(landmarks5)
+    )
+
+
+def thumbnail_jpeg(frame, box_xyxy, size: int = THUMBNAIL_SIZE) -> bytes:
+    """A square crop around the box (1.4 x its larger side, black outside the frame), resized to size x size."""
+    import cv2
+
+    x1, y1, x2, y2 = (float(v) for v in box_xyxy)
+    side = max(x2 - x1, y2 - y1, 1.0) * 1.4
+    cx, cy = (x1 + x2) / 2, (y1 + y2) / 2
+    s = size / side
+    matrix = np.array([[s, 0, size / 2 - s * cx], [0, s, size / 2 - s * cy]], np.float64)
+    crop = cv2.warpAffine(
+        np.ascontiguousarray(frame), matrix, (size, size), flags=cv2.INTER_AREA, borderValue=0
+    )
+    ok, data = cv2.imencode(".jpg", crop, [cv2.IMWRITE_JPEG_QUALITY, 90])
+    if not ok:
+        raise ValueError("JPEG encoding of a thumbnail failed")
+    return data.tobytes()
+
+
+# ---- opening ---------------------------------------------------------------------------------------------------
+def connect(path: Path) -> sqlite3.Connection:
+    db = sqlite3.connect(str(path))
+    db.execute("PRAGMA journal_mode=DELETE")
+    return db
+
+
+def create_store(path: Path, meta: dict) -> sqlite3.Connection:
+    """A new, empty store at ``path`` (an older file there is replaced) with these ``meta`` rows."""
+    for suffix in ("", "-journal", "-wal", "-shm"):
+        Path(f"{path}{suffix}").unlink(missing_ok=True)
+    db = connect(path)
+    with db:
+        db.executescript(_SCHEMA)
+        db.executemany("INSERT OR REPLACE INTO meta(key, value) VALUES (?, ?)", meta.items())
+    return db
+
+
+def open_store(out_dir: str | Path, write: bool = False) -> sqlite3.Connection:
+    """The store of a finished run folder, checked: StoreError naming the folder and the problem otherwise."""
+    path = Path(out_dir) / STORE_FILE
+    if not Path(out_dir).is_dir():
+        raise StoreError(f"{out_dir} is not a run folder (no such folder)")
+    if not path.is_file():
+        raise StoreError(
+            f"{out_dir} has no {STORE_FILE}: it was written by a jaxface older than the track store or with "
+            "--no-store; run `jaxface track` again to make one"
+        )
+    try:
+        db = sqlite3.connect(f"file:{path}?mode={'rw' if write else 'ro'}", uri=True)
+        tables = {r[0] for r in db.execute("SELECT name FROM sqlite_master WHERE type = 'table'")}
+    except sqlite3.DatabaseError as exc:
+        raise StoreError(f"{path} is not a jaxface track store ({exc})") from exc
+    if not {"meta", "recognitions", "tracks", "thumbnails"} <= tables:
+        db.close()
+        raise StoreError(
+            f"{path} is not a jaxface track store: expected tables meta, recognitions, tracks, thumbnails; "
+            f"found {sorted(tables) or 'none'}"
+        )
+    meta = dict(db.execute("SELECT key, value FROM meta"))
+    if meta.get("schema_version") != SCHEMA_VERSION:
+        db.close()
+        raise StoreError(
+            f"{path}: track store schema version {meta.get('schema_version')!r}, this jaxface reads "
+            f"{SCHEMA_VERSION!r}; run `jaxface track` again"
+        )
+    return db
+
+
+def store_meta(db: sqlite3.Connection) -> dict:
+    return dict(db.execute("SELECT key, value FROM meta"))
+
+
+# ---- the sink ------------------------------------------------------------------------------------------------
+class StoreSink:
+    """Wraps the job's DirectorySink: passes every call on, writes ``tracks.db`` beside it and runs the batch pass
+    (:func:`jaxface.batch.finalize`) when the job completes. ``online=True`` keeps the online names in the CSVs and
+    the summary (the store is still written, so ``jaxface relabel`` can name the run later)."""
+
+    def __init__(self, inner, pipe, online: bool = False):
+        self.inner = inner
+        self.pipe = pipe
+        self.online = online
+        self.out_dir = Path(inner.out_dir)
+        self.db: sqlite3.Connection | None = None
+        self.infos = []
+        self._pending: dict[
+            int, list
+        ] = {}  # camera index -> [(track_id, step, frame, quality, box)]
+        self._best: dict[
+            tuple[str, int], list[float]
+        ] = {}  # (camera, track) -> best qualities so far
+        self.enabled = True
+
+    def __getattr__(self, name):  # checkpoint_every, errors, summary, ... of the wrapped sink
+        return getattr(self.inner, name)
+
+    @property
+    def path(self) -> Path:
+        return self.out_dir / STORE_FILE
+
+    # -- the sink interface --
+    def begin(self, infos, meta, resume: bool):
+        restored = self.inner.begin(infos, meta, resume)
+        self.infos = infos
+        self.names = [i.name for i in infos]
+        cfg = self.pipe.config
+        self.scale_back = []
+        for i in infos:
+            h, w = max(1, round(i.height * cfg.scale)), max(1, round(i.width * cfg.scale))
+            self.scale_back.append((i.width / w, i.height / h))
+        if restored is not None and self.path.is_file():
+            try:
+                self.db = open_store(self.out_dir, write=True)
+            except StoreError as exc:
+                print(f"warning: {exc}; final names are skipped for this run", file=sys.stderr)
+                self.enabled = False
+                return restored
+            step = int(restored[0]["step"])
+            with self.db:
+                self.db.execute("DELETE FROM recognitions WHERE step >= ?", (step,))
+                self.db.execute("DELETE FROM thumbnails WHERE step >= ?", (step,))
+                self.db.execute("DELETE FROM tracks")
+            for cam, tid, q in self.db.execute("SELECT camera, track_id, quality FROM thumbnails"):
+                self._best.setdefault((cam, tid), []).append(q)
+            for v in self._best.values():
+                v.sort(reverse=True)
+        elif restored is not None:
+            print(
+                f"warning: {self.out_dir} has no {STORE_FILE} from before the checkpoint (an older jaxface?); "
+                "the rest of this run keeps online names",
+                file=sys.stderr,
+            )
+            self.enabled = False
+            return restored
+        else:
+            self.db = create_store(self.path, self._meta(meta))
+        with self.db:
+            self.db.executemany(
+                "INSERT OR REPLACE INTO cameras VALUES (?, ?, ?, ?, ?, ?, ?, ?)",
+                [
+                    (i.name, c, i.path, i.fps, i.width, i.height, *self.scale_back[c])
+                    for c, i in enumerate(infos)
+                ],
+            )
+        self.pipe.on_recognition = self.add_recognitions
+        return restored
+
+    def _meta(self, meta: dict) -> dict:
+        from jaxface import __version__
+        from jaxface.batch import default_group_threshold
+
+        rec = self.pipe.recognizer.identity
+        gallery = self.pipe.gallery
+        return {
+            "schema_version": SCHEMA_VERSION,
+            "jaxface_version": __version__,
+            "recognizer": rec["recognizer"],
+            "recognizer_identity": json.dumps(rec),
+            "embedding_size": str(rec["embedding_size"]),
+            "gallery": "" if gallery is None else str(Path(gallery.path).resolve()),
+            "threshold": repr(float(self.pipe.threshold)),
+            "group_threshold": repr(default_group_threshold(rec["variant"])),
+            "config": json.dumps(meta.get("config", {}), default=str),
+            "started": str(meta.get("started", "")),
+        }
+
+    def add_recognitions(self, step, keys, embeddings, detections) -> None:
+        """The pipeline's hook: ``keys`` [(camera index, track id, detection index)], ``embeddings`` (N, D),
+        ``detections`` the step's host detections (processed pixels)."""
+        if self.db is None:
+            return
+        rows = []
+        for (c, tid, d), emb in zip(keys, embeddings):
+            box = np.asarray(detections.boxes[c, d], np.float64)
+            lmk = np.asarray(detections.landmarks[c, d], np.float64)
+            score = float(detections.scores[c, d])
+            face_px = float(np.sqrt(max(box[2] - box[0], 0) * max(box[3] - box[1], 0)))
+            frontal = float(frontalness(lmk))
+            quality = float(face_quality(score, face_px, lmk))
+            sx, sy = self.scale_back[c]
+            s = np.array([sx, sy, sx, sy])
+            in_box = box * s
+            in_lmk = (lmk * np.array([sx, sy])).astype("<f4")
+            frame = step + 1
+            rows.append(
+                (
+                    self.names[c],
+                    int(tid),
+                    int(step),
+                    frame,
+                    score,
+                    *(float(v) for v in in_box),
+                    face_px,
+                    in_lmk.tobytes(),
+                    frontal,
+                    quality,
+                    np.asarray(emb, "<f4").tobytes(),
+                )
+            )
+            best = self._best.setdefault((self.names[c], int(tid)), [])
+            if len(best) < THUMBNAILS_PER_TRACK or quality > best[-1]:
+                best.append(quality)
+                best.sort(reverse=True)
+                del best[THUMBNAILS_PER_TRACK:]
+                self._pending.setdefault(c, []).append((int(tid), int(step), frame, quality, box))
+        self.db.executemany(
+            "INSERT INTO recognitions VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)", rows
+        )
+
+    def write(self, c: int, rows, frame=None, scale: float = 1.0):
+        self.inner.write(c, rows, frame, scale)
+        pending = self._pending.pop(c, None)
+        if pending and frame is not None and self.db is not None:
+            self.db.executemany(
+                "INSERT INTO thumbnails VALUES (?, ?, -1, ?, ?, ?, ?)",
+                [
+                    (self.names[c], tid, fr, q, thumbnail_jpeg(frame, box), step)
+                    for tid, step, fr, q, box in pending
+                ],
+            )
+
+    def error(self, camera: str, message: str, fatal: bool):
+        self.inner.error(camera, message, fatal)
+
+    def checkpoint(self, step: int, state, identities):
+        if self.db is not None:
+            self.db.commit()  # rows of steps < step; a resume deletes anything later
+        self.inner.checkpoint(step, state, identities)
+
+    def finish(self, status: str, report: dict):
+        self.pipe.on_recognition = None
+        self.inner.finish(status, report)
+        if self.db is None:
+            return
+        try:
+            self.db.commit()
+        except sqlite3.Error as exc:
+            self._batch_failed(report, f"writing {self.path} failed: {exc}", status)
+            return
+        self.db.close()
+        self.db = None
+        if status != "complete" or not self.enabled:
+            return
+        from jaxface.batch import BatchError, finalize
+
+        try:
+            result = finalize(
+                self.out_dir,
+                gallery=self.pipe.gallery,
+                threshold=self.pipe.threshold,
+                online=self.online,
+            )
+            report["batch"] = result
+        except (BatchError, StoreError, OSError, sqlite3.Error) as exc:
+            self._batch_failed(
+                report, f"the batch pass (final names, groups) failed: {exc}", status
+            )
+
+    def _batch_failed(self, report, message, status):
+        print(f"error: {message}; the outputs keep the online names", file=sys.stderr)
+        self.inner.errors.append({"camera": "*", "error": message, "fatal": False})
+        report["errors"] = report.get("errors", 0) + 1
+        try:
+            self.inner._write_summary(status, report)
+        except OSError:
+            pass
+
+
+def attach_store(pipe, sink, online: bool = False) -> StoreSink:
+    """The job's DirectorySink with a track store beside it (what ``run_to_directory`` uses by default)."""
+    return StoreSink(sink, pipe, online=online)
