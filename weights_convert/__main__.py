@@ -5,8 +5,13 @@ import importlib
 import sys
 from pathlib import Path
 
-from jaxface.weights import WeightsError, save_model
-from weights_convert.common import ConversionError, sha256_of
+from jaxface.weights import WeightsError, check_name, save_model
+from weights_convert.common import (
+    ConversionError,
+    check_checkpoint_values,
+    check_converted_values,
+    sha256_of,
+)
 from weights_convert.torch_reader import CheckpointError, load_checkpoint
 
 # kind -> module with KIND, matches(obj) -> bool, default_name(obj) -> str, convert(obj, source) -> (params, config, meta)
@@ -36,14 +41,42 @@ def available_kinds() -> list[str]:
 def convert_file(
     kind: str, checkpoint: Path, weights_dir: Path, name: str | None = None, obj=None
 ) -> Path:
+    """Convert one checkpoint into ``weights_dir/name`` (default: the converter's name for it).
+
+    The name is checked before anything is read (a plain folder name, never a path); non-finite checkpoint values
+    and implausible converted values are refused before anything is written; the model folder is replaced
+    atomically (``jaxface.weights.save_model``).
+    """
     module = converter(kind)
+    if name is not None:
+        check_name(name)
     obj = load_checkpoint(checkpoint) if obj is None else obj
+    check_checkpoint_values(obj, str(checkpoint))
     params, config, meta = module.convert(obj, str(checkpoint))
+    check_converted_values(params, str(checkpoint), kind)
     meta = {"source_checkpoint": checkpoint.name, "source_sha256": sha256_of(checkpoint), **meta}
     from jaxface import __version__
 
     meta["converted_by"] = f"jaxface {__version__}"
     return save_model(weights_dir, name or module.default_name(obj), kind, params, config, meta)
+
+
+def name_from_file(path: Path) -> str:
+    """A valid model name from a checkpoint's file name: its stem before the first '.', other characters as '_'."""
+    stem = path.name.split(".")[0] or path.name.lstrip(".").split(".")[0]
+    cleaned = "".join(c if c.isascii() and (c.isalnum() or c in "_-") else "_" for c in stem)
+    cleaned = cleaned.lstrip("_-")[:56]
+    return cleaned or "model"
+
+
+def pick_name(wanted: str, path: Path, taken: dict[str, Path]) -> str:
+    """The converter's name unless an earlier checkpoint of this run took it; then the file's name; then that with
+    a counter. Two checkpoints of one run never write the same model folder."""
+    if wanted not in taken:
+        return wanted
+    base = name_from_file(path)
+    candidates = [base] + [f"{base}-{i}" for i in range(2, 1000)]
+    return next(c for c in candidates if c not in taken)
 
 
 def convert_folder(folder: Path, weights_dir: Path, out=None) -> int:
@@ -57,7 +90,12 @@ def convert_folder(folder: Path, weights_dir: Path, out=None) -> int:
             file=sys.stderr,
         )
         return 2
-    taken: set[str] = set()
+    if weights_dir.exists() and not weights_dir.is_dir():
+        print(
+            f"error: weights directory {weights_dir} is a file, expected a folder", file=sys.stderr
+        )
+        return 2
+    taken: dict[str, Path] = {}
     failures = 0
     for path in files:
         try:
@@ -70,15 +108,23 @@ def convert_folder(folder: Path, weights_dir: Path, out=None) -> int:
                 )
                 continue
             kind = kinds[0]
-            name = converter(kind).default_name(obj)
-            if name in taken:
-                name = path.name.split(".")[0]
+            wanted = converter(kind).default_name(obj)
+            name = pick_name(wanted, path, taken)
+            taken[name] = path
+            if name != wanted:
+                print(
+                    f"note: {path.name}: name {wanted!r} is taken by {taken[wanted].name} in this run; "
+                    f"writing {name!r}",
+                    file=out,
+                )
             target = convert_file(kind, path, weights_dir, name, obj)
-            taken.add(name)
             print(f"converted {path.name} -> {target} ({kind})", file=out)
         except (CheckpointError, ConversionError, WeightsError, OSError) as exc:
             failures += 1
             print(f"error: {path}: {exc}", file=sys.stderr)
+        except Exception as exc:  # one bad file never stops the others
+            failures += 1
+            print(f"error: {path}: cannot convert ({type(exc).__name__}: {exc})", file=sys.stderr)
     return 1 if failures else 0
 
 
@@ -116,12 +162,33 @@ def main(argv: list[str] | None = None) -> int:
 
         return convert_folder(args.folder, args.weights_dir or default_weights_dir())
     try:
+        if args.name is not None:
+            check_name(args.name)
+    except WeightsError as exc:
+        print(f"error: --name: {exc}", file=sys.stderr)
+        return 2
+    if args.weights_dir.exists() and not args.weights_dir.is_dir():
+        print(
+            f"error: weights directory {args.weights_dir} is a file, expected a folder",
+            file=sys.stderr,
+        )
+        return 2
+    if not args.checkpoint.is_file():
+        print(f"error: {args.checkpoint}: no such checkpoint file", file=sys.stderr)
+        return 2
+    try:
         target = convert_file(args.kind, args.checkpoint, args.weights_dir, args.name)
     except FileNotFoundError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     except (CheckpointError, ConversionError, WeightsError, OSError) as exc:
         print(f"error: {args.checkpoint}: {exc}", file=sys.stderr)
+        return 1
+    except Exception as exc:  # a damaged checkpoint must end in a message, not a traceback
+        print(
+            f"error: {args.checkpoint}: cannot convert ({type(exc).__name__}: {exc})",
+            file=sys.stderr,
+        )
         return 1
     print(f"converted {args.checkpoint} -> {target}")
     return 0

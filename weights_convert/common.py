@@ -6,7 +6,7 @@ from pathlib import Path
 import jax
 import numpy as np
 
-from jaxface.weights import flatten_params
+from jaxface.weights import MAX_ABS_VALUE, flatten_params, value_problems
 
 BN_EPS = 1e-5  # torch nn.BatchNorm default
 
@@ -126,3 +126,42 @@ def sha256_of(path: str | Path) -> str:
 
 def to_float32(tree):
     return jax.tree_util.tree_map(lambda a: np.asarray(a, np.float32), tree)
+
+
+def _arrays(obj, prefix: str = "", depth: int = 0):
+    """(dotted key, array) of every float array in a checkpoint object (dicts, lists, tuples; depth-limited)."""
+    if depth > 8:
+        return
+    if isinstance(obj, np.ndarray):
+        if obj.dtype.kind in "fc":
+            yield prefix or "<root>", obj
+    elif isinstance(obj, dict):
+        for k, v in obj.items():
+            yield from _arrays(v, f"{prefix}.{k}" if prefix else str(k), depth + 1)
+    elif isinstance(obj, (list, tuple)):
+        for i, v in enumerate(obj):
+            yield from _arrays(v, f"{prefix}.{i}" if prefix else str(i), depth + 1)
+
+
+def check_checkpoint_values(obj, source: str) -> None:
+    """Raise one ConversionError naming every checkpoint tensor that holds NaN or inf (before any conversion)."""
+    bad = []
+    for key, a in _arrays(obj):
+        finite = np.isfinite(a)
+        if not finite.all():
+            bad.append(f"  ! {key}: {int((~finite).sum())} of {a.size} values are NaN or inf")
+    if bad:
+        raise ConversionError(
+            f"{source} holds non-finite values in {len(bad)} tensor(s):\n" + "\n".join(bad[:20])
+        )
+
+
+def check_converted_values(params: dict, source: str, arch: str) -> None:
+    """Converted (BatchNorm-folded) values must be finite and within ``jaxface.weights.MAX_ABS_VALUE`` (1e4; the
+    genuine models stay below 64): anything beyond is a corrupt or hostile checkpoint, refused before writing."""
+    problems = value_problems(flatten_params(params))
+    if problems:
+        raise ConversionError(
+            f"{source}: the converted {arch} has implausible values (bound |value| <= {MAX_ABS_VALUE:g}) in "
+            f"{len(problems)} parameter(s):\n" + "\n".join(f"  ! {p}" for p in problems[:20])
+        )

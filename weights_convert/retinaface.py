@@ -9,7 +9,15 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxface.models.retinaface import RetinaFace, RetinaFaceConfig
-from weights_convert.common import StateDictReader, check_tree, conv_kernel, fold_bn, to_float32
+from weights_convert.common import (
+    ConversionError,
+    StateDictReader,
+    check_converted_values,
+    check_tree,
+    conv_kernel,
+    fold_bn,
+    to_float32,
+)
 from weights_convert.torch_reader import extract_state_dict, is_tensor_dict
 
 KIND = "retinaface"
@@ -53,11 +61,8 @@ def convert_state_dict(state: dict, source: str, config: RetinaFaceConfig) -> di
         for i, (out_ch, _stride) in enumerate(blocks):
             idx = i + offset
             p = f"body.{name}.{idx}"
-            in_ch = (
-                state.get(f"{p}.0.weight", np.zeros((0,))).shape[0]
-                if reader.has(f"{p}.0.weight")
-                else 0
-            )
+            dw_shape = np.shape(state[f"{p}.0.weight"]) if reader.has(f"{p}.0.weight") else ()
+            in_ch = int(dw_shape[0]) if len(dw_shape) == 4 else 0
             dw_k, dw_b = fold_bn(reader, f"{p}.0.weight", f"{p}.1", in_ch)
             pw_k, pw_b = fold_bn(reader, f"{p}.3.weight", f"{p}.4", out_ch)
             stages[name][str(idx)] = {
@@ -98,12 +103,17 @@ def convert_state_dict(state: dict, source: str, config: RetinaFaceConfig) -> di
 
 def convert(obj, source: str):
     if not is_tensor_dict(obj) and not isinstance(obj, dict):
-        raise ValueError(f"{source}: expected a state dict")
+        raise ConversionError(f"{source}: expected a state dict, got {type(obj).__name__}")
     config = RetinaFaceConfig.mobilenet025()
-    params = convert_state_dict(extract_state_dict(obj), source, config)
+    try:
+        state = extract_state_dict(obj)
+    except ValueError as exc:
+        raise ConversionError(f"{source}: not a RetinaFace state dict ({exc})") from exc
+    params = convert_state_dict(state, source, config)
+    check_converted_values(params, source, "RetinaFace")
     # prove the converted params run: a forward pass on a fixed input gives finite outputs
     forward = jax.jit(lambda p, x: RetinaFace(config).apply({"params": p}, x)[0])
     heads = forward(params, jnp.zeros((1, 64, 64, 3), jnp.float32))
     if not all(bool(jnp.isfinite(v).all()) for v in heads.values()):
-        raise ValueError(f"{source}: converted RetinaFace produces non-finite outputs")
+        raise ConversionError(f"{source}: converted RetinaFace produces non-finite outputs")
     return params, config.to_dict(), {"architecture": "retinaface_mnet025 (biubug6 cfg_mnet)"}
