@@ -367,7 +367,7 @@ def _open_store(path: Path, problems: list[str], notes: list[str]) -> Store | No
             f"{SUMMARY_NAME}"
         )
         return None
-    what = f"{path}: "
+    what = f"{path.name}: "
     try:
         con = sqlite3.connect(f"{path.resolve().as_uri()}?mode=ro", uri=True)
         tables = {
@@ -531,6 +531,7 @@ details table th { white-space: normal; }
 .stats b { font-variant-numeric: tabular-nums; }
 .thumbs { display: flex; flex-wrap: wrap; gap: 6px; margin: 0.5em 0; }
 .thumbs figure { margin: 0; font-size: 0.72em; color: #555; text-align: center; width: 96px; }
+.thumbs figcaption { overflow: hidden; text-overflow: ellipsis; white-space: nowrap; }
 .thumbs img { width: 96px; height: 96px; object-fit: cover; display: block; border: 1px solid #999;
   background: #eee; }
 .none { color: #777; font-style: italic; font-size: 0.9em; }
@@ -589,6 +590,13 @@ def _timeline(e: Entry, cameras: list[str], axis_s: float) -> str:
     return f'<div class="tl">{"".join(lanes)}{_axis(axis_s)}</div>'
 
 
+def _axis_label(t: float, axis_s: float) -> str:
+    """Seconds on an axis under a minute, min:ss under an hour, h:mm:ss beyond."""
+    if axis_s < 60:
+        return f"{t:.1f}".rstrip("0").rstrip(".") + " s"
+    return _clock(t, axis_s >= 3600)
+
+
 def _axis(axis_s: float) -> str:
     step = _tick_step(axis_s)
     hours = axis_s >= 3600
@@ -603,9 +611,10 @@ def _axis(axis_s: float) -> str:
         if t > 0 and axis_s - t < 0.06 * axis_s:
             # a tick close to the end would collide with the end label
             continue
-        parts.append(f'<span{cls} style="left:{100.0 * t / axis_s:.3f}%">{_clock(t, hours)}</span>')
-    parts.append(f'<span class="last" style="left:100%">{_clock(axis_s, hours)}</span>')
-    unit = "h:mm:ss" if hours else "min:s"
+        label = _axis_label(t, axis_s)
+        parts.append(f'<span{cls} style="left:{100.0 * t / axis_s:.3f}%">{label}</span>')
+    parts.append(f'<span class="last" style="left:100%">{_axis_label(axis_s, axis_s)}</span>')
+    unit = "h:mm:ss" if hours else "min:ss" if axis_s >= 60 else "seconds"
     tip = f"time from the start of each camera ({unit})"
     return f'<div class="axis" title="{tip}">{"".join(parts)}</div>'
 
@@ -650,7 +659,7 @@ def _card(e: Entry, index: int, cameras: list[str], axis_s: float, store: Store 
         figs = []
         for t in e.thumbs:
             uri = "data:image/jpeg;base64," + base64.b64encode(t.jpeg).decode("ascii")
-            cap = f"{t.camera} #{t.track_id}"
+            cap = f"#{t.track_id} {t.camera}"  # the track first: a long camera name is cut
             tip = f"camera {t.camera}, track {t.track_id}" + (
                 f", frame {t.frame}" if t.frame is not None else ""
             )
@@ -907,8 +916,9 @@ def write_report(out_dir, *, problems: list[str] | None = None, warn=True) -> Pa
 
     Problems in the data (a malformed entry, a corrupt tracks.db, a thumbnail that is not a JPEG)
     do not stop the page: they are listed at its top, printed on stderr as warnings
-    (``warn=True``) and appended to ``problems`` when a list is given, so the caller can turn
-    them into its exit code.
+    (``warn=True``) and appended to ``problems`` when a list is given (each as
+    ``OUTDIR/<file>: <what was expected, what arrived>``), so the caller can turn them into its
+    exit code.
 
     Raises:
         ReportError: summary.json is missing or unusable, or the page could not be written (nothing
@@ -916,10 +926,12 @@ def write_report(out_dir, *, problems: list[str] | None = None, warn=True) -> Pa
     """
     out = Path(out_dir)
     report = build_report(out)
+    # each problem starts with the name of its file in OUTDIR: say which OUTDIR
+    located = [f"{out}{os.sep}{p}" for p in report.problems]
     if problems is not None:
-        problems.extend(report.problems)
+        problems.extend(located)
     if warn:
-        for p in report.problems:
+        for p in located:
             print(f"warning: report: {p}", file=sys.stderr)
     target = out / REPORT_NAME
     tmp = None

@@ -273,8 +273,27 @@ def test_timeline_bar_positions_and_axis(tmp_path):
         (50.0, 25.0, "60.0 s-90.0 s"),
         (pytest.approx(8.333, abs=0.01), pytest.approx(8.333, abs=0.01), "10.0 s-20.0 s"),
     ]
-    ticks = re.findall(r'<span(?: class="\w+")? style="left:[0-9.]+%">([0-9:]+)</span>', alice)
+    tick = r'<span(?: class="\w+")? style="left:[0-9.]+%">([0-9:. s]+)</span>'
+    ticks = re.findall(tick, alice)
     assert ticks[0] == "0:00" and ticks[-1] == "2:00" and "1:00" in ticks
+    # under a minute the axis reads seconds
+    summary["cameras"] = {"cam0": camera("/x.mp4", frames=230)}  # 9.2 s
+    summary["identities"] = {"alice": entry({"cam0": span([(1.0, 2.0)], [1])})}
+    summary["groups"] = {}
+    (tmp_path / "short").mkdir()
+    short = write_report(make_run(tmp_path / "short", summary, store=False)).read_text()
+    assert re.findall(tick, short) == [
+        "0 s",
+        "1 s",
+        "2 s",
+        "3 s",
+        "4 s",
+        "5 s",
+        "6 s",
+        "7 s",
+        "8 s",
+        "9.2 s",
+    ]
 
 
 def test_hours_of_footage_and_many_ranges_stay_bounded(tmp_path):
@@ -368,8 +387,8 @@ def test_corrupt_store_is_named_and_the_page_still_made(tmp_path, capsys):
     problems = []
     page = write_report(out, problems=problems).read_text()
     assert len(problems) == 1
-    assert "tracks.db" in problems[0] and "SQLite" in problems[0]
-    assert "tracks.db" in capsys.readouterr().err
+    assert problems[0].startswith(f"{out / 'tracks.db'}: cannot be read as a SQLite database")
+    assert f"warning: report: {out / 'tracks.db'}: cannot be read" in capsys.readouterr().err
     assert card_titles(page) == ["alice", "bob", "unknown-1", "unknown"]
 
 
