@@ -808,10 +808,12 @@ def render(
             'error(s): see <a href="#errors">errors</a>.</div>'
         )
     else:
-        banner = (
-            f'<div class="banner bad">Run status: <b>{status_text}</b>: the page shows what the '
-            "run had written when it stopped or so far.</div>"
+        why = (
+            "the run is still going: this page shows what it had written when the page was made"
+            if status == "running"
+            else "the run did not finish: this page shows what it had written when it stopped"
         )
+        banner = f'<div class="banner bad">Run status: <b>{status_text}</b>: {why}.</div>'
     people = [e for e in _ordered(entries) if e.kind == "person"]
     groups = [e for e in _ordered(entries) if e.kind == "group"]
     unknown = [e for e in entries if e.kind == "unknown"]
