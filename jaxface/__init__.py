@@ -6,6 +6,9 @@ Importing the package does no work (nothing is loaded or compiled); the names be
     pipe = FacePipeline(gallery="people.db")          # loads weights from $JAXFACE_WEIGHTS or the user cache
     pipe.run(["cam0.mp4", "cam1/"], "out/")           # the job of `jaxface track`
     rows = pipe.process([frames0, frames1])            # on (F, H, W, 3) uint8 BGR arrays
+
+The commands keep compiled programs in a persistent cache (``~/.cache/jaxface/jax``); library code
+opts in with ``jaxface.enable_compilation_cache()`` (see ``jaxface.compile_cache``).
 """
 
 __version__ = "0.1.0"
@@ -20,6 +23,8 @@ _LAZY = {
     "Recognizer": "jaxface.recognizer",
     "Gallery": "jaxface.gallery",
     "default_weights_dir": "jaxface.weights",
+    "enable_compilation_cache": "jaxface.compile_cache",
+    "disable_compilation_cache": "jaxface.compile_cache",
 }
 
 __all__ = ["__version__", *_LAZY]

@@ -15,18 +15,9 @@ Public API::
 Behaviour: ``docs/SORT_BEHAVIOUR.md`` of the shared folder; details in ``docs/tracking.md``.
 """
 
-from tracking.sort import (
-    SortConfig,
-    SortState,
-    TrackOutputs,
-    init_state,
-    predict_step,
-    run_sequence,
-    run_sequence_with_state,
-    step,
-)
-
-__all__ = [
+# The names below live in tracking.sort (which imports JAX) and are imported on first use, so that
+# ``python -m tracking --help``, argument errors and ``tracking.motio`` do not pay for importing JAX.
+_SORT_NAMES = (
     "SortConfig",
     "SortState",
     "TrackOutputs",
@@ -35,4 +26,20 @@ __all__ = [
     "run_sequence",
     "run_sequence_with_state",
     "step",
-]
+)
+
+__all__ = list(_SORT_NAMES)
+
+
+def __getattr__(name):
+    if name in _SORT_NAMES:
+        from tracking import sort
+
+        value = getattr(sort, name)
+        globals()[name] = value
+        return value
+    raise AttributeError(f"module 'tracking' has no attribute {name!r}")
+
+
+def __dir__():
+    return sorted({*globals(), *_SORT_NAMES})

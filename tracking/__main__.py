@@ -23,13 +23,16 @@ import numpy as np
 
 from tracking import motio
 
-# Detection slots per frame are rounded up to a multiple of this, so that similar inputs share a
-# compiled executable.
+# Shapes are kept in a few buckets, so that similar inputs share one compiled program (in this process
+# and, through the persistent compilation cache, across runs). Detection slots per frame are rounded
+# up to a multiple of _DETECTION_BUCKET.
 _DETECTION_BUCKET = 8
-# Frames per jitted call: inputs run in chunks of at most this many frames (bounded memory), and
-# short inputs are padded to a multiple of _FRAME_BUCKET frames, so that the chunk shape repeats.
+# Frames per jitted call: inputs run in chunks of at most _MAX_CHUNK_FRAMES frames (bounded memory);
+# shorter inputs are padded to a power of two of at least _FRAME_BUCKET frames (64, 128, 256, 512).
 _MAX_CHUNK_FRAMES = 512
 _FRAME_BUCKET = 64
+# Streams are padded (with empty streams) to 1, 2, 4, 8, then a multiple of _STREAM_BUCKET.
+_STREAM_BUCKET = 8
 
 
 def output_names(paths: Sequence[str]) -> list[str]:
@@ -122,11 +125,33 @@ def _parse_args(argv):
         default=None,
         help="also write the per-file report as JSON",
     )
+    parser.add_argument(
+        "--no-cache",
+        action="store_true",
+        help="do not use the persistent compilation cache (default: on, in $JAXFACE_CACHE or "
+        "~/.cache/jaxface/jax; JAXFACE_CACHE=off also turns it off)",
+    )
     return parser.parse_args(argv)
 
 
 def _round_up(value: int, multiple: int) -> int:
     return max(multiple, -(-value // multiple) * multiple)
+
+
+def _power_of_two_at_least(value: int) -> int:
+    return 1 << max(0, value - 1).bit_length()
+
+
+def chunk_frames(num_frames: int) -> int:
+    """Frames per jitted call for an input of ``num_frames``: 64, 128, 256 or 512."""
+    return min(max(_FRAME_BUCKET, _power_of_two_at_least(num_frames)), _MAX_CHUNK_FRAMES)
+
+
+def stream_bucket(num_streams: int) -> int:
+    """Streams per batch for ``num_streams`` inputs: 1, 2, 4, 8, then a multiple of 8."""
+    if num_streams <= _STREAM_BUCKET:
+        return _power_of_two_at_least(num_streams)
+    return _round_up(num_streams, _STREAM_BUCKET)
 
 
 def _track_batch(config, sequences, num_frames):
@@ -138,10 +163,16 @@ def _track_batch(config, sequences, num_frames):
 
     import tracking
 
-    chunk = min(_round_up(num_frames, _FRAME_BUCKET), _MAX_CHUNK_FRAMES)
+    chunk = chunk_frames(num_frames)
     num_chunks = -(-num_frames // chunk)
     boxes, scores, valid = motio.pad_sequences(sequences, config.max_detections, num_chunks * chunk)
-    state = tracking.init_state(config, len(sequences))
+    extra = stream_bucket(len(sequences)) - len(sequences)
+    if extra:  # empty streams: all detections invalid, never reported
+        boxes, scores, valid = (
+            np.pad(a, [(0, 0), (0, extra)] + [(0, 0)] * (a.ndim - 2))
+            for a in (boxes, scores, valid)
+        )
+    state = tracking.init_state(config, len(sequences) + extra)
     rows = [[] for _ in sequences]
     for index in range(num_chunks):
         frames = slice(index * chunk, (index + 1) * chunk)
@@ -178,6 +209,13 @@ def _track_batch(config, sequences, num_frames):
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Run the command; returns the exit status (0 ok, 1 a file failed, 2 usage error)."""
+    from jaxface.compile_cache import cli_warnings
+
+    with cli_warnings():
+        return _main(argv)
+
+
+def _main(argv: Sequence[str] | None) -> int:
     args = _parse_args(argv)
     try:
         import tracking
@@ -198,6 +236,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 2
 
     report = {}
+    timings = {}
+    read_start = time.perf_counter()
     sequences, good_names = [], []
     for path, name in zip(args.det_files, names, strict=True):
         try:
@@ -228,6 +268,13 @@ def main(argv: Sequence[str] | None = None) -> int:
         )
         config = tracking.SortConfig(max_detections=max_detections, **config_kwargs)
         num_frames = max(s.num_frames for s in sequences)
+        timings["read_s"] = round(time.perf_counter() - read_start, 4)
+        cache_dir = None
+        if not args.no_cache:
+            from jaxface.compile_cache import enable_compilation_cache
+
+            cache_dir = enable_compilation_cache()
+        timings["compilation_cache"] = None if cache_dir is None else str(cache_dir)
         start = time.perf_counter()
         precision = contextlib.nullcontext()
         if config.dtype == "float64":
@@ -237,11 +284,27 @@ def main(argv: Sequence[str] | None = None) -> int:
         with precision:
             results, dropped, invalid = _track_batch(config, sequences, num_frames)
         elapsed = time.perf_counter() - start
-        os.makedirs(args.out, exist_ok=True)
+        timings["track_s"] = round(elapsed, 4)
+        write_start = time.perf_counter()
+        try:
+            os.makedirs(args.out, exist_ok=True)
+        except OSError as error:
+            print(
+                f"error: --out {args.out}: cannot create the output folder "
+                f"({error.strerror or error})",
+                file=sys.stderr,
+            )
+            return 2
         for stream, ((path, name), sequence) in enumerate(zip(good_names, sequences, strict=True)):
             frames, ids, track_boxes = results[stream]
             out_path = os.path.join(args.out, name)
-            motio.write_tracks(out_path, frames, ids, track_boxes)
+            try:
+                motio.write_tracks(out_path, frames, ids, track_boxes)
+            except OSError as error:
+                message = f"{out_path}: cannot write the result ({error.strerror or error})"
+                print(f"error: {path}: {message}", file=sys.stderr)
+                report[path] = {"status": "failed", "error": message}
+                continue
             issues = sequence.issues
             entry = {
                 "status": "ok",
@@ -269,15 +332,17 @@ def main(argv: Sequence[str] | None = None) -> int:
                 f"{entry['detections']} detections, "
                 f"{entry['rows_written']} rows, {entry['tracks']} tracks"
             )
+        timings["write_s"] = round(time.perf_counter() - write_start, 4)
         print(
             f"tracked {len(sequences)} stream(s) x {num_frames} frames in {elapsed:.2f} s "
-            f"(D={config.max_detections}, T={config.max_tracks}, {config.dtype}, compile included)"
+            f"(D={config.max_detections}, T={config.max_tracks}, {config.dtype}, compile included"
+            f"{'' if cache_dir else '; no compilation cache'})"
         )
 
     failed = [path for path, entry in report.items() if entry["status"] == "failed"]
     if args.summary_json:
         with open(args.summary_json, "w", encoding="utf-8") as handle:
-            json.dump({"files": report, "failed": failed}, handle, indent=2)
+            json.dump({"files": report, "failed": failed, "timings": timings}, handle, indent=2)
     if failed:
         print(
             f"error: {len(failed)} of {len(args.det_files)} file(s) failed: {', '.join(failed)}",
