@@ -640,3 +640,45 @@ def test_unranked_crops_with_repeated_ranks_are_each_shown_once(tmp_path):
         "data:image/jpeg;base64," + base64.b64encode(jpeg((0, 60 * f, 0))).decode()
         for f in (3, 2, 1)
     ]
+
+
+@pytest.mark.slow
+def test_report_of_a_real_run_with_its_track_store(weights_dir, tmp_path):
+    """60 frames of the hamilton clip through the job and the track store (no gallery: every face
+    grouped); the page the batch pass writes has every label, and each card's crops are real JPEG
+    faces of tracks that tracks.db gives that card's label."""
+    from conftest import require_shared
+
+    from jaxface.pipeline import FacePipeline
+    from jaxface.runner import DirectorySink, run_job
+    from jaxface.trackstore import attach_store
+
+    video = require_shared("data", "videos", "fr_short_hamilton_clip.mp4")
+    pipe = FacePipeline(None, weights_dir)
+    out = tmp_path / "run"
+    report = run_job(pipe, [str(video)], attach_store(pipe, DirectorySink(out)), max_frames=60)
+    assert report["status"] == "complete"
+    assert (out / "report.html").is_file()  # written by the batch pass at the end of the job
+    problems = []
+    page = write_report(out, problems=problems).read_text(encoding="utf-8")
+    assert problems == []
+    summary = json.loads((out / "summary.json").read_text())
+    labels = set(summary["identities"]) | set(summary.get("groups", {}))
+    assert any(lab.startswith("unknown-") for lab in labels)
+    assert sorted(card_titles(page)) == sorted(labels)
+    con = sqlite3.connect(out / "tracks.db")
+    final = {(c, t): i for c, t, i in con.execute("SELECT camera, track_id, identity FROM tracks")}
+    con.close()
+    shown = 0
+    for card in re.split(r'<section class="card', page)[1:]:
+        title = card_titles('<section class="card' + card)[0]
+        for img in Dom(card).tags("img"):
+            cam, tid = re.search(r"camera (.*), track (\d+)", img["alt"]).groups()
+            assert final[(cam, int(tid))] == title
+            crop = cv2.imdecode(
+                np.frombuffer(base64.b64decode(img["src"].split(",", 1)[1]), np.uint8),
+                cv2.IMREAD_COLOR,
+            )
+            assert crop is not None and min(crop.shape[:2]) >= 64
+            shown += 1
+    assert shown >= 1
