@@ -22,6 +22,7 @@ threshold is "unknown". A gallery refuses embeddings from another recogniser var
 
 import datetime
 import json
+import os
 import sqlite3
 from dataclasses import dataclass
 from pathlib import Path
@@ -50,6 +51,20 @@ class GalleryError(ValueError):
 def default_threshold(variant: str) -> float:
     """The documented default threshold of a variant ('foamliu-112x112-128d' or 'foamliu')."""
     return DEFAULT_THRESHOLDS.get(variant.split("-")[0], FALLBACK_THRESHOLD)
+
+
+def check_threshold(threshold, source: str = "threshold") -> float:
+    """``threshold`` as a float; GalleryError unless it is a cosine similarity in [-1, 1] (NaN is refused: it
+    would name nobody)."""
+    try:
+        value = float(threshold)
+    except (TypeError, ValueError):
+        raise GalleryError(
+            f"{source}: expected a cosine similarity in [-1, 1], got {threshold!r}"
+        ) from None
+    if not -1.0 <= value <= 1.0:
+        raise GalleryError(f"{source}: expected a cosine similarity in [-1, 1], got {value}")
+    return value
 
 
 def match_embeddings(queries, gallery, owners, threshold):
@@ -115,6 +130,11 @@ CREATE TABLE IF NOT EXISTS photos (
 );
 """
 IDENTITY_KEYS = ("recognizer", "variant", "embedding_size", "weights_sha256")
+_COLUMNS = {
+    "meta": ("key", "value"),
+    "people": ("id", "name"),
+    "photos": ("id", "person_id", "source", "sha256", "embedding"),
+}
 
 
 class Gallery:
@@ -146,6 +166,8 @@ class Gallery:
             )
         if path.parent and not path.parent.exists():
             raise GalleryError(f"folder {path.parent} does not exist")
+        if threshold is not None:
+            check_threshold(threshold)
         from jaxface import __version__
 
         db = sqlite3.connect(path)
@@ -161,29 +183,51 @@ class Gallery:
                 "jaxface_version": __version__,
             }
             if threshold is not None:
-                rows["threshold"] = repr(float(threshold))
+                rows["threshold"] = repr(check_threshold(threshold))
             db.executemany("INSERT INTO meta(key, value) VALUES (?, ?)", rows.items())
         return cls(path, db)
 
     @classmethod
-    def open(cls, path: str | Path, identity: dict | None = None) -> "Gallery":
+    def open(
+        cls, path: str | Path, identity: dict | None = None, *, read_only: bool = False
+    ) -> "Gallery":
         """An existing gallery; with ``identity`` it must have been made by the same recogniser (else GalleryError
-        naming both)."""
+        naming both). ``read_only`` opens it for matching only (a write-protected gallery can be used). A file
+        that is not SQLite, damaged, of another schema, with unusable metadata or from a newer jaxface raises
+        GalleryError naming the file and what was expected."""
         path = Path(path)
+        if path.is_dir():
+            raise GalleryError(f"gallery {path} is a folder, expected a gallery file")
         if not path.is_file():
             raise GalleryError(
                 f"gallery {path} does not exist (create it with `jaxface enroll PEOPLE_DIR --gallery "
                 f"{path}`)"
             )
+        if not os.access(path, os.R_OK):
+            raise GalleryError(f"gallery {path}: cannot read the file (permission denied)")
+        if not read_only and not os.access(path, os.W_OK):
+            raise GalleryError(
+                f"gallery {path}: the file is read-only, and changing the gallery needs write access"
+            )
+        db = None
         try:
-            db = sqlite3.connect(f"file:{path}?mode=rw", uri=True)
+            db = sqlite3.connect(f"file:{path}?mode={'ro' if read_only else 'rw'}", uri=True)
+            check = [r[0] for r in db.execute("PRAGMA quick_check")]
             tables = {
                 r[0] for r in db.execute("SELECT name FROM sqlite_master WHERE type = 'table'")
             }
         except sqlite3.DatabaseError as exc:
+            if db is not None:
+                db.close()
             raise GalleryError(
-                f"{path} is not a jaxface gallery (not an SQLite database: {exc})"
+                f"{path} is not a jaxface gallery (not an SQLite database, or a damaged one: {exc})"
             ) from exc
+        if check != ["ok"]:
+            db.close()
+            raise GalleryError(
+                f"{path}: the gallery file is damaged (SQLite integrity check: {'; '.join(check[:3])}); "
+                "restore it from a copy or enrol again into a new file"
+            )
         if not {"meta", "people", "photos"} <= tables:
             db.close()
             raise GalleryError(
@@ -191,15 +235,60 @@ class Gallery:
                 f"{sorted(tables) or 'none'}"
             )
         gallery = cls(path, db)
-        version = gallery.meta.get("format_version")
-        if version != str(FORMAT_VERSION):
+        try:
+            gallery._check_schema()
+            if identity is not None:
+                gallery.check_compatible(identity)
+        except (GalleryError, sqlite3.DatabaseError) as exc:
             db.close()
-            raise GalleryError(
-                f"{path}: gallery format version {version}, this jaxface reads {FORMAT_VERSION}"
-            )
-        if identity is not None:
-            gallery.check_compatible(identity)
+            if isinstance(exc, GalleryError):
+                raise
+            raise GalleryError(f"{path}: unreadable gallery ({exc})") from exc
         return gallery
+
+    def _check_schema(self) -> None:
+        """GalleryError unless the tables have the columns this jaxface uses and the metadata is usable."""
+        problems = []
+        for table, wanted in _COLUMNS.items():
+            have = {r[1] for r in self._db.execute(f"PRAGMA table_info({table})")}
+            missing = [c for c in wanted if c not in have]
+            if missing:
+                problems.append(f"table {table} lacks column(s) {', '.join(missing)}")
+        if problems:
+            raise GalleryError(
+                f"{self.path} is not a jaxface gallery of format version {FORMAT_VERSION}: "
+                + "; ".join(problems)
+            )
+        meta = self.meta
+        version = meta.get("format_version")
+        if version is None:
+            raise GalleryError(f"{self.path}: gallery metadata lacks format_version")
+        if not version.isdigit():
+            raise GalleryError(
+                f"{self.path}: gallery format version {version!r}, expected the integer {FORMAT_VERSION}"
+            )
+        if int(version) > FORMAT_VERSION:
+            from jaxface import __version__
+
+            raise GalleryError(
+                f"{self.path}: gallery format version {version} was written by a newer jaxface "
+                f"({meta.get('jaxface_version', '?')}); this jaxface ({__version__}) reads format version "
+                f"{FORMAT_VERSION}: upgrade jaxface to use it"
+            )
+        if int(version) != FORMAT_VERSION:
+            raise GalleryError(
+                f"{self.path}: gallery format version {version}, this jaxface reads {FORMAT_VERSION}"
+            )
+        missing = [k for k in ("recognizer", "variant", "embedding_size") if not meta.get(k)]
+        if missing:
+            raise GalleryError(f"{self.path}: gallery metadata lacks {', '.join(missing)}")
+        size = meta["embedding_size"]
+        if not size.isdigit() or int(size) < 1:
+            raise GalleryError(
+                f"{self.path}: gallery embedding_size must be a positive integer, got {size!r}"
+            )
+        if "threshold" in meta:
+            check_threshold(meta["threshold"], f"{self.path}: stored threshold")
 
     @classmethod
     def open_or_create(
@@ -244,7 +333,7 @@ class Gallery:
         """The gallery's own threshold if one was stored, else the variant's documented default."""
         meta = self.meta
         if "threshold" in meta:
-            return float(meta["threshold"])
+            return check_threshold(meta["threshold"], f"{self.path}: stored threshold")
         return default_threshold(meta.get("variant", ""))
 
     def set_threshold(self, threshold: float | None) -> None:
@@ -254,7 +343,7 @@ class Gallery:
             else:
                 self._db.execute(
                     "INSERT OR REPLACE INTO meta(key, value) VALUES ('threshold', ?)",
-                    (repr(float(threshold)),),
+                    (repr(check_threshold(threshold)),),
                 )
 
     def check_compatible(self, identity: dict) -> None:
@@ -404,35 +493,69 @@ class Gallery:
         ]
 
     def embeddings(self) -> tuple[np.ndarray, np.ndarray, list[str]]:
-        """All enrolled embeddings (N, D) float32, their owner index (N,) into ``names``, and the names."""
+        """All enrolled embeddings (N, D) float32, their owner index (N,) into ``names``, and the names.
+        GalleryError listing every stored row of the wrong size, with non-finite values or without a person."""
         if self._cache is None:
             people = list(self._db.execute("SELECT id, name FROM people ORDER BY id"))
             index = {pid: i for i, (pid, _) in enumerate(people)}
-            rows = list(self._db.execute("SELECT person_id, embedding FROM photos ORDER BY id"))
+            rows = list(
+                self._db.execute(
+                    "SELECT photos.id, person_id, source, embedding, people.name FROM photos LEFT JOIN "
+                    "people ON people.id = photos.person_id ORDER BY photos.id"
+                )
+            )
             d = self.embedding_size
             emb = np.zeros((len(rows), d), np.float32)
             owners = np.zeros((len(rows),), np.int32)
-            for i, (pid, blob) in enumerate(rows):
-                vec = np.frombuffer(blob, "<f4")
-                if vec.shape[0] != d:
-                    raise GalleryError(
-                        f"{self.path}: a stored embedding has {vec.shape[0]} values, expected {d}"
+            bad = []
+            for i, (photo_id, pid, source, blob, name) in enumerate(rows):
+                where = f"photo {photo_id} ({source!r} of {name!r})"
+                if pid not in index:
+                    bad.append(
+                        f"photo {photo_id} ({source!r}) belongs to no person (person_id {pid})"
                     )
+                    continue
+                if not isinstance(blob, bytes) or len(blob) != 4 * d:
+                    size = f"{len(blob)} bytes" if isinstance(blob, bytes) else type(blob).__name__
+                    bad.append(f"{where} has {size}, expected {d} float32 values ({4 * d} bytes)")
+                    continue
+                vec = np.frombuffer(blob, "<f4")
+                if not np.all(np.isfinite(vec)):
+                    bad.append(f"{where} holds non-finite values (NaN or infinity)")
+                    continue
                 emb[i] = vec
                 owners[i] = index[pid]
+            if bad:
+                names = sorted({r[4] for r in rows if r[4] is not None})
+                hint = (
+                    f" (remove with `jaxface enroll --gallery {self.path} --remove NAME`)"
+                    if names
+                    else ""
+                )
+                raise GalleryError(
+                    f"{self.path}: {len(bad)} unusable stored embedding(s){hint}: "
+                    + "; ".join(bad[:5])
+                    + ("; ..." if len(bad) > 5 else "")
+                )
             self._cache = (emb, owners, [name for _, name in people])
         return self._cache
 
     def match(self, embeddings, threshold: float | None = None) -> MatchResult:
         """Match (M, D) embeddings: best person by best cosine over their photos, 'unknown' below ``threshold``
         (default: :attr:`threshold`)."""
-        threshold = self.threshold if threshold is None else float(threshold)
+        threshold = self.threshold if threshold is None else check_threshold(threshold)
         queries = (
             np.asarray(embeddings, np.float32).reshape(-1, self.embedding_size)
             if np.size(embeddings)
             else np.zeros((0, self.embedding_size), np.float32)
         )
         m = queries.shape[0]
+        finite = np.isfinite(queries).all(axis=1)
+        if not finite.all():
+            raise ValueError(
+                f"query embedding(s) {np.flatnonzero(~finite).tolist()} of {m} hold non-finite values "
+                "(NaN or infinity); they cannot be matched"
+            )
         emb, owners, names = self.embeddings()
         if m == 0 or emb.shape[0] == 0:
             return MatchResult(
