@@ -142,7 +142,9 @@ def test_enroll_reports_every_skip_and_enrols_the_rest(tmp_path, weights, photos
         "--report",
         tmp_path / "report.json",
     )
-    assert code == 0, err
+    # broken.jpg cannot be read: named, everything else still enrolled, exit 1
+    assert code == 1, err
+    assert "1 file(s) or folder(s) could not be read" in err and "broken.jpg" in err
     assert "enrolled Obama: 2 photo(s) (new)" in out
     assert "enrolled biden: 1 photo(s)" in out and "enrolled kit: 1 photo(s)" in out
     expected_skips = {
@@ -174,7 +176,7 @@ def test_enroll_reports_every_skip_and_enrols_the_rest(tmp_path, weights, photos
     # re-running only adds what is new; already enrolled photos are not errors
     shutil.copy(photos["obama_3"], people / "Obama" / "3.jpg")
     code, out, err = run_cli(capsys, "enroll", people, "--gallery", gallery, "--weights", weights)
-    assert code == 0
+    assert code == 1 and "broken.jpg" in err  # still unreadable
     assert "enrolled Obama: 1 photo(s) (added to existing person)" in out
     assert "already enrolled (unchanged)" in out
 

@@ -24,9 +24,15 @@ def expand_inputs(inputs: list[Path]) -> tuple[list[Path], list[tuple[str, str]]
     files, errors = [], []
     for path in inputs:
         if path.is_dir():
-            found = sorted(
-                p for p in path.iterdir() if p.is_file() and p.suffix.lower() in IMAGE_SUFFIXES
-            )
+            try:
+                found = sorted(
+                    p for p in path.iterdir() if p.is_file() and p.suffix.lower() in IMAGE_SUFFIXES
+                )
+            except OSError as exc:
+                errors.append(
+                    (str(path), f"{path}: cannot list the folder ({exc.strerror or exc})")
+                )
+                continue
             if not found:
                 errors.append(
                     (str(path), f"{path}: folder holds no images ({', '.join(IMAGE_SUFFIXES)})")
@@ -39,3 +45,87 @@ def expand_inputs(inputs: list[Path]) -> tuple[list[Path], list[tuple[str, str]]
 
 def weights_dir(args) -> Path:
     return args.weights if args.weights is not None else default_weights_dir()
+
+
+def add_max_pixels_argument(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "--max-pixels",
+        type=int,
+        default=None,
+        metavar="N",
+        help="photos of more pixels are detected downscaled to N pixels, with boxes still given in the "
+        "photo's own pixels (default: 4194304 = 2048x2048, jaxface.detector.PHOTO_MAX_PIXELS)",
+    )
+
+
+def max_pixels(args) -> int:
+    """``--max-pixels`` or the default; ValueError for a value below 32 x 32."""
+    from jaxface.detector import PHOTO_MAX_PIXELS
+
+    value = PHOTO_MAX_PIXELS if getattr(args, "max_pixels", None) is None else args.max_pixels
+    if value < 32 * 32:
+        raise ValueError(f"--max-pixels must be at least 1024 (32x32), got {value}")
+    return int(value)
+
+
+def check_min_score(value: float) -> None:
+    """ValueError unless ``value`` is a detection score in [0, 1] (NaN is refused)."""
+    if not 0.0 <= value <= 1.0:  # False for NaN
+        raise ValueError(f"--min-score must be a number in [0, 1], got {value}")
+
+
+def check_threshold(value: float | None) -> None:
+    """ValueError unless ``value`` is None or a cosine similarity in [-1, 1] (NaN is refused)."""
+    if value is not None and not -1.0 <= value <= 1.0:
+        raise ValueError(
+            f"--threshold must be a cosine similarity in [-1, 1], got {value} (a threshold above 1 names "
+            "nobody, below -1 names everybody, NaN names nobody)"
+        )
+
+
+def check_output_file(path: Path | None, inputs: list[Path], what: str) -> None:
+    """ValueError unless ``path`` (if given) can be written: its folder exists, it is not a folder, and it is not
+    one of the inputs (which writing would destroy)."""
+    if path is None:
+        return
+    if path.is_dir():
+        raise ValueError(f"{what} {path} is a folder, expected a file name")
+    if not path.parent.is_dir():
+        raise ValueError(f"{what} {path}: folder {path.parent} does not exist")
+    for source in inputs:
+        if path.exists() and source.exists() and path.samefile(source):
+            raise ValueError(f"{what} {path} is also an input; writing it would destroy that input")
+
+
+def write_text_atomically(path: Path, text: str) -> None:
+    """Write ``path`` through a temporary file beside it, so a failed write leaves no half-written file."""
+    tmp = path.with_name(path.name + ".partial")
+    try:
+        tmp.write_text(text)
+        tmp.replace(path)
+    except OSError:
+        tmp.unlink(missing_ok=True)
+        raise
+
+
+def unique_output_names(sources: list[str], suffix: str, taken=()) -> list[str]:
+    """One file name per source (its stem plus ``suffix``), unique by construction, also on file systems that
+    ignore case, and none of the names in ``taken``: a later source whose name is taken gets ``-2``, ``-3``, ...
+    ('a/x.jpg', 'b/x.jpg', 'x.png' -> 'x.jpg', 'x-2.jpg', 'x-3.jpg')."""
+    taken, names = {t.casefold() for t in taken}, []
+    for source in sources:
+        stem = Path(source).stem or "image"
+        name, k = stem + suffix, 1
+        while name.casefold() in taken:
+            k += 1
+            name = f"{stem}-{k}{suffix}"
+        taken.add(name.casefold())
+        names.append(name)
+    return names
+
+
+def spreadsheet_safe(text: str) -> str:
+    """A cell value that spreadsheet programs will not run as a formula (OWASP CSV injection): a value starting
+    with =, +, -, @, tab or carriage return gets a leading single quote."""
+    text = str(text)
+    return "'" + text if text[:1] in ("=", "+", "-", "@", "\t", "\r") else text

@@ -2,9 +2,20 @@
 
 import json
 import sys
+from dataclasses import replace
 from pathlib import Path
 
-from jaxface.commands.common import add_weights_argument, expand_inputs, weights_dir
+from jaxface.commands.common import (
+    add_max_pixels_argument,
+    add_weights_argument,
+    check_min_score,
+    check_output_file,
+    expand_inputs,
+    max_pixels,
+    unique_output_names,
+    weights_dir,
+    write_text_atomically,
+)
 
 
 def add_parser(sub) -> None:
@@ -17,6 +28,7 @@ def add_parser(sub) -> None:
         help="image files or folders of images",
     )
     add_weights_argument(p)
+    add_max_pixels_argument(p)
     p.add_argument(
         "--detector",
         default="retinaface",
@@ -33,7 +45,8 @@ def add_parser(sub) -> None:
         type=Path,
         default=None,
         metavar="OUTDIR",
-        help="save annotated copies of the images",
+        help="save annotated copies of the images into OUTDIR, one per input: its name with .jpg, made "
+        "unique with -2, -3, ... (the JSON says which file each became)",
     )
     p.add_argument(
         "--batch-size", type=int, default=4, help="images per compiled batch (default: 4)"
@@ -59,10 +72,16 @@ def draw_detections(image, det, min_score: float = 0.0):
 
 
 def run(args) -> int:
-    from jaxface.detector import DetectorConfig, FaceDetector, read_image
+    from jaxface.detector import DetectorConfig, FaceDetector, ImageError, load_photo
     from jaxface.weights import WeightsError
 
+    files, errors = expand_inputs(args.inputs)
     try:
+        check_min_score(args.min_score)
+        limit = max_pixels(args)
+        check_output_file(args.json, files, "--json")
+        if args.draw is not None and args.draw.exists() and not args.draw.is_dir():
+            raise ValueError(f"--draw {args.draw} is a file, expected a folder")
         config = DetectorConfig(min_score=args.min_score)
         detector = FaceDetector(
             weights_dir(args), args.detector, config, batch_size=args.batch_size
@@ -70,8 +89,7 @@ def run(args) -> int:
     except (WeightsError, ValueError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    files, errors = expand_inputs(args.inputs)
-    results, read_errors = detector.detect_files(files)
+    results, read_errors = detector.detect_files(files, max_pixels=limit)
     errors += read_errors
     for det in results:
         print(f"{det.source}: {len(det)} face(s)" + (f" ({det.note})" if det.note else ""))
@@ -81,35 +99,64 @@ def run(args) -> int:
             print(
                 f"  warning: more faces than the capacity of {config.max_faces}; the lowest scores were dropped"
             )
-    for _source, message in errors:
-        print(f"error: {message}", file=sys.stderr)
     failed_writes = 0
-    if args.json is not None:
-        payload = {
-            "detector": args.detector,
-            "min_score": args.min_score,
-            "images": [d.to_json() for d in results],
-            "errors": [{"source": s, "error": m} for s, m in errors],
-        }
-        try:
-            tmp = args.json.with_name(args.json.name + ".partial")
-            tmp.write_text(json.dumps(payload, indent=2))
-            tmp.replace(args.json)
-        except OSError as exc:
-            print(f"error: could not write {args.json}: {exc}", file=sys.stderr)
-            failed_writes += 1
+    drawn: dict[int, str] = {}
     if args.draw is not None:
         import cv2
+        import numpy as np
 
         try:
             args.draw.mkdir(parents=True, exist_ok=True)
         except OSError as exc:
             print(f"error: cannot create {args.draw}: {exc}", file=sys.stderr)
             return 1
-        for det in results:
-            image, _ = read_image(det.source)
-            target = args.draw / (Path(det.source).stem + ".jpg")
-            if not cv2.imwrite(str(target), draw_detections(image, det)):
+        inputs = {f.resolve() for f in files}
+        here = args.draw.resolve()
+        # the inputs inside OUTDIR keep their names: drawings never overwrite them
+        names = unique_output_names(
+            [d.source for d in results], ".jpg", [f.name for f in inputs if f.parent == here]
+        )
+        for i, (det, name) in enumerate(zip(results, names)):
+            target = args.draw / name
+            if target.resolve() in inputs:
+                errors.append((det.source, f"{target}: not drawn, it would overwrite an input"))
+                continue
+            try:
+                photo = load_photo(det.source, max_pixels=limit)
+            except ImageError as exc:
+                errors.append((det.source, f"{exc} (while drawing)"))
+                continue
+            sx, sy = photo.to_original  # boxes are in the file's pixels, the drawing in the image's
+            shown = replace(
+                det,
+                boxes=det.boxes / np.asarray([sx, sy, sx, sy], np.float32),
+                landmarks=det.landmarks / np.asarray([sx, sy], np.float32),
+            )
+            if cv2.imwrite(str(target), draw_detections(photo.image, shown)):
+                drawn[i] = str(target)
+            else:
                 print(f"error: could not write {target}", file=sys.stderr)
                 failed_writes += 1
+        if drawn:
+            print(f"drew {len(drawn)} image(s) into {args.draw}")
+    for _source, message in errors:
+        print(f"error: {message}", file=sys.stderr)
+    if args.json is not None:
+        images = []
+        for i, d in enumerate(results):
+            entry = d.to_json()
+            if i in drawn:
+                entry["drawn"] = drawn[i]
+            images.append(entry)
+        payload = {
+            "detector": args.detector,
+            "min_score": args.min_score,
+            "images": images,
+            "errors": [{"source": s, "error": m} for s, m in errors],
+        }
+        try:
+            write_text_atomically(args.json, json.dumps(payload, indent=2))
+        except OSError as exc:
+            print(f"error: could not write {args.json}: {exc}", file=sys.stderr)
+            failed_writes += 1
     return 1 if errors or failed_writes else 0

@@ -5,15 +5,24 @@ With ``--aligned`` every image is one face crop already aligned to the recognise
 detected and aligned first, and the output has one row per face; ``FILE.json`` beside it says which image and box
 each row comes from.
 
-Exit status: 0 on success; 1 when an image is unreadable or an aligned crop has the wrong size (nothing is written,
-so rows always match the inputs); 2 for unusable arguments (missing weights, bad output path).
+Exit status: 0 on success; 1 when an image is unreadable or an aligned crop has the wrong size (every such input is
+named and nothing is written, so rows always match the inputs); 2 for unusable arguments (missing weights, bad
+output path, an output that is also an input, --min-score outside [0, 1]).
 """
 
 import json
 import sys
 from pathlib import Path
 
-from jaxface.commands.common import add_weights_argument, weights_dir
+from jaxface.commands.common import (
+    add_max_pixels_argument,
+    add_weights_argument,
+    check_min_score,
+    check_output_file,
+    max_pixels,
+    weights_dir,
+    write_text_atomically,
+)
 
 
 def add_parser(sub) -> None:
@@ -56,43 +65,96 @@ def add_parser(sub) -> None:
         default=0.5,
         help="minimum face detection score, 0-1 (default: 0.5)",
     )
+    add_max_pixels_argument(p)
     p.set_defaults(run=run)
 
 
 def run(args) -> int:
     import numpy as np
 
-    from jaxface.detector import ImageError, read_image
+    from jaxface.detector import ImageError, load_photo
     from jaxface.recognizer import CLI_BUCKETS, Recognizer
     from jaxface.weights import WeightsError
 
-    if args.out.suffix != ".npy":
-        print(f"error: --out must end in .npy, got {args.out}", file=sys.stderr)
-        return 2
-    if not args.out.parent.is_dir():
-        print(f"error: output folder {args.out.parent} does not exist", file=sys.stderr)
-        return 2
+    sidecar = args.out.with_suffix(".json")
     try:
+        if args.out.suffix != ".npy":
+            raise ValueError(f"--out must end in .npy, got {args.out}")
+        if not args.out.parent.is_dir():
+            raise ValueError(f"output folder {args.out.parent} does not exist")
+        check_output_file(args.out, args.inputs, "--out")
+        check_output_file(sidecar, args.inputs, "--out's description")
+        check_min_score(args.min_score)
+        limit = max_pixels(args)
         recognizer = Recognizer(weights_dir(args), args.recognizer, buckets=CLI_BUCKETS)
+        detector = None
+        if not args.aligned:
+            from jaxface.detector import DetectorConfig, FaceDetector
+
+            detector = FaceDetector(
+                weights_dir(args), args.detector, DetectorConfig(min_score=args.min_score)
+            )
     except (WeightsError, ValueError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    images, sources, errors = [], [], []
+    batch = detector.batch_size if detector is not None else 64
+    errors, rows, parts, chunk = [], [], [], []
+
+    def flush():
+        # once an input is unusable nothing will be written: the rest is only read, to report it too
+        if not errors:
+            images = [ph.image for _, ph in chunk]
+            if args.aligned:
+                parts.append(recognizer.embed_aligned(np.stack(images)))
+                rows.extend({"row": len(rows) + i, "source": s} for i, (s, _) in enumerate(chunk))
+            else:
+                sources = [s for s, _ in chunk]
+                found = detector.detect(images, sources, min_score=args.min_score)
+                for (source, photo), det in zip(chunk, found):
+                    if not len(det):
+                        print(f"warning: {source}: no face found", file=sys.stderr)
+                        continue
+                    parts.append(recognizer.embed_image(photo.image, det.landmarks))
+                    sx, sy = photo.to_original
+                    for i in range(len(det)):
+                        rows.append(
+                            {
+                                "row": len(rows),
+                                "source": source,
+                                "box": [
+                                    round(float(v), 1) for v in det.boxes[i] * [sx, sy, sx, sy]
+                                ],
+                                "score": round(float(det.scores[i]), 4),
+                            }
+                        )
+        chunk.clear()
+
     for path in args.inputs:
         try:
-            image, _ = read_image(path)
-        except (ImageError, OSError) as exc:
+            photo = load_photo(path, max_pixels=limit)
+        except ImageError as exc:
             errors.append(str(exc))
             continue
-        if args.aligned and image.shape[:2] != recognizer.input_size:
+        if args.aligned and photo.original_hw != recognizer.input_size:
             h, w = recognizer.input_size
             errors.append(
                 f"{path}: aligned crops for {recognizer.name} ({recognizer.config.name}) must be {w}x{h} "
-                f"(width x height), got {image.shape[1]}x{image.shape[0]}"
+                f"(width x height), got {photo.original_hw[1]}x{photo.original_hw[0]}"
             )
             continue
-        images.append(image)
-        sources.append(str(path))
+        chunk.append((str(path), photo))
+        if len(chunk) == batch:
+            flush()
+    if chunk:
+        flush()
+    embeddings = (
+        np.concatenate(parts).astype(np.float32)
+        if parts
+        else np.zeros((0, recognizer.embedding_size), np.float32)
+    )
+    if not errors:
+        bad = np.flatnonzero(~np.isfinite(embeddings).all(axis=1))
+        errors += [f"{rows[i]['source']}: its embedding (row {i}) is not finite" for i in bad]
     if errors:
         for message in errors:
             print(f"error: {message}", file=sys.stderr)
@@ -101,53 +163,21 @@ def run(args) -> int:
             file=sys.stderr,
         )
         return 1
-    rows = []
-    if args.aligned:
-        embeddings = recognizer.embed_aligned(np.stack(images))
-        rows = [{"row": i, "source": s} for i, s in enumerate(sources)]
-    else:
-        from jaxface.detector import DetectorConfig, FaceDetector
-
-        try:
-            detector = FaceDetector(
-                weights_dir(args), args.detector, DetectorConfig(min_score=args.min_score)
-            )
-        except (WeightsError, ValueError) as exc:
-            print(f"error: {exc}", file=sys.stderr)
-            return 2
-        parts = []
-        for image, source, det in zip(
-            images, sources, detector.detect(images, sources, min_score=args.min_score)
-        ):
-            if not len(det):
-                print(f"warning: {source}: no face found", file=sys.stderr)
-                continue
-            parts.append(recognizer.embed_image(image, det.landmarks))
-            for i in range(len(det)):
-                rows.append(
-                    {
-                        "row": len(rows),
-                        "source": source,
-                        "box": [round(float(v), 1) for v in det.boxes[i]],
-                        "score": round(float(det.scores[i]), 4),
-                    }
-                )
-        embeddings = (
-            np.concatenate(parts) if parts else np.zeros((0, recognizer.embedding_size), np.float32)
-        )
-    np.save(args.out, embeddings.astype(np.float32))
-    sidecar = args.out.with_suffix(".json")
-    sidecar.write_text(
-        json.dumps(
-            {
-                "recognizer": recognizer.name,
-                "variant": recognizer.config.name,
-                "embedding_size": recognizer.embedding_size,
-                "rows": rows,
-            },
-            indent=2,
-        )
-    )
+    description = {
+        "recognizer": recognizer.name,
+        "variant": recognizer.config.name,
+        "embedding_size": recognizer.embedding_size,
+        "rows": rows,
+    }
+    tmp = args.out.with_name(args.out.name + ".partial.npy")
+    try:
+        np.save(tmp, embeddings)
+        write_text_atomically(sidecar, json.dumps(description, indent=2))
+        tmp.replace(args.out)
+    except OSError as exc:
+        tmp.unlink(missing_ok=True)
+        print(f"error: could not write {args.out} and {sidecar}: {exc}", file=sys.stderr)
+        return 1
     print(
         f"wrote {embeddings.shape[0]} embedding(s) of {recognizer.embedding_size} values to {args.out} "
         f"(rows described in {sidecar})"

@@ -14,8 +14,10 @@ An existing gallery is updated: new photos are added to the people it already ha
 recogniser (variant, embedding size or weights) is refused with a message naming both.
 
 Exit status: 0 when at least one photo was enrolled (skips are reported as warnings on stderr) or when every photo
-was already enrolled; 1 when nothing could be enrolled; 2 for unusable arguments (missing folder, unusable or
-incompatible gallery, missing weights).
+was already enrolled; 1 when nothing could be enrolled, when a photo file could not be read (missing permission,
+damaged, too large: reported by name, the others are still enrolled) or the report could not be written; 2 for
+unusable arguments (missing folder, unusable or incompatible gallery, missing weights, --min-score outside [0, 1],
+--threshold outside [-1, 1] or NaN, report folder missing).
 """
 
 import hashlib
@@ -24,7 +26,16 @@ import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from jaxface.commands.common import add_weights_argument, weights_dir
+from jaxface.commands.common import (
+    add_max_pixels_argument,
+    add_weights_argument,
+    check_min_score,
+    check_output_file,
+    check_threshold,
+    max_pixels,
+    weights_dir,
+    write_text_atomically,
+)
 from jaxface.video import IMAGE_SUFFIXES
 
 
@@ -98,6 +109,7 @@ def add_parser(sub) -> None:
         metavar="OUT.json",
         help="also write what was enrolled and skipped as JSON",
     )
+    add_max_pixels_argument(p)
     p.set_defaults(run=run)
 
 
@@ -109,6 +121,9 @@ class EnrollReport:
         default_factory=list
     )  # (path, person) enrolled by an earlier run
     new_people: list[str] = field(default_factory=list)
+    unreadable: list[str] = field(
+        default_factory=list
+    )  # photo files that could not be read (also in skipped)
 
     def skip(self, path, reason: str) -> None:
         self.skipped.append((str(path), reason))
@@ -125,6 +140,7 @@ class EnrollReport:
             "already_enrolled": [{"path": p, "name": n} for p, n in self.already],
             "num_enrolled": self.num_enrolled,
             "num_skipped": len(self.skipped),
+            "num_unreadable": len(self.unreadable),
         }
 
 
@@ -136,7 +152,13 @@ def person_folders(people_dir: Path, report: EnrollReport) -> list[tuple[str, Pa
     """(name, folder, photo files) per usable person folder; everything else is reported as skipped."""
     people = []
     seen: dict[str, Path] = {}
-    for entry in sorted(people_dir.iterdir(), key=lambda p: p.name):
+    try:
+        entries = sorted(people_dir.iterdir(), key=lambda p: p.name)
+    except OSError as exc:
+        report.skip(people_dir, f"cannot list the folder ({exc.strerror or exc})")
+        report.unreadable.append(str(people_dir))
+        return []
+    for entry in entries:
         if entry.name.startswith("."):
             continue
         if not entry.is_dir():
@@ -161,7 +183,14 @@ def person_folders(people_dir: Path, report: EnrollReport) -> list[tuple[str, Pa
             )
             continue
         seen[key] = entry
-        files = sorted(p for p in entry.rglob("*") if p.is_file() and not p.name.startswith("."))
+        try:
+            files = sorted(
+                p for p in entry.rglob("*") if p.is_file() and not p.name.startswith(".")
+            )
+        except OSError as exc:
+            report.skip(entry, f"cannot list the folder ({exc.strerror or exc})")
+            report.unreadable.append(str(entry))
+            continue
         if not files:
             report.skip(entry, "empty folder: no photos")
             continue
@@ -183,17 +212,20 @@ def enroll_folder(
     min_score: float = 0.5,
     multi_face: str = "skip",
     out=None,
+    max_pixels: int | None = None,
 ) -> EnrollReport:
     """Enrol every usable photo of ``people_dir`` into ``gallery``; returns what was enrolled and skipped."""
     out = out if out is not None else sys.stdout
     import numpy as np
 
-    from jaxface.detector import ImageError, read_image
+    from jaxface.detector import PHOTO_MAX_PIXELS, ImageError, load_photo
+    from jaxface.gallery import GalleryError
 
+    limit = PHOTO_MAX_PIXELS if max_pixels is None else max_pixels
     report = EnrollReport()
     for name, folder, files in person_folders(people_dir, report):
         stored = gallery.person_name(name)
-        images, sources, hashes = [], [], []
+        images, sources, hashes, scales = [], [], [], []
         for path in files:
             if path.suffix.lower() not in IMAGE_SUFFIXES:
                 report.skip(
@@ -201,11 +233,12 @@ def enroll_folder(
                 )
                 continue
             try:
-                image, _ = read_image(path)
+                photo = load_photo(path, max_pixels=limit)
+                digest = file_sha256(path)
             except (ImageError, OSError) as exc:
                 report.skip(path, f"unreadable: {exc}")
+                report.unreadable.append(str(path))
                 continue
-            digest = file_sha256(path)
             owners = gallery.find_photo(digest)
             if digest in hashes:
                 report.skip(
@@ -219,16 +252,17 @@ def enroll_folder(
                 else:
                     report.skip(path, f"the same photo is already enrolled as {who!r} (from {src})")
                 continue
-            images.append(image)
+            images.append(photo.image)
             sources.append(path)
             hashes.append(digest)
+            scales.append(photo.to_original)
         if not images:
             if not any(p == str(f) for f in files for p, _ in report.already):
                 report.skip(folder, f"no usable photo for '{name}'")
             continue
         detections = detector.detect(images, [str(s) for s in sources], min_score=min_score)
         crops, chosen = [], []
-        for image, path, digest, det in zip(images, sources, hashes, detections):
+        for image, path, digest, det, (sx, sy) in zip(images, sources, hashes, detections, scales):
             n = len(det)
             if n == 0:
                 report.skip(path, f"no face found (detection score >= {min_score})")
@@ -241,14 +275,18 @@ def enroll_folder(
                 continue
             i = _largest(det.boxes) if n > 1 else 0
             crops.append(recognizer.align_image(image, det.landmarks[i : i + 1])[0])
-            chosen.append((path, digest, det.boxes[i], float(det.scores[i])))
+            box = det.boxes[i] * np.asarray([sx, sy, sx, sy])  # in the file's own pixels
+            chosen.append((path, digest, box, float(det.scores[i])))
         if not crops:
             continue
         embeddings = recognizer.embed_aligned(np.stack(crops))
         added = []
         for emb, (path, digest, box, score) in zip(embeddings, chosen):
-            if gallery.add_photo(name, emb, str(path), digest, box, score):
-                added.append(str(path))
+            try:
+                if gallery.add_photo(name, emb, str(path), digest, box, score):
+                    added.append(str(path))
+            except GalleryError as exc:  # e.g. a non-finite embedding: never stored
+                report.skip(path, f"not enrolled: {exc}")
         if added:
             report.enrolled.setdefault(stored or name, []).extend(added)
             if stored is None:
@@ -279,7 +317,7 @@ def run(args) -> int:
 
     if args.list or args.remove:
         try:
-            gallery = Gallery.open(args.gallery)
+            gallery = Gallery.open(args.gallery, read_only=not args.remove)
         except GalleryError as exc:
             print(f"error: {exc}", file=sys.stderr)
             return 2
@@ -302,8 +340,13 @@ def run(args) -> int:
             file=sys.stderr,
         )
         return 2
-    if not 0.0 <= args.min_score <= 1.0:
-        print(f"error: --min-score must be in [0, 1], got {args.min_score}", file=sys.stderr)
+    try:
+        check_min_score(args.min_score)
+        check_threshold(args.threshold)
+        limit = max_pixels(args)
+        check_output_file(args.report, [], "--report")
+    except ValueError as exc:
+        print(f"error: {exc}", file=sys.stderr)
         return 2
     try:
         name = args.recognizer
@@ -330,6 +373,7 @@ def run(args) -> int:
             recognizer,
             min_score=args.min_score,
             multi_face=args.multi_face,
+            max_pixels=limit,
         )
         for person, photos in report.enrolled.items():
             tag = " (new)" if person in report.new_people else " (added to existing person)"
@@ -343,9 +387,21 @@ def run(args) -> int:
             f"gallery {args.gallery}: {info['num_people']} people, {info['num_photos']} photos "
             f"({report.num_enrolled} enrolled now, {len(report.skipped)} skipped)"
         )
+    failed = 0
     if args.report is not None:
-        args.report.write_text(json.dumps(report.to_json(), indent=2))
+        try:
+            write_text_atomically(args.report, json.dumps(report.to_json(), indent=2))
+        except OSError as exc:
+            print(f"error: could not write {args.report}: {exc}", file=sys.stderr)
+            failed += 1
     if report.num_enrolled == 0 and (report.skipped or not report.already):
         print("error: nothing was enrolled", file=sys.stderr)
         return 1
-    return 0
+    if report.unreadable:
+        print(
+            f"error: {len(report.unreadable)} file(s) or folder(s) could not be read: "
+            + ", ".join(report.unreadable),
+            file=sys.stderr,
+        )
+        return 1
+    return 1 if failed else 0
