@@ -16,6 +16,7 @@ error / checkpoint / finish), every call passed on, the store written beside it.
 import json
 import sqlite3
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -175,6 +176,9 @@ class StoreSink:
             tuple[str, int], list[float]
         ] = {}  # (camera, track) -> best qualities so far
         self.enabled = True
+        self.store_s = (
+            0.0  # time spent writing the store during the job (recognitions, thumbnails, commits)
+        )
 
     def __getattr__(self, name):  # checkpoint_every, errors, summary, ... of the wrapped sink
         return getattr(self.inner, name)
@@ -254,6 +258,7 @@ class StoreSink:
         ``detections`` the step's host detections (processed pixels)."""
         if self.db is None:
             return
+        t0 = time.perf_counter()
         rows = []
         for (c, tid, d), emb in zip(keys, embeddings):
             box = np.asarray(detections.boxes[c, d], np.float64)
@@ -291,11 +296,13 @@ class StoreSink:
         self.db.executemany(
             "INSERT INTO recognitions VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)", rows
         )
+        self.store_s += time.perf_counter() - t0
 
     def write(self, c: int, rows, frame=None, scale: float = 1.0):
         self.inner.write(c, rows, frame, scale)
         pending = self._pending.pop(c, None)
         if pending and frame is not None and self.db is not None:
+            t0 = time.perf_counter()
             self.db.executemany(
                 "INSERT INTO thumbnails VALUES (?, ?, -1, ?, ?, ?, ?)",
                 [
@@ -303,17 +310,21 @@ class StoreSink:
                     for tid, step, fr, q, box in pending
                 ],
             )
+            self.store_s += time.perf_counter() - t0
 
     def error(self, camera: str, message: str, fatal: bool):
         self.inner.error(camera, message, fatal)
 
     def checkpoint(self, step: int, state, identities):
         if self.db is not None:
+            t0 = time.perf_counter()
             self.db.commit()  # rows of steps < step; a resume deletes anything later
+            self.store_s += time.perf_counter() - t0
         self.inner.checkpoint(step, state, identities)
 
     def finish(self, status: str, report: dict):
         self.pipe.on_recognition = None
+        report["store_s"] = round(self.store_s, 3)
         self.inner.finish(status, report)
         if self.db is None:
             return

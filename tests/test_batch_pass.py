@@ -6,6 +6,7 @@ weights; the second runs the job on the shared footage.
 
 import json
 import os
+import shutil
 import sqlite3
 
 import cv2
@@ -323,3 +324,179 @@ def test_interrupted_relabel_leaves_consistent_outputs(tmp_path, monkeypatch, fa
         assert tracks == old
     else:
         assert {v[0] for v in tracks.values()} == {"bob"}
+
+
+# ---- the job on real footage ---------------------------------------------------------------------------------
+def _video_frame(path, index):
+    cap = cv2.VideoCapture(str(path))
+    cap.set(cv2.CAP_PROP_POS_FRAMES, index)
+    ok, frame = cap.read()
+    cap.release()
+    assert ok, (path, index)
+    return frame
+
+
+def _enrol_frames(pipe, path, items):
+    """items: (name, BGR frame): the largest face of each frame is enrolled."""
+    g = Gallery.create(path, pipe.recognizer.identity)
+    for k, (name, image) in enumerate(items):
+        det = pipe.detector.detect([image])[0]
+        assert len(det) >= 1, name
+        big = int(
+            np.argmax((det.boxes[:, 2] - det.boxes[:, 0]) * (det.boxes[:, 3] - det.boxes[:, 1]))
+        )
+        g.add_photo(
+            name, pipe.recognizer.embed_image(image, det.landmarks[big : big + 1])[0], f"{k}"
+        )
+    g.close()
+    return path
+
+
+@pytest.fixture(scope="module")
+def footage(weights_dir, tmp_path_factory):
+    """The hamilton clip and Aishwarya_Rai/0 as two cameras; gallery 1 holds Lin-Manuel Miranda (one frame of the
+    clip), gallery 2 also Aishwarya Rai (three frames of hers)."""
+    from conftest import require_shared
+
+    from jaxface.detector import read_image
+    from jaxface.pipeline import FacePipeline
+
+    video = require_shared("data", "videos", "fr_short_hamilton_clip.mp4")
+    clip = require_shared("data", "youtube_faces", "Aishwarya_Rai", "0")
+    pipe = FacePipeline(None, weights_dir)
+    root = tmp_path_factory.mktemp("galleries")
+    lin = [("lin_manuel_miranda", _video_frame(video, 130))]
+    frames = sorted(clip.iterdir())
+    rai = [("aishwarya_rai", read_image(frames[k])[0]) for k in (0, 3, 6)]
+    g1 = _enrol_frames(pipe, root / "g1.db", lin)
+    g2 = _enrol_frames(pipe, root / "g2.db", lin + rai)
+    return [str(video), str(clip)], g1, g2
+
+
+def _job(weights_dir, inputs, out, gallery, **kwargs):
+    import time
+
+    from jaxface.pipeline import FacePipeline
+    from jaxface.runner import DirectorySink, run_job
+    from jaxface.trackstore import attach_store
+
+    pipe = FacePipeline(gallery, weights_dir)
+    every = kwargs.pop("checkpoint_every", 100)
+    online = kwargs.pop("online", False)
+    sink = attach_store(pipe, DirectorySink(out, checkpoint_every=every), online=online)
+    t0 = time.perf_counter()
+    report = run_job(pipe, inputs, sink, progress=False, **kwargs)
+    report["wall_s"] = time.perf_counter() - t0
+    return report
+
+
+def _camera(out, path):
+    cams = json.loads((out / "summary.json").read_text())["cameras"]
+    return next(name for name, info in cams.items() if info["path"] == str(path))
+
+
+def _store_rows(out, table, order):
+    db = sqlite3.connect(out / STORE_FILE)
+    rows = list(db.execute(f"SELECT * FROM {table} ORDER BY {order}"))
+    db.close()
+    return rows
+
+
+@pytest.mark.slow
+def test_relabel_gives_what_a_fresh_run_with_that_gallery_gives(weights_dir, footage, tmp_path):
+    import time
+
+    inputs, g1, g2 = footage
+    run1, run2 = tmp_path / "run1", tmp_path / "run2"
+    rep1 = _job(weights_dir, inputs, run1, g1, max_frames=160)
+    assert rep1["status"] == "complete" and rep1["batch"]["names"] == "final"
+    tracks = _consistent(run1)
+    # Lin-Manuel Miranda sings alone from about frame 100: named on the whole of his tracks there
+    lin = [r.split(",") for r in (run1 / "fr_short_hamilton_clip.csv").read_text().splitlines()]
+    lin = [f[10] for f in lin if 110 <= int(f[0]) <= 160]
+    assert lin and sum(n == "lin_manuel_miranda" for n in lin) >= 0.8 * len(lin)
+    rai_cam = _camera(run1, inputs[1])
+    rai = {v[0] for k, v in tracks.items() if k[0] == rai_cam}
+    assert rai and all(
+        n.startswith("unknown-") for n in rai
+    )  # not enrolled: a group, not 'unknown'
+    summary = json.loads((run1 / "summary.json").read_text())
+    assert set(summary["groups"]) >= rai and "lin_manuel_miranda" in summary["identities"]
+    db = sqlite3.connect(run1 / STORE_FILE)
+    n_thumbs, bad = 0, 0
+    for (jpeg,) in db.execute("SELECT jpeg FROM thumbnails"):
+        img = cv2.imdecode(np.frombuffer(jpeg, np.uint8), cv2.IMREAD_COLOR)
+        n_thumbs += 1
+        bad += img is None or img.shape != (112, 112, 3)
+    assert n_thumbs > 0 and bad == 0
+    assert db.execute("SELECT MAX(rank) FROM thumbnails").fetchone()[0] <= 2
+    db.close()
+
+    t0 = time.perf_counter()
+    info = relabel(run1, g2)
+    relabel_s = time.perf_counter() - t0
+    rep2 = _job(weights_dir, inputs, run2, g2, max_frames=160)
+    print(
+        f"relabel {relabel_s:.2f} s, run {rep2['wall_s']:.1f} s, {info['recognitions']} recognitions"
+    )
+    for cam in ("fr_short_hamilton_clip", rai_cam):
+        assert (run1 / f"{cam}.csv").read_bytes() == (run2 / f"{cam}.csv").read_bytes(), cam
+    assert _store_rows(run1, "tracks", "camera, track_id") == _store_rows(
+        run2, "tracks", "camera, track_id"
+    )
+    s1, s2 = (json.loads((r / "summary.json").read_text()) for r in (run1, run2))
+    assert s1["identities"] == s2["identities"] and s1["groups"] == s2["groups"]
+    assert "aishwarya_rai" in s2["identities"]
+    assert relabel_s < 0.2 * rep2["wall_s"]
+
+    # enrol a group of run 1 under a name and relabel: that person is named everywhere
+    fresh = tmp_path / "g_enrol.db"
+    shutil.copy(g1, fresh)
+    group = next(iter(rai))
+    relabel(run1, g1)
+    assert enroll_from_run(run1, group, "rai", fresh)["added"] >= 1
+    relabel(run1, fresh)
+    assert {v[0] for k, v in _tracks(run1).items() if k[0] == rai_cam} == {"rai"}
+
+
+@pytest.mark.slow
+def test_store_resumes_with_the_job_and_a_run_without_gallery_groups_everyone(
+    weights_dir, footage, tmp_path, monkeypatch
+):
+    from jaxface import runner
+
+    inputs = footage[0][1:]  # Aishwarya_Rai/0
+    kw = dict(max_frames=40, checkpoint_every=10)
+    full = _job(weights_dir, inputs, tmp_path / "full", None, **kw)
+    assert full["status"] == "complete"
+    labels = {v[0] for v in _consistent(tmp_path / "full").values()}
+    assert labels and all(n.startswith("unknown-") for n in labels)
+    assert full["faces_embedded"] > 0  # faces are embedded without a gallery
+
+    original = runner.DirectorySink.write
+    calls = {"n": 0}
+
+    def interrupting_write(self, c, rows, frame=None, scale=1.0):
+        calls["n"] += 1
+        if calls["n"] == 25:
+            raise KeyboardInterrupt
+        return original(self, c, rows, frame, scale)
+
+    monkeypatch.setattr(runner.DirectorySink, "write", interrupting_write)
+    part = _job(weights_dir, inputs, tmp_path / "part", None, **kw)
+    assert part["status"] == "interrupted"
+    assert len(_store_rows(tmp_path / "part", "recognitions", "step")) > 0
+    monkeypatch.setattr(runner.DirectorySink, "write", original)
+    again = _job(weights_dir, inputs, tmp_path / "part", None, resume=True, **kw)
+    assert again["status"] == "complete"
+    for table, order in (
+        ("recognitions", "camera, track_id, step"),
+        ("tracks", "camera, track_id"),
+        ("thumbnails", "camera, track_id, rank"),
+    ):
+        assert _store_rows(tmp_path / "full", table, order) == _store_rows(
+            tmp_path / "part", table, order
+        ), table
+    cam = _camera(tmp_path / "full", inputs[0])
+    full_csv = (tmp_path / "full" / f"{cam}.csv").read_bytes()
+    assert full_csv and full_csv == (tmp_path / "part" / f"{cam}.csv").read_bytes()
