@@ -4,7 +4,7 @@ time, so every convolution carries a bias."""
 import flax.linen as nn
 import jax.numpy as jnp
 
-from jaxface.ops.conv import conv2d, depthwise_conv2d
+from jaxface.ops.conv import ConvImpl, conv2d_with, depthwise_conv2d
 
 
 def _pad(p: int | tuple[int, int]):
@@ -13,13 +13,15 @@ def _pad(p: int | tuple[int, int]):
 
 
 class Conv(nn.Module):
-    """Dense convolution: NHWC, kernel (kh, kw, in, out), symmetric padding as in torch's ``padding=p``."""
+    """Dense convolution: NHWC, kernel (kh, kw, in, out), symmetric padding as in torch's ``padding=p``; computed
+    as ``impl`` says (1x1 as a channel matmul, RGB stems as shifted multiply-adds on CPU: ops.conv.ConvImpl)."""
 
     features: int
     kernel_size: tuple[int, int] = (3, 3)
     stride: int | tuple[int, int] = 1
     padding: int | tuple[int, int] = 0
     use_bias: bool = True
+    impl: ConvImpl = ConvImpl()
 
     @nn.compact
     def __call__(self, x):
@@ -34,7 +36,9 @@ class Conv(nn.Module):
             if self.use_bias
             else None
         )
-        return conv2d(x, kernel, bias, stride=self.stride, padding=_pad(self.padding))
+        return conv2d_with(
+            self.impl, x, kernel, bias, stride=self.stride, padding=_pad(self.padding)
+        )
 
 
 class DepthwiseConv(nn.Module):
@@ -44,6 +48,7 @@ class DepthwiseConv(nn.Module):
     stride: int | tuple[int, int] = 1
     padding: int | tuple[int, int] = 1
     use_bias: bool = True
+    impl: ConvImpl = ConvImpl()
 
     @nn.compact
     def __call__(self, x):
@@ -52,7 +57,14 @@ class DepthwiseConv(nn.Module):
             "kernel", nn.initializers.lecun_normal(), (*self.kernel_size, 1, c), x.dtype
         )
         bias = self.param("bias", nn.initializers.zeros, (c,), x.dtype) if self.use_bias else None
-        return depthwise_conv2d(x, kernel, bias, stride=self.stride, padding=_pad(self.padding))
+        return depthwise_conv2d(
+            x,
+            kernel,
+            bias,
+            stride=self.stride,
+            padding=_pad(self.padding),
+            impl=self.impl.depthwise,
+        )
 
 
 class PReLU(nn.Module):

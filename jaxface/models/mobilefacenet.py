@@ -31,6 +31,7 @@ import flax.linen as nn
 import jax.numpy as jnp
 
 from jaxface.models.layers import Conv, DepthwiseConv, PReLU
+from jaxface.ops.conv import ConvImpl
 
 # Paper Table 1 bottleneck setting: (expansion t, output channels c, repeats n, first stride s).
 PAPER_BOTTLENECKS: tuple[tuple[int, int, int, int], ...] = (
@@ -220,15 +221,17 @@ class ConvBlock(nn.Module):
     padding: int = 0
     depthwise: bool = False
     activation: str | None = "prelu"
+    impl: ConvImpl = ConvImpl()
 
     @nn.compact
     def __call__(self, x):
+        k, s, p, impl = self.kernel_size, self.stride, self.padding, self.impl
         if self.depthwise:
-            x = DepthwiseConv(self.kernel_size, self.stride, self.padding, name="conv")(x)
-        elif tuple(self.kernel_size) == (1, 1) and self.stride == 1 and self.padding == 0:
+            x = DepthwiseConv(k, s, p, impl=impl, name="conv")(x)
+        elif tuple(k) == (1, 1) and s == 1 and p == 0:
             x = PointwiseConv(self.features, name="conv")(x)
         else:
-            x = Conv(self.features, self.kernel_size, self.stride, self.padding, name="conv")(x)
+            x = Conv(self.features, k, s, p, impl=impl, name="conv")(x)
         if self.activation is not None:
             x = _act(self.activation, x, "prelu")
         return x
@@ -242,6 +245,7 @@ class Bottleneck(nn.Module):
     expansion: int
     stride: int
     activation: str
+    impl: ConvImpl = ConvImpl()
 
     @nn.compact
     def __call__(self, x):
@@ -255,6 +259,7 @@ class Bottleneck(nn.Module):
             1,
             depthwise=True,
             activation=self.activation,
+            impl=self.impl,
             name="depthwise",
         )(y)
         y = ConvBlock(self.out_channels, (1, 1), activation=None, name="project")(y)
@@ -293,20 +298,24 @@ class MobileFaceNet(nn.Module):
 
     ``__call__(x) -> (embedding, intermediates)``: x is the preprocessed crop batch (N, H, W, 3) float32 in the
     variant's normalisation (see :func:`preprocess`); embedding (N, D) is the raw (not normalised) output of the
-    upstream model; intermediates holds 'features' (N, H/16, W/16, 512) and 'gdc' (N, 512).
+    upstream model; intermediates holds 'features' (N, H/16, W/16, 512) and 'gdc' (N, 512). ``impl`` picks how the
+    convolutions are computed (ops.conv.ConvImpl; same params and results).
     """
 
     config: MobileFaceNetConfig
+    impl: ConvImpl = ConvImpl()
 
     @nn.compact
     def __call__(self, x):
-        cfg = self.config
+        cfg, impl = self.config, self.impl
         if tuple(x.shape[1:]) != (*cfg.input_size, 3):
             raise ValueError(
                 f"MobileFaceNet {cfg.name} expects (N, {cfg.input_size[0]}, {cfg.input_size[1]}, 3) "
                 f"input, got {tuple(x.shape)}"
             )
-        x = ConvBlock(cfg.stem_channels, (3, 3), 2, 1, activation=cfg.activation, name="conv1")(x)
+        x = ConvBlock(
+            cfg.stem_channels, (3, 3), 2, 1, activation=cfg.activation, impl=impl, name="conv1"
+        )(x)
         if cfg.stem_pointwise:
             x = ConvBlock(
                 cfg.stem_channels,
@@ -315,6 +324,7 @@ class MobileFaceNet(nn.Module):
                 1,
                 depthwise=True,
                 activation=cfg.stem_activation,
+                impl=impl,
                 name="conv2_dw",
             )(x)
             x = ConvBlock(
@@ -328,13 +338,14 @@ class MobileFaceNet(nn.Module):
                 1,
                 depthwise=True,
                 activation=cfg.activation,
+                impl=impl,
                 name="conv2_dw",
             )(x)
         index = 0
         for t, c, n, s in cfg.bottlenecks:
             for i in range(n):
                 x = Bottleneck(
-                    c, t, s if i == 0 else 1, cfg.activation, name=f"bottleneck_{index}"
+                    c, t, s if i == 0 else 1, cfg.activation, impl, name=f"bottleneck_{index}"
                 )(x)
                 index += 1
         features = ConvBlock(
