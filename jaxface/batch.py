@@ -19,6 +19,7 @@ network runs, so it takes seconds for hours of footage.
   CSVs, the summary and the store always agree.
 """
 
+import csv
 import json
 import os
 import shutil
@@ -111,8 +112,18 @@ class CsvTracks:
     together: set = field(default_factory=set)  # {((cam, a), (cam, b))} with a < b
 
 
+def _csv_text(value: str) -> str:
+    """The identity column as the job writes it (``jaxface.runner.csv_text`` where it exists)."""
+    try:
+        from jaxface.runner import csv_text
+    except ImportError:
+        return str(value).replace(",", "_")
+    return csv_text(value)
+
+
 def _parse(line: str, path: Path, number: int) -> list[str]:
-    fields = line.rstrip("\n").split(",")
+    """The 12 fields of one CSV line (the identity column may be quoted, RFC 4180)."""
+    fields = next(csv.reader([line.rstrip("\n")]), [])
     if len(fields) != 12:
         raise BatchError(
             f"{path} line {number}: expected 12 comma-separated columns "
@@ -358,9 +369,10 @@ def finalize(
                     for number, line in enumerate(f, 1):
                         fields = _parse(line, src, number)
                         d = decisions[(cam, int(fields[1]))]
-                        fields[10] = d.identity.replace(",", "_")
-                        fields[11] = f"{d.similarity:.4f}"
-                        lines.append(",".join(fields) + "\n")
+                        lines.append(
+                            ",".join(fields[:10] + [_csv_text(d.identity), f"{d.similarity:.4f}"])
+                            + "\n"
+                        )
                         builder.add(
                             cam,
                             info.get("fps") or 25.0,

@@ -5,7 +5,7 @@ import importlib
 import sys
 
 # sub-command name -> module in jaxface.commands (imported only when the CLI runs)
-COMMANDS = ("detect", "enroll", "identify", "embed", "track", "train-idnet")
+COMMANDS = ("detect", "enroll", "identify", "embed", "track", "relabel", "train-idnet")
 _NO_CACHE_HELP = (
     "do not use the persistent compilation cache (default: on, in $JAXFACE_CACHE or "
     "~/.cache/jaxface/jax; JAXFACE_CACHE=off also turns it off)"

@@ -500,3 +500,22 @@ def test_store_resumes_with_the_job_and_a_run_without_gallery_groups_everyone(
     cam = _camera(tmp_path / "full", inputs[0])
     full_csv = (tmp_path / "full" / f"{cam}.csv").read_bytes()
     assert full_csv and full_csv == (tmp_path / "part" / f"{cam}.csv").read_bytes()
+
+
+def test_relabel_command(tmp_path, capsys):
+    from jaxface.cli import main
+
+    p = _axis(1, 0.1, 5)
+    run = _fake_run(tmp_path / "run", {"cam": {1: [(1, p, 0.9)], 2: [(1, _axis(2), 0.9)]}})
+    g = tmp_path / "g.db"
+    _gallery(g, [("bob", p)]).close()
+    assert main(["relabel", str(run), "--gallery", str(g)]) == 0
+    assert json.loads(capsys.readouterr().out)["named_tracks"] == 1
+    assert {v[0] for v in _consistent(run).values()} == {"bob", "unknown-1"}
+    assert main(["relabel", str(run), "--no-gallery", "--quiet"]) == 0
+    assert {v[0] for v in _consistent(run).values()} == {"unknown-1", "unknown-2"}
+    assert main(["relabel", str(tmp_path / "nope")]) == 2
+    assert "nope is not a run folder" in capsys.readouterr().err
+    assert main(["relabel", str(run), "--gallery", str(g), "--no-gallery"]) == 2
+    assert main(["relabel", str(run), "--gallery", str(tmp_path / "missing.db")]) == 2
+    assert "missing.db does not exist" in capsys.readouterr().err
