@@ -9,27 +9,168 @@ Output folder layout (documented in the README):
   and errors, and the run metadata (weights, thresholds, versions, timings), with ``status`` complete / interrupted /
   failed;
 * ``<camera>.mp4`` with ``--video``: annotated frames;
-* ``.jaxface_checkpoint/``: tracker state, identity evidence and the CSV byte offsets of the last checkpoint, which
-  ``--resume`` continues from.
+* ``.jaxface_checkpoint/checkpoint.jxc``: ONE file (written under a temporary name, fsynced, then renamed over the
+  old one) holding the tracker state, identity evidence, the CSV byte offsets and sha256 of the last checkpoint and
+  the job's fingerprint (inputs with sizes and mtimes, config, gallery content, weights, version), behind a sha256
+  of the whole payload; ``--resume`` verifies all of it before touching anything and continues from it;
+* ``.jaxface_reserve``: a few MB held while the job runs and deleted on a write failure, so the final ``failed``
+  summary still fits on a full disk.
+
+Sink interface: :func:`run_job` drives any object with these methods, called in this order (``MemorySink`` keeps
+rows in memory, ``DirectorySink`` writes the folder above; a track store can be one more sink, or wrap one):
+
+* ``begin(infos, meta, resume) -> (checkpoint_meta, tracker_arrays) | None``: once, before any frame. ``infos`` are
+  the opened cameras' :class:`~jaxface.video.SourceInfo`, ``meta`` the run metadata (``meta["fingerprint"]`` says
+  what the job is: compare it before resuming). Returns the state to resume from, or None to start at step 0.
+  Raises :class:`OutputError` (a subclass for resume problems: :class:`ResumeError`) before writing anything.
+* ``write(c, rows, frame=None, scale=1.0)``: the rows of camera ``c`` for one step (only cameras with a frame this
+  step); ``frame`` is the decoded BGR frame and ``scale`` maps row boxes onto it (for drawing).
+* ``error(camera, message, fatal)``: a problem of one camera (``"*"``: the job); fatal when the camera stopped.
+* ``checkpoint(step, state, identities)``: everything up to ``step`` steps is written; make it resumable.
+* ``finish(status, report)``: once, last, also after failures: ``status`` is complete / interrupted / failed.
 """
 
+import errno
+import hashlib
+import io
 import json
+import math
 import os
-import shutil
+import signal
+import socket
 import sys
+import threading
 import time
 from pathlib import Path
 
 import numpy as np
 
 from jaxface.pipeline import FacePipeline, TrackIdentities, TrackRow, pipeline_metadata
-from jaxface.video import CameraReader, SourceError, camera_names, open_source
+from jaxface.video import (
+    IMAGE_SUFFIXES,
+    CameraReader,
+    SourceError,
+    camera_names,
+    check_camera_names,
+    open_source,
+    safe_name,
+)
 
 CHECKPOINT_DIR = ".jaxface_checkpoint"
+CHECKPOINT_FILE = "checkpoint.jxc"
+CHECKPOINT_MAGIC = b"JAXFACE-CHECKPOINT 2\n"
+CHECKPOINT_FORMAT = 2
+# checkpoint files of jaxface before format 2 (two files renamed one after the other); recognised, never resumed
+_LEGACY_CHECKPOINT_FILES = (
+    "checkpoint.json",
+    "tracker.npz",
+    "checkpoint.tmp.json",
+    "tracker.tmp.npz",
+)
+RESERVE_FILE = ".jaxface_reserve"
+RESERVE_BYTES = (
+    4 * 2**20
+)  # room for the final summary on a full disk (summaries of long runs are ~100 kB)
+SUMMARY_FILE = "summary.json"
+_FIXED_OUTPUTS = (
+    SUMMARY_FILE,
+    "summary.json.partial",
+    f".{SUMMARY_FILE}.tmp",
+    RESERVE_FILE,
+    ".jaxface_write_test",
+)
 
 
 class OutputError(OSError):
     """The output folder cannot be used or written."""
+
+
+class ResumeError(OutputError):
+    """``--resume`` cannot continue this folder: no or a damaged checkpoint, or another job's (inputs, config...)."""
+
+
+class JobError(ValueError):
+    """The job's arguments are unusable (an input given twice, colliding camera names, a bad fps...)."""
+
+
+def _open_for_write(path: Path, mode: str):
+    """Every byte the DirectorySink writes goes through here: unbuffered, so what ``write`` returned is in the file
+    (tests put a simulated full disk behind this function)."""
+    return open(path, mode, buffering=0)
+
+
+def _write_all(f, data: bytes, path) -> None:
+    """Write all of ``data`` to a raw file (raw writes may be partial); OSError names the file."""
+    view = memoryview(data)
+    try:
+        while view:
+            n = f.write(view)
+            if not n:
+                raise OSError(errno.EIO, "write returned no progress")
+            view = view[n:]
+    except OSError as exc:
+        raise OSError(exc.errno, exc.strerror or str(exc), str(path)) from exc
+
+
+def _fsync_dir(folder: Path) -> None:
+    try:
+        fd = os.open(folder, os.O_RDONLY)
+    except OSError:  # not possible on every platform; the rename itself is atomic anyway
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
+
+
+def _atomic_write(path: Path, data: bytes, durable: bool = False) -> None:
+    """Replace ``path`` by ``data`` with one rename: readers see the old file or the new one, never a mix. A failed
+    write removes its temporary file (a killed process leaves it; the next write overwrites it)."""
+    tmp = path.with_name(f".{path.name}.tmp")
+    try:
+        with _open_for_write(tmp, "wb") as f:
+            _write_all(f, data, tmp)
+            if durable:
+                os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except Exception:
+        try:
+            tmp.unlink()
+        except OSError:
+            pass
+        raise
+    if durable:
+        _fsync_dir(path.parent)
+
+
+def strict_json(obj):
+    """``obj`` with every NaN/inf float replaced by None, so ``json.dumps(allow_nan=False)`` writes strict JSON."""
+    if isinstance(obj, float):
+        return obj if math.isfinite(obj) else None
+    if isinstance(obj, dict):
+        return {k: strict_json(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [strict_json(v) for v in obj]
+    if isinstance(obj, np.generic):
+        return strict_json(obj.item())
+    return obj
+
+
+def _tag_nonfinite(obj):
+    """Checkpoint JSON keeps NaN/inf exactly (as tagged objects) and stays strict JSON."""
+    if isinstance(obj, float) and not math.isfinite(obj):
+        return {"__float__": repr(obj)}
+    if isinstance(obj, dict):
+        return {k: _tag_nonfinite(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_tag_nonfinite(v) for v in obj]
+    return obj
+
+
+def _untag_nonfinite(d: dict):
+    return float(d["__float__"]) if set(d) == {"__float__"} else d
 
 
 class SummaryBuilder:
@@ -123,9 +264,25 @@ class MemorySink:
         self.report = report
 
 
+_FORMULA_START = ("=", "+", "-", "@")
+
+
+def csv_text(value: str) -> str:
+    """A text field that CSV readers parse back and spreadsheets do not run (OWASP "CSV injection"): control
+    characters (newlines, tabs...) become spaces, a field starting with ``= + - @`` gets a leading ``'``, and a field
+    holding ``,`` or ``"`` is quoted with ``"`` doubled (RFC 4180), so ``csv.reader`` returns the escaped text."""
+    text = "".join(" " if ord(ch) < 32 or ord(ch) == 127 else ch for ch in str(value))
+    if text.lstrip().startswith(_FORMULA_START):
+        text = "'" + text
+    if "," in text or '"' in text:
+        text = '"' + text.replace('"', '""') + '"'
+    return text
+
+
 def format_row(r: TrackRow) -> str:
+    """One CSV line (MOTChallenge columns, then identity and similarity); the identity is escaped by csv_text."""
     x1, y1, x2, y2 = r.box_xyxy
-    name = r.identity.replace(",", "_")
+    name = csv_text(r.identity)
     return (
         f"{r.frame},{r.track_id},{x1:.2f},{y1:.2f},{x2 - x1:.2f},{y2 - y1:.2f},{r.score:.4f},-1,-1,-1,"
         f"{name},{r.similarity:.4f}\n"
@@ -133,16 +290,40 @@ def format_row(r: TrackRow) -> str:
 
 
 class DirectorySink:
-    """Writes the output folder incrementally; see the module docstring for the layout."""
+    """Writes the output folder incrementally; see the module docstring for the layout.
 
-    def __init__(self, out_dir: str | Path, video: bool = False, checkpoint_every: int = 100):
+    Rows are written and flushed (unbuffered) on every step; a checkpoint fsyncs them and records their offsets.
+    A fresh run refuses a non-empty folder unless ``force`` (which deletes only the files this job writes);
+    ``begin(..., resume=True)`` verifies the checkpoint, the job's fingerprint and the CSVs before changing anything.
+    """
+
+    def __init__(
+        self,
+        out_dir: str | Path,
+        video: bool = False,
+        checkpoint_every: int = 100,
+        force: bool = False,
+    ):
+        if (
+            isinstance(checkpoint_every, bool)
+            or not isinstance(checkpoint_every, int)
+            or checkpoint_every < 1
+        ):
+            raise JobError(f"checkpoint_every must be an integer >= 1, got {checkpoint_every!r}")
         self.out_dir = Path(out_dir)
         self.video = video
         self.checkpoint_every = checkpoint_every
+        self.force = force
         self.summary = SummaryBuilder()
         self.errors: list[dict] = []
+        self.infos = []
+        self.meta: dict = {}
         self._files = []
+        self._paths: list[Path] = []
+        self._complete: list[int] = []  # per CSV: bytes of complete rows written
+        self._hashers = []
         self._writers = []
+        self._resumed_step = None
         if self.out_dir.exists() and not self.out_dir.is_dir():
             raise OutputError(f"output folder {self.out_dir} exists and is a file")
         try:
@@ -160,60 +341,215 @@ class DirectorySink:
     def ckpt_dir(self) -> Path:
         return self.out_dir / CHECKPOINT_DIR
 
+    @property
+    def ckpt_path(self) -> Path:
+        return self.ckpt_dir / CHECKPOINT_FILE
+
     def load_checkpoint(self):
-        meta_path = self.ckpt_dir / "checkpoint.json"
-        if not meta_path.is_file():
+        """(meta, tracker arrays) of the folder's checkpoint, None when there is none; ResumeError when it is
+        damaged or of an older format. Reads only."""
+        path = self.ckpt_path
+        if not path.is_file():
+            if any((self.ckpt_dir / n).exists() for n in _LEGACY_CHECKPOINT_FILES):
+                raise ResumeError(
+                    f"--resume: {self.ckpt_dir} was written by an older jaxface (two-file checkpoint, which cannot "
+                    "be verified); start again with --force"
+                )
             return None
-        meta = json.loads(meta_path.read_text())
-        with np.load(self.ckpt_dir / "tracker.npz", allow_pickle=False) as data:
-            arrays = {k: data[k] for k in data.files}
+        try:
+            data = path.read_bytes()
+        except OSError as exc:
+            raise ResumeError(
+                f"--resume: cannot read the checkpoint {path}: {exc.strerror or exc}"
+            ) from exc
+        what = _checkpoint_problem(data)
+        if what is None:
+            try:
+                with np.load(
+                    io.BytesIO(data[len(CHECKPOINT_MAGIC) + 65 :]), allow_pickle=False
+                ) as npz:
+                    arrays = {k: npz[k] for k in npz.files}
+                meta = json.loads(arrays.pop("__meta__").tobytes(), object_hook=_untag_nonfinite)
+                if meta.get("format") != CHECKPOINT_FORMAT:
+                    what = f"format {meta.get('format')!r}, expected {CHECKPOINT_FORMAT}"
+            except (
+                ValueError,
+                KeyError,
+                OSError,
+                EOFError,
+            ) as exc:  # zip or JSON damage behind a good checksum
+                what = f"unreadable contents ({type(exc).__name__}: {exc})"
+        if what is not None:
+            raise ResumeError(
+                f"--resume: damaged checkpoint {path}: {what}; nothing in {self.out_dir} was changed (start again "
+                "with --force)"
+            )
         return meta, arrays
+
+    def _folder_entries(self) -> list[str]:
+        return sorted(p.name for p in self.out_dir.iterdir() if p.name != ".jaxface_write_test")
+
+    def _verify_resume(self, infos, fingerprint):
+        """The checkpoint to resume from, after checking it against this job and the CSVs (ResumeError if not)."""
+        loaded = self.load_checkpoint()
+        if loaded is None:
+            # empty, or stopped before its first checkpoint (only this job's own files): nothing to verify
+            own = {*_FIXED_OUTPUTS, CHECKPOINT_DIR} | {
+                f"{i.name}.{x}" for i in infos for x in ("csv", "mp4")
+            }
+            entries = [e for e in self._folder_entries() if e not in own]
+            if self.ckpt_dir.is_dir():
+                entries += [
+                    f"{CHECKPOINT_DIR}/{p.name}"
+                    for p in self.ckpt_dir.iterdir()
+                    if p.name != f".{CHECKPOINT_FILE}.tmp"
+                ]
+            if entries:
+                raise ResumeError(
+                    f"--resume: {self.out_dir} holds no jaxface checkpoint ({CHECKPOINT_DIR}/{CHECKPOINT_FILE}) but "
+                    f"is not empty ({_listing(entries)}); start again with --force, or use another folder"
+                )
+            print(
+                f"note: no checkpoint in {self.out_dir}; starting from the beginning",
+                file=sys.stderr,
+            )
+            return None
+        ck, arrays = loaded
+        names = [i.name for i in infos]
+        problems = _differences(ck.get("fingerprint"), json.loads(json.dumps(fingerprint)))
+        if ck.get("cameras") != names:
+            problems.insert(0, f"cameras: checkpoint {ck.get('cameras')}, now {names}")
+        if problems:
+            raise ResumeError(
+                f"--resume: {self.out_dir} holds another job's results: "
+                + "; ".join(problems[:8])
+                + (f" (and {len(problems) - 8} more)" if len(problems) > 8 else "")
+                + ". Resume with the same inputs and options, or start again with --force"
+            )
+        for c, name in enumerate(names):
+            path = self.out_dir / f"{name}.csv"
+            offset, digest = ck["csv_offsets"][c], ck["csv_sha256"][c]
+            try:
+                size = path.stat().st_size
+                with open(path, "rb") as f:
+                    prefix = f.read(offset)
+            except OSError as exc:
+                raise ResumeError(
+                    f"--resume: {path}: {exc.strerror or exc}; it was written up to byte {offset}"
+                ) from exc
+            if size < offset or hashlib.sha256(prefix).hexdigest() != digest:
+                raise ResumeError(
+                    f"--resume: {path} is not the file the checkpoint recorded (size {size}, checkpoint {offset} bytes "
+                    "with another sha256): it was changed since; start again with --force"
+                )
+        return ck, arrays
+
+    def _clear_previous_outputs(self, infos) -> None:
+        """--force: delete the files a jaxface job writes here (of the earlier run, per its summary, and of this
+        one), and nothing else."""
+        names = {i.name for i in infos}
+        try:
+            earlier = json.loads((self.out_dir / SUMMARY_FILE).read_text())
+            names |= {
+                n for n in earlier.get("cameras", {}) if isinstance(n, str) and safe_name(n) == n
+            }
+        except (OSError, ValueError, AttributeError):
+            pass
+        victims = [self.out_dir / n for n in _FIXED_OUTPUTS]
+        for n in names:
+            victims += [self.out_dir / f"{n}.csv", self.out_dir / f"{n}.mp4"]
+            victims += list(self.out_dir.glob(f"{n}.from*.mp4"))
+        victims += [
+            self.ckpt_dir / n
+            for n in (CHECKPOINT_FILE, f".{CHECKPOINT_FILE}.tmp", *_LEGACY_CHECKPOINT_FILES)
+        ]
+        removed = []
+        for v in victims:
+            if v.is_file() or v.is_symlink():
+                v.unlink()
+                removed.append(v.name)
+        if self.ckpt_dir.is_dir():
+            try:
+                self.ckpt_dir.rmdir()
+            except OSError:
+                pass  # holds files that are not ours: left alone
+        kept = self._folder_entries()
+        print(
+            f"note: --force: removed {len(removed)} file(s) of an earlier run from {self.out_dir}"
+            + (f"; kept {len(kept)} other(s): {_listing(kept)}" if kept else ""),
+            file=sys.stderr,
+        )
 
     def begin(self, infos, meta, resume: bool):
         self.infos = infos
         self.meta = meta
         self.started = time.time()
+        fingerprint = meta.get("fingerprint")
         restored = None
-        if not resume and self.ckpt_dir.exists():
-            # a fresh run replaces the folder's outputs: a checkpoint of an earlier run must not be resumed into them
-            shutil.rmtree(self.ckpt_dir)
+        # everything that can refuse the folder happens before the first byte is written
         if resume:
-            restored = self.load_checkpoint()
-            if restored is None:
-                print(
-                    f"note: no checkpoint in {self.out_dir}; starting from the beginning",
-                    file=sys.stderr,
+            restored = self._verify_resume(infos, fingerprint)
+        elif self._folder_entries():
+            if not self.force:
+                raise OutputError(
+                    f"output folder {self.out_dir} is not empty ({_listing(self._folder_entries())}): continue its run "
+                    "with --resume, replace its jaxface outputs with --force, or choose another folder"
                 )
-            else:
-                ck, _ = restored
-                if ck["cameras"] != [i.path for i in infos]:
-                    raise OutputError(
-                        f"--resume: {self.out_dir} was made from cameras {ck['cameras']}, not {[i.path for i in infos]}"
-                    )
-                self.summary.restore(ck["summary"])
-                self.errors = ck.get("errors", [])
-        self._files = []
+            self._clear_previous_outputs(infos)
+        self._make_reserve()
+        self._files, self._paths, self._complete, self._hashers = [], [], [], []
         for c, info in enumerate(infos):
             path = self.out_dir / f"{info.name}.csv"
+            hasher = hashlib.sha256()
             if restored is not None:
                 offset = restored[0]["csv_offsets"][c]
-                with open(path, "ab") as f:
-                    f.truncate(
-                        offset
-                    )  # drop rows written after the last checkpoint: they are recomputed
-                self._files.append(open(path, "a", encoding="utf-8"))
+                # rows written after the last checkpoint are dropped: they are computed again
+                os.truncate(path, offset)
+                with open(path, "rb") as f:
+                    hasher.update(f.read())
+                self._files.append(_open_for_write(path, "ab"))
+                self._complete.append(offset)
             else:
-                self._files.append(open(path, "w", encoding="utf-8"))
+                self._files.append(_open_for_write(path, "wb"))
+                self._complete.append(0)
+            self._paths.append(path)
+            self._hashers.append(hasher)
+        if restored is not None:
+            ck = restored[0]
+            self.summary.restore(ck["summary"])
+            self.errors = ck.get("errors", [])
+            self._resumed_step = int(ck["step"])
         self._writers = [None] * len(infos)
         self._write_summary("running")
         return restored
 
+    def _make_reserve(self) -> None:
+        path = self.out_dir / RESERVE_FILE
+        try:
+            with _open_for_write(path, "wb") as f:
+                _write_all(
+                    f, os.urandom(RESERVE_BYTES), path
+                )  # random: no file system compresses it away
+        except OSError as exc:
+            try:
+                path.unlink()
+            except OSError:
+                pass
+            raise OutputError(
+                f"cannot write to output folder {self.out_dir}: {exc.strerror or exc} (while reserving "
+                f"{RESERVE_BYTES // 2**20} MB for the final summary)"
+            ) from exc
+
+    def _drop_reserve(self) -> None:
+        try:
+            (self.out_dir / RESERVE_FILE).unlink()
+        except OSError:
+            pass
+
     def _video_writer(self, c: int, frame, fps: float):
         import cv2
 
-        suffix = (
-            "" if not (self.ckpt_dir / "checkpoint.json").exists() else f".from{int(time.time())}"
-        )
+        suffix = "" if not self._resumed_step else f".from{self._resumed_step}"
         path = self.out_dir / f"{self.infos[c].name}{suffix}.mp4"
         writer = cv2.VideoWriter(
             str(path), cv2.VideoWriter_fourcc(*"mp4v"), fps, (frame.shape[1], frame.shape[0])
@@ -223,10 +559,13 @@ class DirectorySink:
         return writer
 
     def write(self, c: int, rows: list[TrackRow], frame=None, scale: float = 1.0):
-        f = self._files[c]
-        for r in rows:
-            f.write(format_row(r))
-            self.summary.add(self.infos[c].name, self.infos[c].fps, r)
+        if rows:
+            data = "".join(format_row(r) for r in rows).encode("utf-8")
+            _write_all(self._files[c], data, self._paths[c])
+            self._complete[c] += len(data)
+            self._hashers[c].update(data)
+            for r in rows:
+                self.summary.add(self.infos[c].name, self.infos[c].fps, r)
         if self.video and frame is not None:
             if self._writers[c] is None:
                 self._writers[c] = self._video_writer(c, frame, self.infos[c].fps)
@@ -236,27 +575,30 @@ class DirectorySink:
         self.errors.append({"camera": camera, "error": message, "fatal": fatal})
 
     def checkpoint(self, step: int, state, identities: TrackIdentities):
-        offsets = []
-        for f in self._files:
-            f.flush()
-            os.fsync(f.fileno())
-            offsets.append(f.tell())
-        self.ckpt_dir.mkdir(exist_ok=True)
+        for f, path in zip(self._files, self._paths):
+            try:
+                os.fsync(f.fileno())
+            except OSError as exc:
+                raise OSError(exc.errno, exc.strerror, str(path)) from exc
         arrays = {k: np.asarray(v) for k, v in state._asdict().items()}
-        tmp = self.ckpt_dir / "tracker.tmp.npz"
-        np.savez(tmp, **arrays)
         meta = {
+            "format": CHECKPOINT_FORMAT,
             "step": step,
-            "cameras": [i.path for i in self.infos],
-            "csv_offsets": offsets,
+            "cameras": [i.name for i in self.infos],
+            "fingerprint": self.meta.get("fingerprint"),
+            "csv_offsets": list(self._complete),
+            "csv_sha256": [h.hexdigest() for h in self._hashers],
             "identities": identities.to_json(),
             "summary": self.summary.state(),
             "errors": self.errors,
         }
-        tmp_meta = self.ckpt_dir / "checkpoint.tmp.json"
-        tmp_meta.write_text(json.dumps(meta))
-        os.replace(tmp, self.ckpt_dir / "tracker.npz")
-        os.replace(tmp_meta, self.ckpt_dir / "checkpoint.json")
+        text = json.dumps(_tag_nonfinite(meta), allow_nan=False, default=_json_default)
+        buf = io.BytesIO()
+        np.savez(buf, __meta__=np.frombuffer(text.encode("utf-8"), np.uint8), **arrays)
+        payload = buf.getvalue()
+        digest = hashlib.sha256(payload).hexdigest().encode("ascii")
+        self.ckpt_dir.mkdir(exist_ok=True)
+        _atomic_write(self.ckpt_path, CHECKPOINT_MAGIC + digest + b"\n" + payload, durable=True)
         self._write_summary("running")
 
     def _write_summary(self, status: str, report: dict | None = None):
@@ -270,6 +612,7 @@ class DirectorySink:
                     "frames_expected": i.num_frames,
                     "size": [i.width, i.height],
                     "csv": f"{i.name}.csv",
+                    **({"note": i.note} if getattr(i, "note", None) else {}),
                 }
                 for i in self.infos
             },
@@ -277,22 +620,238 @@ class DirectorySink:
             "errors": self.errors,
             "run": {**self.meta, **(report or {})},
         }
-        tmp = self.out_dir / "summary.json.partial"
-        tmp.write_text(json.dumps(payload, indent=2, default=str))
-        os.replace(tmp, self.out_dir / "summary.json")
+        text = json.dumps(strict_json(payload), indent=2, allow_nan=False, default=_json_default)
+        _atomic_write(self.out_dir / SUMMARY_FILE, text.encode("utf-8"))
 
     def finish(self, status: str, report: dict):
-        for f in self._files:
+        # first give the reserve back: on a full disk it is what lets the final summary be written
+        self._drop_reserve()
+        for f, path in zip(self._files, self._paths):
             try:
                 f.close()
             except OSError as exc:
                 self.errors.append(
-                    {"camera": "*", "error": f"closing {f.name}: {exc}", "fatal": True}
+                    {"camera": "*", "error": f"closing {path}: {exc}", "fatal": True}
                 )
+        if status != "complete":
+            # a write that failed half way leaves part of a row: cut each CSV back to its last complete row
+            for path, size in zip(self._paths, self._complete):
+                try:
+                    if path.stat().st_size > size:
+                        os.truncate(path, size)
+                except OSError as exc:
+                    self.errors.append(
+                        {
+                            "camera": "*",
+                            "error": f"cutting {path} back to its last row: {exc}",
+                            "fatal": True,
+                        }
+                    )
         for w in self._writers:
             if w is not None:
                 w.release()
+        for tmp in (
+            self.ckpt_dir / f".{CHECKPOINT_FILE}.tmp",
+            self.out_dir / "summary.json.partial",
+        ):
+            try:
+                tmp.unlink()
+            except OSError:
+                pass
         self._write_summary(status, report)
+
+
+def _checkpoint_problem(data: bytes) -> str | None:
+    """What is wrong with the bytes of a checkpoint file, or None (magic line, then sha256 line, then payload)."""
+    head = len(CHECKPOINT_MAGIC)
+    if not data.startswith(CHECKPOINT_MAGIC):
+        return f"does not start with {CHECKPOINT_MAGIC!r} ({len(data)} bytes)"
+    digest, payload = data[head : head + 64], data[head + 65 :]
+    if data[head + 64 : head + 65] != b"\n":
+        return "no sha256 line"
+    actual = hashlib.sha256(payload).hexdigest().encode("ascii")
+    if actual != digest:
+        return f"sha256 of the contents is {actual[:12].decode()}..., the file says {digest[:12].decode(errors='replace')}..."
+    return None
+
+
+def _json_default(obj):
+    if isinstance(obj, np.generic):
+        return obj.item()
+    if isinstance(obj, np.ndarray):
+        return obj.tolist()
+    return str(obj)
+
+
+def _listing(names: list[str], limit: int = 5) -> str:
+    return ", ".join(names[:limit]) + (
+        f" and {len(names) - limit} more" if len(names) > limit else ""
+    )
+
+
+def _differences(old, new, prefix: str = "") -> list[str]:
+    """Human-readable differences between two JSON values (checkpoint fingerprint against this job's)."""
+    if isinstance(old, dict) and isinstance(new, dict):
+        out = []
+        for key in sorted(set(old) | set(new), key=str):
+            out += _differences(
+                old.get(key), new.get(key), f"{prefix}.{key}" if prefix else str(key)
+            )
+        return out
+    if isinstance(old, list) and isinstance(new, list) and len(old) == len(new):
+        out = []
+        for k, (a, b) in enumerate(zip(old, new)):
+            out += _differences(a, b, f"{prefix}[{k}]")
+        return out
+    if old != new:
+        return [f"{prefix or 'fingerprint'}: checkpoint {_short(old)}, now {_short(new)}"]
+    return []
+
+
+def _short(value) -> str:
+    text = json.dumps(value, default=str)
+    return text if len(text) <= 80 else text[:77] + "..."
+
+
+def gallery_content_sha256(gallery) -> str | None:
+    """sha256 of what a gallery matches against (names, owners, embeddings, threshold): unchanged by copying the file."""
+    if gallery is None:
+        return None
+    emb, owners, names = gallery.embeddings()
+    h = hashlib.sha256()
+    h.update(
+        json.dumps([list(names), float(gallery.threshold), gallery.identity], default=str).encode()
+    )
+    h.update(np.ascontiguousarray(owners, "<i4").tobytes())
+    h.update(np.ascontiguousarray(emb, "<f4").tobytes())
+    return h.hexdigest()
+
+
+def describe_input(item, name: str) -> dict:
+    """What a camera input is, for the resume fingerprint: a file's size and mtime, a frame folder's files."""
+    if not isinstance(item, (str, Path)):
+        first = np.asarray(item[0]) if len(item) else np.zeros(0)
+        return {"name": name, "kind": "array", "frames": len(item), "shape": list(first.shape)}
+    path = os.path.abspath(str(item))
+    try:
+        st = os.stat(path)
+    except OSError as exc:
+        return {"name": name, "path": path, "kind": "missing", "error": exc.strerror}
+    if not os.path.isdir(path):
+        return {
+            "name": name,
+            "path": path,
+            "kind": "file",
+            "size": st.st_size,
+            "mtime_ns": st.st_mtime_ns,
+        }
+    h, count, total = hashlib.sha256(), 0, 0
+    for entry in sorted(os.scandir(path), key=lambda e: e.name):
+        if entry.is_file() and os.path.splitext(entry.name)[1].lower() in IMAGE_SUFFIXES:
+            est = entry.stat()
+            h.update(
+                f"{entry.name}\0{est.st_size}\0{est.st_mtime_ns}\n".encode(
+                    "utf-8", "surrogateescape"
+                )
+            )
+            count, total = count + 1, total + est.st_size
+    return {
+        "name": name,
+        "path": path,
+        "kind": "frames",
+        "files": count,
+        "bytes": total,
+        "sha256": h.hexdigest(),
+    }
+
+
+def job_fingerprint(pipe: FacePipeline, inputs: list, names: list[str], fps) -> dict:
+    """Everything that decides a job's output: inputs (sizes, mtimes), config, threshold, gallery content, weights,
+    jaxface version. ``--resume`` refuses a checkpoint whose fingerprint differs."""
+    from jaxface import __version__
+
+    md = pipeline_metadata(pipe)
+    return {
+        "jaxface": __version__,
+        "inputs": [describe_input(i, n) for i, n in zip(inputs, names)],
+        "fps": fps,
+        "config": md["config"],
+        "threshold": md["threshold"],
+        "gallery_sha256": gallery_content_sha256(pipe.gallery),
+        "detector_sha256": md["detector"]["sha256"],
+        "recognizer": md["recognizer"],
+    }
+
+
+class _InterruptGuard:
+    """SIGINT during the job, handled so that it never lands inside XLA or a decoder: the first sets a flag that the
+    loop checks between steps (the job then stops cleanly, status interrupted); a second aborts the process at once
+    (exit 130, even when the main thread is busy inside a compiled call: a watcher thread sees the signal through
+    ``signal.set_wakeup_fd``). Outside the main thread (where handlers cannot be set) it does nothing."""
+
+    def __init__(self):
+        self.flag = threading.Event()
+        self._active = False
+
+    def __enter__(self):
+        if threading.current_thread() is not threading.main_thread():
+            return self
+        try:
+            self._old_handler = signal.signal(signal.SIGINT, self._on_signal)
+        except (ValueError, OSError):
+            return self
+        self._active = True
+        self._rsock, self._wsock = socket.socketpair()
+        self._wsock.setblocking(False)
+        try:
+            self._old_fd = signal.set_wakeup_fd(self._wsock.fileno(), warn_on_full_buffer=False)
+        except (ValueError, OSError):
+            self._old_fd = None
+        self._watcher = threading.Thread(target=self._watch, daemon=True, name="jaxface-sigint")
+        self._watcher.start()
+        return self
+
+    def _on_signal(self, signum, frame):
+        if not self.flag.is_set():
+            self.flag.set()
+            print(
+                "\ninterrupt: stopping after this step (press Ctrl-C again to abort at once)",
+                file=sys.stderr,
+                flush=True,
+            )
+
+    def _watch(self):
+        seen = 0
+        while True:
+            try:
+                data = self._rsock.recv(64)
+            except OSError:
+                return
+            if not data:
+                return
+            seen += data.count(bytes([signal.SIGINT]))
+            if seen >= 1:
+                self.flag.set()
+            if seen >= 2:
+                os.write(
+                    2,
+                    b"\naborted by a second interrupt; continue with --resume from the last checkpoint\n",
+                )
+                os._exit(130)
+
+    def is_set(self) -> bool:
+        return self.flag.is_set()
+
+    def __exit__(self, *exc):
+        if not self._active:
+            return False
+        if self._old_fd is not None:
+            signal.set_wakeup_fd(self._old_fd)
+        signal.signal(signal.SIGINT, self._old_handler)
+        self._wsock.close()
+        self._watcher.join(timeout=5.0)
+        self._rsock.close()
+        return False
 
 
 def annotate(frame, rows: list[TrackRow], scale: float = 1.0):
@@ -356,6 +915,11 @@ def run_job(
 
     Cameras that cannot be opened are reported and left out; the others run. A camera that fails mid-way or a bad
     frame is reported and the remaining cameras continue.
+
+    Raises JobError (a ValueError) before anything is opened when an input is given twice, ``names`` are not
+    unique file-system-safe names (see ``jaxface.video.check_camera_names``), ``fps`` is not a positive finite
+    number or ``max_frames`` is not an integer >= 1; and what ``sink.begin`` raises (OutputError, ResumeError).
+    SIGINT while it runs stops it after the current step with status ``interrupted`` (main thread only).
     """
     import cv2
     import jax
@@ -366,6 +930,7 @@ def run_job(
     from jaxface.detector import letterbox
     from jaxface.pipeline import predict_track_step
 
+    _check_job_arguments(inputs, names, fps, max_frames)
     cfg = pipe.config
     names = names or camera_names(
         [str(i) if isinstance(i, (str, Path)) else f"camera{k}" for k, i in enumerate(inputs)]
@@ -384,8 +949,12 @@ def run_job(
         "backend": jax.default_backend(),
         **pipeline_metadata(pipe),
         "started": time.strftime("%Y-%m-%dT%H:%M:%S"),
+        "fingerprint": job_fingerprint(pipe, inputs, names, fps),
     }
     restored = sink.begin(infos, meta, resume)
+    for info in infos:
+        if getattr(info, "note", None):
+            print(f"note: {info.note}", file=sys.stderr)
     for name, message in open_errors:
         print(f"error: {message}", file=sys.stderr)
         sink.error(name, message, True)
@@ -438,7 +1007,10 @@ def run_job(
     recognised = 0
 
     def gather():
+        """The next step's frames. Problems are collected with the batch and reported when it is processed, so a
+        checkpoint never holds an error of a step it does not contain."""
         frames, numbers, valid, raw = [], np.zeros(num, np.int64), np.zeros(num, bool), [None] * num
+        problems = []
         for c, r in enumerate(readers):
             frame = None
             if active[c]:
@@ -447,111 +1019,170 @@ def run_job(
                     active[c] = False
                 else:
                     index, frame, error = item
+                    if frame is not None and frame.shape != (*proc_hw[c], 3):
+                        # the readers check sizes already; this guard keeps any odd frame off the shared canvas
+                        error = f"{infos[c].path} frame {index + 1}: shape {frame.shape}, expected {(*proc_hw[c], 3)}; skipped"
+                        frame = None
                     if error is not None:
-                        fatal = frame is None and index < 0
-                        print(f"warning: {error}", file=sys.stderr)
-                        sink.error(infos[c].name, error, fatal)
-                        if "decoding stopped" in error or fatal:
-                            failed_cameras.add(c)
+                        problems.append((c, error, frame is None and index < 0))
                     if frame is not None:
                         numbers[c] = index + 1
                         valid[c] = True
             frames.append(frame if frame is not None else np.zeros((1, 1, 3), np.uint8))
             raw[c] = frame
         canvas, sizes = letterbox(frames, canvas_hw, mean)
-        return canvas, sizes, numbers, valid, raw
+        return canvas, sizes, numbers, valid, raw, problems
 
-    try:
-        batch = gather()
-        while any(active) and (max_frames is None or step < max_frames):
-            canvas, sizes, numbers, valid, raw = batch
-            if not valid.any():
-                if not any(active):
-                    break
-                batch = gather()
-                step += 1
-                continue
-            t0 = time.perf_counter()
-            frames_device = jnp.asarray(canvas)
-            detector_ran = step % cfg.detect_every == 0
-            if detector_ran:
-                state, out = pipe._detect_track(
-                    frames_device, jnp.asarray(sizes), jnp.asarray(valid), state
-                )
-                tracks_dev, det_dev = out.tracks, out.detections
-            else:
-                state, tracks_dev = predict_track_step(state, sort_config=pipe.sort_config)
-                det_dev = None
-            batch = gather()  # decode/assemble the next step while the device works
-            tracks = jax.device_get(tracks_dev)
-            dets = jax.device_get(det_dev) if det_dev is not None else None
-            pipe.timings["detect_track_s"] += time.perf_counter() - t0
-            identities.step = step
-            recognised += pipe.recognise(
-                frames_device, step, tracks, dets, identities, valid, detector_ran
-            )
-            rows = pipe.rows_for_step(tracks, dets, identities, numbers, valid, scale_back)
-            for c in range(num):
-                if valid[c]:
-                    sink.write(c, rows[c], raw[c], 1.0 / float(scale_back[c][0]))
-            camera_frames += int(valid.sum())
-            if first_step_s is None:
-                first_step_s = time.perf_counter() - t_start
-            step += 1
-            bar.update(step, camera_frames)
-            if step % getattr(sink, "checkpoint_every", 10**12) == 0:
-                sink.checkpoint(step, state, identities)
-    except KeyboardInterrupt:
-        status = "interrupted"
-    except OSError as exc:
-        status = "failed"
-        message = f"writing outputs failed: {exc}"
-        print(f"error: {message}", file=sys.stderr)
-        sink.error("*", message, True)
-    except (
-        Exception
-    ) as exc:  # keep what was written and say what happened, then let the caller see it
-        status = "failed"
-        message = f"processing failed at step {step}: {type(exc).__name__}: {exc}"
-        print(f"error: {message}", file=sys.stderr)
-        sink.error("*", message, True)
-    finally:
-        for r in readers:
-            r.close()
-        bar.close()
-    elapsed = time.perf_counter() - t_start
-    # an interrupted step may be half written: --resume restarts from the last periodic checkpoint instead
-    if status == "complete":
+    def report_problems(problems):
+        for c, error, fatal in problems:
+            print(f"warning: {error}", file=sys.stderr)
+            sink.error(infos[c].name, error, fatal)
+            if "decoding stopped" in error or fatal:
+                failed_cameras.add(c)
+
+    clean_stop = False  # stopped between steps (interrupt flag): everything written belongs to finished steps
+    # the SIGINT handler stays until the summary is written, and goes whatever happens
+    with _InterruptGuard() as guard:
         try:
-            sink.checkpoint(step, state, identities)
+            if restored is None:  # step 0: --resume after an early stop starts from here
+                sink.checkpoint(step, state, identities)
+            batch = gather()
+            while any(active) and (max_frames is None or step < max_frames):
+                if guard.is_set():
+                    status, clean_stop = "interrupted", True
+                    break
+                canvas, sizes, numbers, valid, raw, problems = batch
+                report_problems(problems)
+                if not valid.any():
+                    if not any(active):
+                        break
+                    batch = gather()
+                    step += 1
+                    continue
+                t0 = time.perf_counter()
+                frames_device = jnp.asarray(canvas)
+                detector_ran = step % cfg.detect_every == 0
+                if detector_ran:
+                    state, out = pipe._detect_track(
+                        frames_device, jnp.asarray(sizes), jnp.asarray(valid), state
+                    )
+                    tracks_dev, det_dev = out.tracks, out.detections
+                else:
+                    state, tracks_dev = predict_track_step(state, sort_config=pipe.sort_config)
+                    det_dev = None
+                batch = gather()  # decode/assemble the next step while the device works
+                tracks = jax.device_get(tracks_dev)
+                dets = jax.device_get(det_dev) if det_dev is not None else None
+                pipe.timings["detect_track_s"] += time.perf_counter() - t0
+                identities.step = step
+                recognised += pipe.recognise(
+                    frames_device, step, tracks, dets, identities, valid, detector_ran
+                )
+                rows = pipe.rows_for_step(tracks, dets, identities, numbers, valid, scale_back)
+                for c in range(num):
+                    if valid[c]:
+                        sink.write(c, rows[c], raw[c], 1.0 / float(scale_back[c][0]))
+                camera_frames += int(valid.sum())
+                if first_step_s is None:
+                    first_step_s = time.perf_counter() - t_start
+                step += 1
+                bar.update(step, camera_frames)
+                if step % getattr(sink, "checkpoint_every", 10**12) == 0:
+                    sink.checkpoint(step, state, identities)
+            if status == "complete" and guard.is_set():  # came during the last step
+                status, clean_stop = "interrupted", True
+        except KeyboardInterrupt:  # outside the main thread, or raised by a callee: may be mid-step
+            status = "interrupted"
         except OSError as exc:
             status = "failed"
-            sink.error("*", f"writing the checkpoint failed: {exc}", True)
-    steady = elapsed - (first_step_s or 0.0)
-    report = {
-        "status": status,
-        "steps": step,
-        "camera_frames": camera_frames,
-        "faces_embedded": recognised,
-        "elapsed_s": round(elapsed, 3),
-        "first_step_s": round(first_step_s or 0.0, 3),
-        "camera_frames_per_s": round(camera_frames / elapsed, 2) if elapsed > 0 else None,
-        "steady_camera_frames_per_s": round((camera_frames - num) / steady, 2)
-        if steady > 0 and camera_frames > num
-        else None,
-        "timings_s": {k: round(v, 3) for k, v in pipe.timings.items()},
-        "errors": len(getattr(sink, "errors", [])),
-        "failed_cameras": sorted(infos[c].name for c in failed_cameras)
-        + [n for n, _ in open_errors],
-        "tracker_dropped_detections": int(np.asarray(state.dropped_detections).sum()),
-        "ended": time.strftime("%Y-%m-%dT%H:%M:%S"),
-    }
-    try:
-        sink.finish(status, report)
-    except OSError as exc:
-        print(f"error: could not write the summary: {exc}", file=sys.stderr)
-        report["status"] = "failed"
-    return report
+            message = f"writing outputs failed: {exc}"
+            print(f"error: {message}", file=sys.stderr)
+            sink.error("*", message, True)
+        except (
+            Exception
+        ) as exc:  # keep what was written and say what happened, then let the caller see it
+            status = "failed"
+            message = f"processing failed at step {step}: {type(exc).__name__}: {exc}"
+            print(f"error: {message}", file=sys.stderr)
+            sink.error("*", message, True)
+        finally:
+            for r in readers:
+                r.close()
+            bar.close()
+        elapsed = time.perf_counter() - t_start
+        # a clean stop is resumable from exactly here; an exception mid-step may leave that step half written, and
+        # --resume restarts from the last periodic checkpoint instead
+        if status == "complete" or clean_stop:
+            try:
+                sink.checkpoint(step, state, identities)
+            except OSError as exc:
+                status = "failed"
+                message = f"writing the checkpoint failed: {exc}"
+                print(f"error: {message}", file=sys.stderr)
+                sink.error("*", message, True)
+        if (
+            status == "complete" and guard.is_set()
+        ):  # during the final checkpoint: resumable, but still an interrupt
+            status = "interrupted"
+        steady = elapsed - (first_step_s or 0.0)
+        report = {
+            "status": status,
+            "steps": step,
+            "camera_frames": camera_frames,
+            "faces_embedded": recognised,
+            "elapsed_s": round(elapsed, 3),
+            "first_step_s": round(first_step_s or 0.0, 3),
+            "camera_frames_per_s": round(camera_frames / elapsed, 2) if elapsed > 0 else None,
+            "steady_camera_frames_per_s": round((camera_frames - num) / steady, 2)
+            if steady > 0 and camera_frames > num
+            else None,
+            "timings_s": {k: round(v, 3) for k, v in pipe.timings.items()},
+            "errors": len(getattr(sink, "errors", [])),
+            "failed_cameras": sorted(infos[c].name for c in failed_cameras)
+            + [n for n, _ in open_errors],
+            "tracker_dropped_detections": int(np.asarray(state.dropped_detections).sum()),
+            "ended": time.strftime("%Y-%m-%dT%H:%M:%S"),
+        }
+        try:
+            sink.finish(status, report)
+        except OSError as exc:
+            print(f"error: could not write the summary: {exc}", file=sys.stderr)
+            report["status"] = "failed"
+        if status == "interrupted":
+            print(f"interrupted after {step} steps", file=sys.stderr)
+        return report
+
+
+def _check_job_arguments(inputs, names, fps, max_frames) -> None:
+    if not isinstance(inputs, (list, tuple)) or not inputs:
+        raise JobError(f"inputs: expected a non-empty list of cameras, got {inputs!r}")
+    if fps is not None and (
+        isinstance(fps, bool)
+        or not isinstance(fps, (int, float))
+        or not (math.isfinite(fps) and 0 < fps <= 1000)
+    ):
+        raise JobError(f"fps must be a number in (0, 1000], got {fps!r}")
+    if max_frames is not None and (
+        isinstance(max_frames, bool) or not isinstance(max_frames, int) or max_frames < 1
+    ):
+        raise JobError(
+            f"max_frames must be an integer >= 1 (or None for all frames), got {max_frames!r}"
+        )
+    seen: dict[str, int] = {}
+    for k, item in enumerate(inputs):
+        if isinstance(item, (str, Path)):
+            key = os.path.normcase(os.path.realpath(str(item)))
+            if key in seen:
+                raise JobError(
+                    f"input {item} is given twice (inputs {seen[key] + 1} and {k + 1}); each camera must be a "
+                    "different file or folder"
+                )
+            seen[key] = k
+    if names is not None:
+        try:
+            check_camera_names(list(names), len(inputs))
+        except ValueError as exc:
+            raise JobError(str(exc)) from exc
 
 
 def run_to_directory(
@@ -565,8 +1196,25 @@ def run_to_directory(
     fps: float | None = None,
     checkpoint_every: int = 100,
     max_frames: int | None = None,
+    force: bool = False,
+    names: list[str] | None = None,
 ) -> dict:
-    sink = DirectorySink(out_dir, video=video, checkpoint_every=checkpoint_every)
+    """Run the job into ``out_dir`` (layout in the module docstring). A non-empty ``out_dir`` is refused unless
+    ``resume`` (continue its checkpoint, after checking it is this job's) or ``force`` (delete this job's earlier
+    outputs there first; other files stay)."""
+    if resume and force:
+        raise JobError(
+            "resume and force exclude each other: resume continues a run, force starts it again"
+        )
+    _check_job_arguments(inputs, names, fps, max_frames)
+    sink = DirectorySink(out_dir, video=video, checkpoint_every=checkpoint_every, force=force)
     return run_job(
-        pipe, inputs, sink, fps=fps, progress=progress, resume=resume, max_frames=max_frames
+        pipe,
+        inputs,
+        sink,
+        names=names,
+        fps=fps,
+        progress=progress,
+        resume=resume,
+        max_frames=max_frames,
     )

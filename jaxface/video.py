@@ -4,7 +4,10 @@ A source yields ``(frame_index, frame_bgr | None, error | None)``; a bad frame i
 camera goes on, a camera that cannot be read any more ends with an error, and every other camera is unaffected.
 """
 
+import math
+import os
 import queue
+import re
 import threading
 from dataclasses import dataclass
 from pathlib import Path
@@ -52,6 +55,9 @@ class SourceInfo:
     num_frames: int | None
     height: int
     width: int
+    note: str | None = (
+        None  # something the user should know about this camera (a frame rate assumed, ...)
+    )
 
 
 class FrameSource:
@@ -61,6 +67,10 @@ class FrameSource:
 
     def frames(self, start: int = 0):
         raise NotImplementedError
+
+    def describe(self, index: int) -> str:
+        """Where frame ``index`` (0-based) comes from, for messages."""
+        return f"{self.info.path} frame {index + 1}"
 
     def close(self) -> None:
         pass
@@ -84,12 +94,21 @@ class VideoSource(FrameSource):
         if not ok or first is None:
             cap.release()
             raise SourceError(f"{path}: no frame could be decoded (corrupt or unsupported video)")
-        fps = fps_override or cap.get(cv2.CAP_PROP_FPS) or 25.0
-        count = int(cap.get(cv2.CAP_PROP_FRAME_COUNT) or 0) or None
+        note = None
+        fps = fps_override
+        if fps is None:
+            fps = float(cap.get(cv2.CAP_PROP_FPS) or 0.0)
+            if not (
+                math.isfinite(fps) and 0 < fps <= 1000
+            ):  # containers without a usable rate say 0, nan or 90000
+                note = f"{path}: the video states no usable frame rate ({fps}); 25 fps assumed (set --fps)"
+                fps = 25.0
+        count = cap.get(cv2.CAP_PROP_FRAME_COUNT) or 0
+        count = int(count) if math.isfinite(count) and count > 0 else None
         cap.release()
         self.path = path
         self.info = SourceInfo(
-            name, str(path), "video", float(fps), count, first.shape[0], first.shape[1]
+            name, str(path), "video", float(fps), count, first.shape[0], first.shape[1], note
         )
 
     def frames(self, start: int = 0):
@@ -144,12 +163,15 @@ class FrameFolderSource(FrameSource):
             first.shape[1],
         )
 
+    def describe(self, index: int) -> str:
+        return str(self.files[index])
+
     def frames(self, start: int = 0):
         for index in range(start, len(self.files)):
             f = self.files[index]
-            image = _imread(f)
+            image, problem = _imread_or_problem(f)
             if image is None:
-                yield index, None, f"{f}: unreadable frame, skipped"
+                yield index, None, f"{f}: unreadable frame ({problem}), skipped"
             else:
                 yield index, image, None
 
@@ -161,24 +183,37 @@ class ArraySource(FrameSource):
         self._frames = frames
         if len(frames) == 0:
             raise SourceError(f"{name}: no frames")
-        first = np.asarray(frames[0])
-        if first.ndim != 3 or first.shape[2] != 3:
-            raise SourceError(f"{name}: frames must be (H, W, 3) BGR, got {first.shape}")
+        first, problem = _array_frame(frames[0])
+        if first is None:
+            raise SourceError(f"{name}: frame 1 {problem}")
         self.info = SourceInfo(
             name, name, "array", float(fps), len(frames), first.shape[0], first.shape[1]
         )
 
     def frames(self, start: int = 0):
         for index in range(start, len(self._frames)):
-            frame = np.asarray(self._frames[index])
-            if frame.ndim != 3 or frame.shape[2] != 3 or frame.dtype != np.uint8:
-                yield (
-                    index,
-                    None,
-                    f"{self.info.name}: frame {index + 1} is {frame.shape} {frame.dtype}, expected (H, W, 3) uint8",
-                )
+            frame, problem = _array_frame(self._frames[index])
+            if frame is None:
+                yield index, None, f"{self.info.name}: frame {index + 1} {problem}, skipped"
             else:
                 yield index, frame, None
+
+    def describe(self, index: int) -> str:
+        return f"{self.info.name} frame {index + 1}"
+
+
+def _array_frame(frame):
+    """(H, W, 3) uint8 BGR from an in-memory frame (grayscale and BGRA uint8 converted), or (None, the problem)."""
+    frame = np.asarray(frame)
+    if frame.dtype == np.uint8 and (
+        frame.ndim == 2 or (frame.ndim == 3 and frame.shape[2] in (1, 4))
+    ):
+        from jaxface.detector import as_bgr_frame
+
+        frame = as_bgr_frame(frame)[0]
+    if frame.ndim != 3 or frame.shape[2] != 3 or frame.dtype != np.uint8 or 0 in frame.shape:
+        return None, f"is {frame.shape} {frame.dtype}, expected (H, W, 3) uint8 BGR"
+    return frame, None
 
 
 def natural_key(path: Path):
@@ -190,25 +225,135 @@ def natural_key(path: Path):
 
 def _imread(path: Path):
     """A frame as BGR uint8, or None when it cannot be read (the caller reports it and goes on)."""
+    return _imread_or_problem(path)[0]
+
+
+def _imread_or_problem(path: Path):
+    """(BGR uint8 frame, None), or (None, what is wrong with the file). Grayscale and BGRA frames become BGR."""
     from jaxface.detector import ImageError, read_image
 
     try:
-        return read_image(path)[0]
-    except (ImageError, OSError):
-        return None
+        return read_image(path)[0], None
+    except ImageError as exc:
+        return None, str(exc).removeprefix(f"{path}: ")
+    except OSError as exc:
+        return None, exc.strerror or str(exc)
+
+
+# Windows device names: a file called CON.csv or nul.mp4 cannot be created there
+_RESERVED_NAMES = {"con", "prn", "aux", "nul"} | {
+    f"{p}{i}" for p in ("com", "lpt") for i in range(10)
+}
+# folder names that say nothing about the camera (YouTube Faces clips are 0, 1, ...; MOTChallenge frames are img1)
+_GENERIC_NAMES = {
+    "img",
+    "img1",
+    "imgs",
+    "images",
+    "image",
+    "frames",
+    "frame",
+    "video",
+    "videos",
+    "rgb",
+}
+MAX_NAME_LENGTH = 80
+
+
+def safe_name(text: str) -> str:
+    """A file-system-safe camera name: letters, digits, '-' and '_' (others become '_'), NFC, at most
+    ``MAX_NAME_LENGTH`` characters (the end kept: it is the most specific part of a path), never a device name."""
+    import unicodedata
+
+    text = unicodedata.normalize("NFC", str(text))
+    out = "".join(ch if ch.isalnum() or ch in "-_" else "_" for ch in text)
+    out = re.sub(r"_+", "_", out).strip("_-")
+    if len(out) > MAX_NAME_LENGTH:
+        out = out[-MAX_NAME_LENGTH:].strip("_-")
+    if out.casefold() in _RESERVED_NAMES:
+        out = f"cam_{out}"
+    return out or "camera"
+
+
+def check_camera_names(names: list[str], count: int) -> None:
+    """Raise ValueError unless ``names`` are ``count`` unique (ignoring case), file-system-safe camera names."""
+    if len(names) != count:
+        raise ValueError(f"names: {len(names)} camera names given for {count} inputs")
+    seen: dict[str, str] = {}
+    for name in names:
+        if not isinstance(name, str) or not name or safe_name(name) != name:
+            suggestion = safe_name(name) if isinstance(name, str) else "camera"
+            raise ValueError(
+                f"names: {name!r} is not a usable camera name (letters, digits, '-' and '_' only, at most "
+                f"{MAX_NAME_LENGTH} characters, not a device name); e.g. {suggestion!r}"
+            )
+        key = name.casefold()
+        if key in seen:
+            raise ValueError(
+                f"names: {seen[key]!r} and {name!r} name the same output files "
+                f"({name}.csv; names must differ in more than letter case)"
+            )
+        seen[key] = name
+
+
+def _path_parts(path: str) -> list[str]:
+    """The sanitised components of an input path, most specific first (the file's stem, its folder, ...)."""
+    p = Path(os.path.abspath(str(path)))
+    name = p.name
+    if p.suffix.lower() in VIDEO_SUFFIXES + IMAGE_SUFFIXES:
+        name = p.stem
+    parts = [name, *(q.name for q in p.parents)]
+    return [safe_name(x) for x in parts if x]
 
 
 def camera_names(paths: list[str]) -> list[str]:
-    """Unique, file-system-safe camera names from input paths (stem, made unique with a counter)."""
-    names, seen = [], {}
-    for p in paths:
-        path = Path(str(p))
-        stem = path.name.split(".")[0] if path.suffix else path.name
-        stem = "".join(ch if ch.isalnum() or ch in "-_" else "_" for ch in stem) or "camera"
-        n = seen.get(stem, 0)
-        seen[stem] = n + 1
-        names.append(stem if n == 0 else f"{stem}_{n + 1}")
-    return names
+    """Unique, file-system-safe, meaningful camera names from input paths.
+
+    A name is the file's stem (``clip.mp4`` -> ``clip``) or the folder's name, preceded by as many parent folders as
+    it takes to make it mean something (``Aaron_Guiel/5`` -> ``Aaron_Guiel_5``, ``MOT17-02/img1`` -> ``MOT17-02_img1``)
+    and to tell it apart from every other camera's name, compared without letter case (``a/cam.mp4``, ``b/cam.mp4``
+    -> ``a_cam``, ``b_cam``). Paths that still collide (identical but for case) get ``_2``, ``_3``... appended, never
+    equal to another camera's name.
+    """
+    parts = [_path_parts(p) for p in paths]
+
+    def render(i: int, depth: int) -> str:
+        return safe_name("_".join(reversed(parts[i][:depth])))
+
+    depth = []
+    for ps in parts:
+        d = 1
+        while d < len(ps) and (
+            ps[d - 1].isdigit() or len(ps[d - 1]) < 3 or ps[d - 1].casefold() in _GENERIC_NAMES
+        ):
+            d += 1
+        depth.append(d)
+    while True:
+        groups: dict[str, list[int]] = {}
+        for i in range(len(parts)):
+            groups.setdefault(render(i, depth[i]).casefold(), []).append(i)
+        deepened = False
+        for members in groups.values():
+            if len(members) < 2:
+                continue
+            for i in members:
+                if depth[i] < len(parts[i]):
+                    depth[i] += 1
+                    deepened = True
+        if not deepened:
+            break
+    names = [render(i, depth[i]) for i in range(len(parts))]
+    used = {n.casefold() for n in names}
+    out, taken = [], set()
+    for name in names:
+        candidate, n = name, 1
+        # a counter suffix must not produce another camera's name (cam, cam, cam_2 -> cam, cam_3, cam_2)
+        while candidate.casefold() in taken or (n > 1 and candidate.casefold() in used):
+            n += 1
+            candidate = f"{name}_{n}"
+        taken.add(candidate.casefold())
+        out.append(candidate)
+    return out
 
 
 def open_source(item, name: str, fps: float | None = None) -> FrameSource:
@@ -244,10 +389,19 @@ class CameraReader:
         self.finished = False
 
     def _run(self, start: int):
+        info = self.source.info
         try:
             for index, frame, error in self.source.frames(start):
                 if self._stop.is_set():
                     return
+                if frame is not None and frame.shape[:2] != (info.height, info.width):
+                    # the camera's size is fixed by its first frame; a frame of another size is a bad frame, skipped
+                    # (resizing it would invent geometry: its boxes could not be mapped back to its own pixels)
+                    error = (
+                        f"{self.source.describe(index)}: frame is {frame.shape[1]}x{frame.shape[0]}, the camera's "
+                        f"frames are {info.width}x{info.height} (set by its first frame); skipped"
+                    )
+                    frame = None
                 if frame is not None and self._transform is not None:
                     frame = self._transform(frame)
                 self._put((index, frame, error))
@@ -275,6 +429,14 @@ class CameraReader:
         return item
 
     def close(self):
+        """Stop the decoder thread and wait for it, so no decoder is running when the process exits (a decoder
+        thread still inside its C library while the interpreter shuts down can crash it)."""
         self._stop.set()
-        self._thread.join(timeout=2.0)
-        self.source.close()
+        while True:
+            try:  # unblock a producer waiting on a full queue
+                self._queue.get_nowait()
+            except queue.Empty:
+                break
+        self._thread.join(timeout=30.0)
+        if not self._thread.is_alive():
+            self.source.close()

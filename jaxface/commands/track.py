@@ -1,10 +1,44 @@
 """``jaxface track INPUT... --gallery FILE --out OUTDIR``: the multi-camera job."""
 
+import argparse
 import json
+import math
 import sys
 from pathlib import Path
 
 from jaxface.commands.common import add_weights_argument, weights_dir
+
+
+def _int_at_least(low: int):
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(
+                f"expected an integer >= {low}, got {text!r}"
+            ) from None
+        if value < low:
+            raise argparse.ArgumentTypeError(f"expected an integer >= {low}, got {value}")
+        return value
+
+    return parse
+
+
+def _finite_float(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not math.isfinite(value):
+        raise argparse.ArgumentTypeError(f"expected a finite number, got {text!r}")
+    return value
+
+
+def _fps(text: str) -> float:
+    value = _finite_float(text)
+    if not 0 < value <= 1000:
+        raise argparse.ArgumentTypeError(f"expected frames per second in (0, 1000], got {text!r}")
+    return value
 
 
 def add_parser(sub) -> None:
@@ -38,35 +72,48 @@ def add_parser(sub) -> None:
     )
     p.add_argument(
         "--recognize-every",
-        type=int,
+        type=_int_at_least(1),
         default=5,
         metavar="N",
         help="recognise all live tracks every N frames; new tracks are recognised at birth (default: 5)",
     )
     p.add_argument(
         "--detect-every",
-        type=int,
+        type=_int_at_least(1),
         default=1,
         metavar="N",
         help="run the detector every N frames, Kalman prediction in between (default: 1)",
     )
     p.add_argument(
         "--threshold",
-        type=float,
+        type=_finite_float,
         default=None,
         help="cosine similarity threshold for a name (default: the gallery's)",
     )
     p.add_argument(
-        "--min-score", type=float, default=0.5, help="minimum face detection score (default: 0.5)"
+        "--min-score",
+        type=_finite_float,
+        default=0.5,
+        help="minimum face detection score (default: 0.5)",
     )
     p.add_argument(
-        "--max-faces", type=int, default=32, help="face capacity per camera and frame (default: 32)"
+        "--max-faces",
+        type=_int_at_least(1),
+        default=32,
+        help="face capacity per camera and frame (default: 32, at most 1024)",
     )
     p.add_argument(
-        "--max-tracks", type=int, default=64, help="track capacity per camera (default: 64)"
+        "--max-tracks",
+        type=_int_at_least(1),
+        default=64,
+        help="track capacity per camera (default: 64, at most 1024)",
     )
-    p.add_argument("--max-age", type=int, default=1, help="SORT max_age in frames (default: 1)")
-    p.add_argument("--min-hits", type=int, default=3, help="SORT min_hits (default: 3)")
+    p.add_argument(
+        "--max-age", type=_int_at_least(0), default=1, help="SORT max_age in frames (default: 1)"
+    )
+    p.add_argument(
+        "--min-hits", type=_int_at_least(0), default=3, help="SORT min_hits (default: 3)"
+    )
     p.add_argument(
         "--retry-unknown",
         action="store_true",
@@ -74,7 +121,7 @@ def add_parser(sub) -> None:
     )
     p.add_argument(
         "--scale",
-        type=float,
+        type=_finite_float,
         default=1.0,
         help="resize camera frames by this factor before processing; outputs stay in input pixels",
     )
@@ -87,30 +134,42 @@ def add_parser(sub) -> None:
     )
     p.add_argument(
         "--idnet-link-threshold",
-        type=float,
+        type=_finite_float,
         default=0.9,
         help="appearance cosine similarity needed for such a link (default: 0.9)",
     )
     p.add_argument(
         "--fps",
-        type=float,
+        type=_fps,
         default=None,
-        help="frame rate of frame folders (default: 25) or override",
+        help="frame rate of frame folders (default: 25) or override, in (0, 1000]",
     )
     p.add_argument("--video", action="store_true", help="also write an annotated video per camera")
     p.add_argument(
         "--resume",
         action="store_true",
-        help="continue an interrupted run in OUTDIR from its checkpoint",
+        help="continue an interrupted run in OUTDIR from its checkpoint (refused unless inputs, options, "
+        "gallery and weights are the run's own)",
+    )
+    p.add_argument(
+        "--force",
+        action="store_true",
+        help="start again in a non-empty OUTDIR: delete the files a jaxface job writes there (its CSVs, videos, "
+        "summary and checkpoint; other files stay)",
     )
     p.add_argument(
         "--checkpoint-every",
-        type=int,
+        type=_int_at_least(1),
         default=100,
         metavar="N",
         help="flush outputs and save a resumable checkpoint every N steps (default: 100)",
     )
-    p.add_argument("--max-frames", type=int, default=None, help="stop after this many steps")
+    p.add_argument(
+        "--max-frames",
+        type=_int_at_least(1),
+        default=None,
+        help="stop after this many steps (>= 1)",
+    )
     p.add_argument("--quiet", action="store_true", help="no progress display")
     p.set_defaults(run=run)
 
@@ -118,9 +177,12 @@ def add_parser(sub) -> None:
 def run(args) -> int:
     from jaxface.gallery import GalleryError
     from jaxface.pipeline import FacePipeline, PipelineConfig
-    from jaxface.runner import OutputError, run_to_directory
+    from jaxface.runner import JobError, OutputError, run_to_directory
     from jaxface.weights import WeightsError
 
+    if args.resume and args.force:
+        print("error: --resume and --force exclude each other", file=sys.stderr)
+        return 2
     try:
         config = PipelineConfig(
             recognize_every=args.recognize_every,
@@ -155,8 +217,9 @@ def run(args) -> int:
             fps=args.fps,
             checkpoint_every=args.checkpoint_every,
             max_frames=args.max_frames,
+            force=args.force,
         )
-    except OutputError as exc:
+    except (OutputError, JobError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     if not args.quiet:
@@ -177,7 +240,7 @@ def run(args) -> int:
         )
     if report["status"] == "interrupted":
         print(
-            f"interrupted: outputs so far are in {args.out}; continue with --resume",
+            f"interrupted: outputs so far are in {args.out}; continue with the same command and --resume",
             file=sys.stderr,
         )
         return 130
