@@ -562,6 +562,39 @@ def test_identify_with_a_damaged_gallery_exits_2(
     assert code == 2, err
     for word in [str(path), *words]:
         assert word in err, err
+    if kind != "nan_row":  # (a NaN row can still be listed and removed: that is the repair)
+        code, _, err = run_cli(capsys, "enroll", "--gallery", path, "--list")
+        assert code == 2 and str(path) in err and words[0] in err, err
+
+
+def test_gallery_and_report_paths_are_checked(weights_dir, enrolled, tmp_path, capsys, monkeypatch):
+    people = tmp_path / "people"
+    people.mkdir()
+    code, _, err = run_cli(
+        capsys,
+        "enroll",
+        people,
+        "--gallery",
+        tmp_path / "g.db",
+        "--weights",
+        weights_dir,
+        "--report",
+        tmp_path / "missing" / "report.json",
+    )
+    assert code == 2 and "missing" in err and "does not exist" in err
+    code, _, err = run_cli(
+        capsys, "enroll", people, "--gallery", tmp_path, "--weights", weights_dir
+    )
+    assert code == 2 and "is a folder, expected a gallery file" in err
+    # root ignores file modes: the refusal of the OS is simulated where access is checked
+    monkeypatch.setattr(os, "access", lambda path, mode: mode != os.R_OK)
+    code, _, err = run_cli(capsys, "enroll", "--gallery", enrolled, "--list")
+    assert code == 2 and "cannot read the file (permission denied)" in err
+    monkeypatch.setattr(os, "access", lambda path, mode: mode != os.W_OK)
+    code, out, err = run_cli(capsys, "enroll", "--gallery", enrolled, "--list")
+    assert code == 0 and "=Obama: 1 photo(s)" in out  # a write-protected gallery can be listed
+    code, _, err = run_cli(capsys, "enroll", "--gallery", enrolled, "--remove", "=Obama")
+    assert code == 2 and "read-only" in err
 
 
 def test_identify_names_each_bad_input_and_processes_the_rest(
