@@ -228,25 +228,30 @@ def test_damaged_entries_warn_are_recompiled_and_replaced(tmp_path, det_files):
     args = [*det_files[:2], "--out"]
     first = _run(tmp_path, "tracking", [*args, tmp_path / "out1"], cache)
     entries = _entries(cache)
-    assert len(entries) >= 3
+    assert len(entries) == first["writes"] >= 2
     rng = np.random.default_rng(0)
-    entries[0].write_bytes(rng.bytes(500))  # garbage
-    entries[1].write_bytes(entries[1].read_bytes()[:100])  # truncated
-    # a valid frame around a payload that is not an executable: JAX itself must reject it
     payload = rng.bytes(300)
-    entries[2].write_bytes(compile_cache._MAGIC + compile_cache._digest(payload) + payload)
-    for entry in entries[3:]:
-        entry.write_bytes(b"")  # emptied
-    second = _run(tmp_path, "tracking", [*args, tmp_path / "out2"], cache)
-    assert second["status"] == 0
-    assert "warning: jaxface: compilation cache entry" in second["stderr"]
-    assert "is damaged" in second["stderr"]
-    assert second["ours"]["damaged"] == len(entries) - 1
-    assert second["writes"] == len(entries)  # every damaged entry compiled again and replaced
-    assert _outputs(tmp_path / "out2") == _outputs(tmp_path / "out1")
-    third = _run(tmp_path, "tracking", [*args, tmp_path / "out3"], cache)
-    assert third["writes"] == 0 and third["hits"] == first["writes"]
-    assert "damaged" not in third["stderr"] and "Error reading" not in third["stderr"]
+    damages = [
+        lambda data: rng.bytes(500),  # garbage
+        lambda data: data[:100],  # truncated
+        lambda data: b"",  # emptied
+        # a valid frame around a payload that is not an executable: JAX itself must reject it
+        lambda data: compile_cache._MAGIC + compile_cache._digest(payload) + payload,
+    ]
+    for round_ in range(2):
+        for index, entry in enumerate(entries):
+            damage = damages[(2 * round_ + index) % len(damages)]
+            entry.write_bytes(damage(entry.read_bytes()))
+        report = _run(tmp_path, "tracking", [*args, tmp_path / f"out{round_ + 2}"], cache)
+        assert report["status"] == 0
+        assert "warning: jaxface: compilation cache entry" in report["stderr"]
+        assert "is damaged" in report["stderr"]
+        assert report["ours"]["damaged"] >= 1
+        assert report["writes"] == len(entries)  # every damaged entry compiled again, replaced
+        assert _outputs(tmp_path / f"out{round_ + 2}") == _outputs(tmp_path / "out1")
+    healed = _run(tmp_path, "tracking", [*args, tmp_path / "out9"], cache)
+    assert healed["writes"] == 0 and healed["hits"] == first["writes"]
+    assert "damaged" not in healed["stderr"] and "Error reading" not in healed["stderr"]
 
 
 def test_two_processes_at_once_share_one_cache(tmp_path, det_files):

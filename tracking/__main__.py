@@ -172,7 +172,8 @@ def _track_batch(config, sequences, num_frames):
             np.pad(a, [(0, 0), (0, extra)] + [(0, 0)] * (a.ndim - 2))
             for a in (boxes, scores, valid)
         )
-    state = tracking.init_state(config, len(sequences) + extra)
+    # one small compiled program (cached like the rest) instead of a handful of eager ones
+    state = jax.jit(tracking.init_state, static_argnums=(0, 1))(config, len(sequences) + extra)
     rows = [[] for _ in sequences]
     for index in range(num_chunks):
         frames = slice(index * chunk, (index + 1) * chunk)
