@@ -723,9 +723,9 @@ _STUCK_JOB = """
 import sys, time
 from pathlib import Path
 from jaxface import runner
-from jaxface.pipeline import FacePipeline
+from jaxface.cli import main
 
-marker, out, gallery, weights, *cams = sys.argv[1:]
+marker, *args = sys.argv[1:]
 original = runner.DirectorySink.write
 calls = {"n": 0}
 
@@ -737,24 +737,18 @@ def write(self, c, rows, frame=None, scale=1.0):
     return original(self, c, rows, frame, scale)
 
 runner.DirectorySink.write = write
-report = FacePipeline(gallery, weights).run(cams, out, progress=False, checkpoint_every=2)
-print("finished", report["status"])
+rc = main(args)
+print("finished", rc)
+sys.exit(rc)
 """
 
 
 def test_second_ctrl_c_aborts_at_once(cams, gallery_path, weights_dir, full, tmp_path):
     out, marker = tmp_path / "out", tmp_path / "stuck"
+    args = _cli(cams, gallery_path, weights_dir, out)
+    args[args.index("--checkpoint-every") + 1] = "2"
     proc = subprocess.Popen(
-        [
-            sys.executable,
-            "-c",
-            _STUCK_JOB,
-            str(marker),
-            str(out),
-            str(gallery_path),
-            str(weights_dir),
-            *cams,
-        ],
+        [sys.executable, "-c", _STUCK_JOB, str(marker), *args],
         env=_env(),
         stderr=subprocess.PIPE,
         stdout=subprocess.PIPE,
@@ -766,10 +760,7 @@ def test_second_ctrl_c_aborts_at_once(cams, gallery_path, weights_dir, full, tmp
     out_text, err = proc.communicate(timeout=30)
     assert proc.returncode == 130, err.decode()
     assert b"aborted by a second interrupt" in err and b"finished" not in out_text
-    report = FacePipeline(gallery_path, weights_dir).run(
-        cams, out, progress=False, checkpoint_every=2, resume=True
-    )
-    assert report["status"] == "complete"
+    assert main([*args, "--resume"]) == 0  # from the step-2 checkpoint
     assert _csvs(out) == full[0]
 
 

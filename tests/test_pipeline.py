@@ -267,7 +267,8 @@ def test_interrupted_run_resumes_to_the_same_result(weights_dir, ytf_setup, tmp_
     assert summary["status"] == "interrupted"
     monkeypatch.setattr(runner.DirectorySink, "write", original)
     assert main([*args, "--out", str(tmp_path / "part"), "--resume"]) == 0
-    for name in ("5", "0"):
+    # camera names keep the person's folder: a clip folder called 5 or 0 says nothing on its own
+    for name in ("Aaron_Guiel_5", "Aishwarya_Rai_0"):
         full = (tmp_path / "full" / f"{name}.csv").read_text()
         resumed = (tmp_path / "part" / f"{name}.csv").read_text()
         assert full == resumed, name
@@ -281,7 +282,7 @@ def test_fresh_run_discards_an_earlier_runs_checkpoint(tmp_path):
     stale = tmp_path / CHECKPOINT_DIR
     stale.mkdir()
     (stale / "checkpoint.json").write_text("{}")
-    sink = DirectorySink(tmp_path)
+    sink = DirectorySink(tmp_path, force=True)  # without force a non-empty folder is refused
     info = SourceInfo("cam", "cam.mp4", "video", 25.0, 10, 4, 4)
     assert sink.begin([info], {}, resume=False) is None
     assert (
@@ -320,7 +321,7 @@ def test_bad_inputs_are_reported_and_the_rest_continue(weights_dir, ytf_setup, t
     errors = " ".join(e["error"] for e in summary["errors"])
     assert "missing.mp4" in errors and "corrupt.mp4" in errors and "no_frames" in errors
     assert summary["run"]["camera_frames"] == 20  # the good camera ran
-    rows = _read_csv(out / "0.csv")
+    rows = _read_csv(out / "Aishwarya_Rai_0.csv")
     assert rows
 
 
@@ -353,7 +354,7 @@ def test_output_problems_give_clear_errors(weights_dir, ytf_setup, tmp_path, cap
     assert "No space left on device" in err
     summary = json.loads((out / "summary.json").read_text())
     assert summary["status"] == "failed"
-    assert len(_read_csv(out / "0.csv")) > 0
+    assert len(_read_csv(out / "Aishwarya_Rai_0.csv")) > 0
 
 
 def test_gallery_of_another_recognizer_is_refused(weights_dir, ytf_setup, tmp_path, capsys):
@@ -402,7 +403,7 @@ def test_detect_every_carries_tracks_by_prediction_and_video_output(
         ]
     )
     assert rc == 0
-    rows = _read_csv(out / "0.csv")
+    rows = _read_csv(out / "Aishwarya_Rai_0.csv")
     predicted = [r for r in rows if float(r[6]) == -1.0]
     detected = [r for r in rows if float(r[6]) > 0]
     assert predicted and detected
@@ -410,5 +411,5 @@ def test_detect_every_carries_tracks_by_prediction_and_video_output(
         int(r[0]) % 2 == 0 for r in predicted
     )  # frames 2, 4, ... (steps 1, 3, ...) skip the detector
     assert {r[10] for r in rows} <= {"Aishwarya_Rai", "unknown"}
-    cap = cv2.VideoCapture(str(out / "0.mp4"))
+    cap = cv2.VideoCapture(str(out / "Aishwarya_Rai_0.mp4"))
     assert int(cap.get(cv2.CAP_PROP_FRAME_COUNT)) == 30
