@@ -188,17 +188,19 @@ def _json_type(value: object) -> str:
     return type(value).__name__
 
 
-def _type_problems(value: object, like: object, where: str) -> list[str]:
-    """What is wrong with ``value`` compared with a genuine config value ``like`` (same JSON types, recursively)."""
+def _type_problems(value: object, like: object, where: str, any_number: bool = False) -> list[str]:
+    """What is wrong with ``value`` compared with a genuine config value ``like`` (same JSON types, recursively).
+
+    An integer is demanded where ``like`` is one, unless ``any_number`` (the field is annotated ``float``)."""
     if like is None:
         return []
     if isinstance(like, bool):
         ok, want = isinstance(value, bool), "a boolean"
-    elif isinstance(like, int):
+    elif isinstance(like, int) and not any_number:
         ok = isinstance(value, (int, float)) and not isinstance(value, bool)
         ok = ok and math.isfinite(value) and float(value).is_integer()
         want = "an integer"
-    elif isinstance(like, float):
+    elif isinstance(like, (int, float)):
         ok = (
             isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
         )
@@ -211,7 +213,7 @@ def _type_problems(value: object, like: object, where: str) -> list[str]:
         problems = []
         for i, item in enumerate(value):
             item_like = like[i] if len(like) == len(value) else (like[0] if like else None)
-            problems += _type_problems(item, item_like, f"{where}[{i}]")
+            problems += _type_problems(item, item_like, f"{where}[{i}]", any_number)
         return problems
     else:
         return []
@@ -244,7 +246,8 @@ def parse_config(kind: object, config: object, source: str | Path):
     ]
     for key, value in config.items():
         if key in fields:
-            problems += _type_problems(value, getattr(example, key), str(key))
+            any_number = "float" in str(fields[key].type)
+            problems += _type_problems(value, getattr(example, key), str(key), any_number)
     if problems:
         raise WeightsError(
             f"{source}: the {kind} config is wrong ({len(problems)} problem(s)): "

@@ -582,6 +582,17 @@ def test_malformed_model_json(tmp_path, params, case):
     ]  # listed (as 'unreadable' where the record is broken)
 
 
+def test_whole_numbers_are_fine_where_floats_are_expected(tmp_path, params):
+    save(tmp_path, params)
+    path, record = _record(tmp_path)
+    record["config"]["leaky_slope"] = (
+        0  # an int where the model has a float: JSON cannot tell them apart
+    )
+    record["config"]["mean_bgr"] = [104, 117, 123]
+    path.write_text(json.dumps(record))
+    assert load_model(tmp_path, "rf")[1]["config"]["leaky_slope"] == 0
+
+
 def test_kind_mismatch_is_named(tmp_path, params):
     save(tmp_path, params)
     with pytest.raises(WeightsError, match="holds a 'retinaface' model, expected mobilefacenet"):
