@@ -572,7 +572,9 @@ class DirectorySink:
             self._writers[c].write(annotate(frame, rows, scale))
 
     def error(self, camera: str, message: str, fatal: bool):
-        self.errors.append({"camera": camera, "error": message, "fatal": fatal})
+        entry = {"camera": camera, "error": message, "fatal": fatal}
+        if entry not in self.errors:  # a resumed run reports its unopenable cameras again
+            self.errors.append(entry)
 
     def checkpoint(self, step: int, state, identities: TrackIdentities):
         for f, path in zip(self._files, self._paths):
@@ -794,7 +796,7 @@ class _InterruptGuard:
         self._active = False
 
     def __enter__(self):
-        if threading.current_thread() is not threading.main_thread():
+        if self._active or threading.current_thread() is not threading.main_thread():
             return self
         try:
             self._old_handler = signal.signal(signal.SIGINT, self._on_signal)
@@ -845,6 +847,7 @@ class _InterruptGuard:
     def __exit__(self, *exc):
         if not self._active:
             return False
+        self._active = False
         if self._old_fd is not None:
             signal.set_wakeup_fd(self._old_fd)
         signal.signal(signal.SIGINT, self._old_handler)
@@ -951,7 +954,12 @@ def run_job(
         "started": time.strftime("%Y-%m-%dT%H:%M:%S"),
         "fingerprint": job_fingerprint(pipe, inputs, names, fps),
     }
-    restored = sink.begin(infos, meta, resume)
+    guard = _InterruptGuard().__enter__()  # from here on, Ctrl-C only sets the flag
+    try:
+        restored = sink.begin(infos, meta, resume)
+    except BaseException:
+        guard.__exit__(None, None, None)
+        raise
     for info in infos:
         if getattr(info, "note", None):
             print(f"note: {info.note}", file=sys.stderr)
@@ -959,90 +967,102 @@ def run_job(
         print(f"error: {message}", file=sys.stderr)
         sink.error(name, message, True)
     if not sources:
-        sink.finish("failed", {"frames": 0})
+        try:
+            sink.finish("failed", {"frames": 0})
+        finally:
+            guard.__exit__(None, None, None)
         return {"steps": 0, "camera_frames": 0, "errors": len(open_errors), "status": "failed"}
 
-    num = len(sources)
-    scale = cfg.scale
-    proc_hw = [(max(1, round(i.height * scale)), max(1, round(i.width * scale))) for i in infos]
-    canvas_hw = (
-        max(h for h, _ in proc_hw),
-        max(w for _, w in proc_hw),
-    )  # exact: fixed for the whole run
-    mean = pipe.detector.model_config.mean_bgr
+    try:  # until the loop below owns the guard
+        num = len(sources)
+        scale = cfg.scale
+        proc_hw = [(max(1, round(i.height * scale)), max(1, round(i.width * scale))) for i in infos]
+        canvas_hw = (
+            max(h for h, _ in proc_hw),
+            max(w for _, w in proc_hw),
+        )  # exact: fixed for the whole run
+        mean = pipe.detector.model_config.mean_bgr
 
-    def resizer(hw):
-        if scale == 1.0:
-            return None
-        return lambda f: cv2.resize(f, (hw[1], hw[0]), interpolation=cv2.INTER_AREA)
+        def resizer(hw):
+            if scale == 1.0:
+                return None
+            return lambda f: cv2.resize(f, (hw[1], hw[0]), interpolation=cv2.INTER_AREA)
 
-    start = 0
-    state = pipe.init_state(num)
-    identities = pipe.new_identities()
-    if restored is not None:
-        ck, arrays = restored
-        start = int(ck["step"])
-        state = tracking.SortState(**{k: jnp.asarray(arrays[k]) for k in state._fields})
-        identities = TrackIdentities.from_json(ck["identities"])
-    readers = [
-        CameraReader(s, start=start, transform=resizer(hw)) for s, hw in zip(sources, proc_hw)
-    ]
-    # boxes are computed on resized frames; outputs go back to input pixels
-    scale_back = np.array(
-        [
-            [i.width / w, i.height / h, i.width / w, i.height / h]
-            for i, (h, w) in zip(infos, proc_hw)
-        ],
-        np.float32,
-    )
-    active = [True] * num
-    failed_cameras = set()
-    total = max((i.num_frames or 0) for i in infos) or None
-    bar = Progress(total, sys.stderr.isatty() if progress is None else progress)
-    camera_frames = 0
-    step = start
-    status = "complete"
-    t_start = time.perf_counter()
-    first_step_s = None
-    recognised = 0
+        start = 0
+        state = pipe.init_state(num)
+        identities = pipe.new_identities()
+        if restored is not None:
+            ck, arrays = restored
+            start = int(ck["step"])
+            state = tracking.SortState(**{k: jnp.asarray(arrays[k]) for k in state._fields})
+            identities = TrackIdentities.from_json(ck["identities"])
+        readers = [
+            CameraReader(s, start=start, transform=resizer(hw)) for s, hw in zip(sources, proc_hw)
+        ]
+        # boxes are computed on resized frames; outputs go back to input pixels
+        scale_back = np.array(
+            [
+                [i.width / w, i.height / h, i.width / w, i.height / h]
+                for i, (h, w) in zip(infos, proc_hw)
+            ],
+            np.float32,
+        )
+        active = [True] * num
+        failed_cameras = set()
+        total = max((i.num_frames or 0) for i in infos) or None
+        bar = Progress(total, sys.stderr.isatty() if progress is None else progress)
+        camera_frames = 0
+        step = start
+        status = "complete"
+        t_start = time.perf_counter()
+        first_step_s = None
+        recognised = 0
 
-    def gather():
-        """The next step's frames. Problems are collected with the batch and reported when it is processed, so a
-        checkpoint never holds an error of a step it does not contain."""
-        frames, numbers, valid, raw = [], np.zeros(num, np.int64), np.zeros(num, bool), [None] * num
-        problems = []
-        for c, r in enumerate(readers):
-            frame = None
-            if active[c]:
-                item = r.next()
-                if item is None:
-                    active[c] = False
-                else:
-                    index, frame, error = item
-                    if frame is not None and frame.shape != (*proc_hw[c], 3):
-                        # the readers check sizes already; this guard keeps any odd frame off the shared canvas
-                        error = f"{infos[c].path} frame {index + 1}: shape {frame.shape}, expected {(*proc_hw[c], 3)}; skipped"
-                        frame = None
-                    if error is not None:
-                        problems.append((c, error, frame is None and index < 0))
-                    if frame is not None:
-                        numbers[c] = index + 1
-                        valid[c] = True
-            frames.append(frame if frame is not None else np.zeros((1, 1, 3), np.uint8))
-            raw[c] = frame
-        canvas, sizes = letterbox(frames, canvas_hw, mean)
-        return canvas, sizes, numbers, valid, raw, problems
+        def gather():
+            """The next step's frames. Problems are collected with the batch and reported when it is processed, so a
+            checkpoint never holds an error of a step it does not contain."""
+            frames, numbers, valid, raw = (
+                [],
+                np.zeros(num, np.int64),
+                np.zeros(num, bool),
+                [None] * num,
+            )
+            problems = []
+            for c, r in enumerate(readers):
+                frame = None
+                if active[c]:
+                    item = r.next()
+                    if item is None:
+                        active[c] = False
+                    else:
+                        index, frame, error = item
+                        if frame is not None and frame.shape != (*proc_hw[c], 3):
+                            # the readers check sizes already; this guard keeps any odd frame off the shared canvas
+                            error = f"{infos[c].path} frame {index + 1}: shape {frame.shape}, expected {(*proc_hw[c], 3)}; skipped"
+                            frame = None
+                        if error is not None:
+                            problems.append((c, error, frame is None and index < 0))
+                        if frame is not None:
+                            numbers[c] = index + 1
+                            valid[c] = True
+                frames.append(frame if frame is not None else np.zeros((1, 1, 3), np.uint8))
+                raw[c] = frame
+            canvas, sizes = letterbox(frames, canvas_hw, mean)
+            return canvas, sizes, numbers, valid, raw, problems
 
-    def report_problems(problems):
-        for c, error, fatal in problems:
-            print(f"warning: {error}", file=sys.stderr)
-            sink.error(infos[c].name, error, fatal)
-            if "decoding stopped" in error or fatal:
-                failed_cameras.add(c)
+        def report_problems(problems):
+            for c, error, fatal in problems:
+                print(f"warning: {error}", file=sys.stderr)
+                sink.error(infos[c].name, error, fatal)
+                if "decoding stopped" in error or fatal:
+                    failed_cameras.add(c)
+    except BaseException:
+        guard.__exit__(None, None, None)
+        raise
 
     clean_stop = False  # stopped between steps (interrupt flag): everything written belongs to finished steps
     # the SIGINT handler stays until the summary is written, and goes whatever happens
-    with _InterruptGuard() as guard:
+    with guard:
         try:
             if restored is None:  # step 0: --resume after an early stop starts from here
                 sink.checkpoint(step, state, identities)

@@ -700,21 +700,34 @@ def test_sigint_stops_between_steps_and_resumes_identically(
     assert _csvs(out) == full[0]
 
 
+@pytest.mark.parametrize(
+    "when, every",
+    [("started", "4"), ("rows", "4"), ("checkpointing", "1")],
+)
 def test_ctrl_c_on_the_command_line_exits_130_and_resumes(
-    cams, gallery_path, weights_dir, full, tmp_path
+    cams, gallery_path, weights_dir, full, tmp_path, when, every
 ):
     out = tmp_path / "out"
     args = _cli(cams, gallery_path, weights_dir, out)
+    args[args.index("--checkpoint-every") + 1] = every
     proc = subprocess.Popen(
         [sys.executable, "-m", "jaxface", *args], env=_env(), stderr=subprocess.PIPE
     )
-    _wait_for(lambda: _lines(out / "camA.csv") >= 3, proc)
+    ready = {
+        "started": lambda: (
+            out / CHECKPOINT_DIR / CHECKPOINT_FILE
+        ).exists(),  # step 0, first compile ahead
+        "rows": lambda: _lines(out / "camA.csv") >= 3,
+        "checkpointing": lambda: _lines(out / "camA.csv") >= 8,  # a checkpoint on every step
+    }[when]
+    _wait_for(ready, proc)
     proc.send_signal(signal.SIGINT)
     _, err = proc.communicate(timeout=120)
     err = err.decode()
-    assert proc.returncode == 130, err
+    assert proc.returncode == 130, err  # never -11, never 0
     assert "Traceback" not in err and "--resume" in err
     assert _summary(out)["status"] == "interrupted"
+    _assert_rows_complete(out)
     assert main([*args, "--resume"]) == 0
     assert _csvs(out) == full[0]
 
