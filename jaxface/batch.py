@@ -43,9 +43,12 @@ from jaxface.trackstore import (
 UNKNOWN = "unknown"
 GROUP_PREFIX = "unknown-"
 PENDING_DIR = ".jaxface_batch"
-CANNOT_LINK_DISTANCE = (
-    1e9  # average linkage can never bring a cluster pair holding such a pair under the cut
-)
+# average linkage can never bring a cluster pair holding such a pair under the cut
+CANNOT_LINK_DISTANCE = 1e9
+# A track is grouped only when one of its faces reaches this quality (else it has no usable face and stays
+# 'unknown'): a perfectly frontal, surely detected face of 22 px reaches 0.19, and faces of 11-22 px were found to be
+# rarely recognisable (docs/identity_eval.md, the 1/3-scale experiment). Set from that, not tuned (docs/batch.md).
+MIN_GROUP_QUALITY = 0.2
 
 
 class BatchError(ValueError):
@@ -232,8 +235,10 @@ def decide(
     group_threshold: float,
     camera_order: list[str],
     weighted: bool = True,
+    min_group_quality: float = 0.0,
 ) -> dict[tuple[str, int], Decision]:
-    """Final label of every reported track (a gallery name, ``unknown-<k>`` or ``unknown``)."""
+    """Final label of every reported track (a gallery name, ``unknown-<k>`` or ``unknown``). An unnamed track
+    whose best face quality is below ``min_group_quality`` has no usable face: it stays ``unknown``."""
     keys = sorted(csv_tracks.rows, key=lambda k: (camera_order.index(k[0]), k[1]))
     out: dict[tuple[str, int], Decision] = {}
     unnamed = []
@@ -253,8 +258,10 @@ def decide(
             best = -1.0
             if gallery is not None:
                 best = float(gallery.match(ev.template()[None], threshold).similarity[0])
-            out[key] = Decision("", best, on_name, on_sim)
-            unnamed.append(key)
+            usable = max(ev.quality) >= min_group_quality
+            out[key] = Decision("" if usable else UNKNOWN, best, on_name, on_sim)
+            if usable:
+                unnamed.append(key)
         else:
             out[key] = Decision(name, sim, on_name, on_sim)
     if unnamed:
@@ -321,6 +328,7 @@ def finalize(
     online: bool = False,
     group_threshold: float | None = None,
     weighted: bool = True,
+    min_group_quality: float = MIN_GROUP_QUALITY,
 ) -> dict:
     """Decide every track's label from the store, write the ``tracks`` table and rewrite the CSVs and
     ``summary.json`` with the final labels (atomically as a whole; see the module docstring). With
@@ -349,7 +357,14 @@ def finalize(
         csv_tracks = read_csv_tracks(out_dir, cameras)
         order = list(cameras)
         decisions = decide(
-            evidence, csv_tracks, gallery, threshold, group_threshold, order, weighted
+            evidence,
+            csv_tracks,
+            gallery,
+            threshold,
+            group_threshold,
+            order,
+            weighted,
+            min_group_quality,
         )
         if online:
             for d in decisions.values():
@@ -401,6 +416,7 @@ def finalize(
             "threshold": threshold,
             "group_threshold": group_threshold,
             "quality_weighted": weighted,
+            "min_group_quality": min_group_quality,
             "clustering": "scipy.cluster.hierarchy average linkage, cosine distance, cannot-link by co-occurrence",
             "tracks": len(decisions),
             "named_tracks": sum(

@@ -189,7 +189,7 @@ def test_finalize_names_whole_tracks_and_groups_unenrolled_across_cameras(tmp_pa
                 2: [(1, p, 0.8), (2, p, 0.8)],
                 3: [(2, _axis(1, 0.1, 9), 0.8)],  # looks like track 2, but shares frame 2 with it
             },
-            "camB": {4: [(5, p, 0.9)], 5: [(6, q, 0.7)]},
+            "camB": {4: [(5, p, 0.9)], 5: [(6, q, 0.7)], 6: [(7, q, 0.1), (8, q, 0.15)]},
         },
     )
     g = _gallery(tmp_path / "g.db", [("alice", alice)])
@@ -200,9 +200,10 @@ def test_finalize_names_whole_tracks_and_groups_unenrolled_across_cameras(tmp_pa
     # track 2 (camA) and 4 (camB) are one person; 3 is another (same frame as 2); 5 a third
     assert tracks[("camA", 2)][0] == tracks[("camB", 4)][0] == "unknown-1"
     assert tracks[("camA", 3)][0] == "unknown-2" and tracks[("camB", 5)][0] == "unknown-3"
+    assert tracks[("camB", 6)][0] == "unknown"  # no face of usable quality (all below 0.2)
     assert info["groups"] == 3 and info["named_tracks"] == 1
     summary = json.loads((run / "summary.json").read_text())
-    assert set(summary["identities"]) == {"alice"}
+    assert set(summary["identities"]) == {"alice", "unknown"}
     assert list(summary["groups"]) == ["unknown-1", "unknown-2", "unknown-3"]
     assert set(summary["groups"]["unknown-1"]["cameras"]) == {"camA", "camB"}
     assert summary["run"]["batch"]["names"] == "final"
@@ -213,7 +214,7 @@ def test_finalize_names_whole_tracks_and_groups_unenrolled_across_cameras(tmp_pa
     # without a gallery every track with a face gets a group
     finalize(run, None)
     tracks = _consistent(run)
-    assert {v[0] for v in tracks.values()} == {f"unknown-{k}" for k in range(1, 5)}
+    assert {v[0] for v in tracks.values()} == {f"unknown-{k}" for k in range(1, 5)} | {"unknown"}
     assert (
         tracks[("camA", 1)][0] == "unknown-1"
     )  # alice's track, first seen at frame 1 with track 2's group
