@@ -8,9 +8,24 @@ Both serialisations ``torch.save`` has written are read:
   version, a sys-info dict, the main object and the list of storage keys, followed by each storage as an int64 element
   count and its raw bytes.
 
-The pickles are read by a restricted :class:`pickle.Unpickler` whose ``find_class`` admits only the tensor-rebuild
-functions, the storage classes and plain containers. Anything else (a pickled ``nn.Module``, ``os.system``,
-``builtins.eval``...) raises :class:`UnsafeCheckpointError` before any of it can run. Tensors come back as numpy arrays.
+The pickles are read by :class:`_PickleMachine`, a small pickle interpreter written for untrusted input (not
+:class:`pickle.Unpickler`): a GLOBAL outside the tensor-rebuild functions, the storage classes and plain containers
+(a pickled ``nn.Module``, ``os.system``, ``builtins.eval``...) and the opcodes that instantiate classes raise
+:class:`UnsafeCheckpointError` before anything runs. Tensors come back as numpy arrays.
+
+Guarantees, for any file:
+
+* every element of every tensor is checked to lie inside its storage (or legacy storage view) for any sign of stride
+  and offset, and a tensor may not hold more elements than its storage (no zero-stride amplification);
+* the stand-ins a file sees are made fresh for that file and cannot be changed by it (BUILD, SETITEM and APPEND act
+  only on the file's own dicts and lists), so nothing one file does reaches the next;
+* memory is bounded by the file's size: zip entries read (after decompression) and tensors made each total at most
+  ``EXPANSION`` x file size + ``SLACK``; declared lengths are checked against the bytes present before anything is
+  allocated; integers are at most 128 bits; REDUCE copies at most as many elements as the pickle has bytes; a
+  data.pkl is at most ``MAX_PICKLE_BYTES``;
+* nesting is bounded (``MAX_NESTING`` levels; dict keys and set members ``MAX_KEY_NESTING`` deep and ``MAX_KEY_COST``
+  items, because CPython hashes nested tuples recursively and segfaults past ~200k levels);
+* every failure is a :class:`CheckpointError` naming the file and the problem, never another exception.
 """
 
 import codecs
