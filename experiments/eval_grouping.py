@@ -392,6 +392,114 @@ def names_eval(weights, tmp: Path, scales, thresholds) -> dict:
     return out
 
 
+# ---- relabel on a long synthetic run ---------------------------------------------------------------------------
+def synthetic_run(
+    out: Path, hours: float, cameras: int = 4, fps: int = 25, people: int = 60, seed: int = 0
+):
+    """A finished run folder as the job writes it, for ``hours`` of footage per camera: two faces on screen per
+    camera at any time, each track 10 s long, recognised every 5th frame (synthetic 128-d embeddings around one
+    direction per person). Returns the person directions."""
+    from jaxface.trackstore import SCHEMA_VERSION, STORE_FILE, create_store
+
+    rng = np.random.default_rng(seed)
+    dirs = rng.standard_normal((people, 128)).astype(np.float32)
+    dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
+    identity = {
+        "recognizer": "mobilefacenet",
+        "variant": "foamliu-112x112-128d",
+        "embedding_size": 128,
+        "weights_sha256": "synthetic",
+    }
+    out.mkdir(parents=True)
+    db = create_store(
+        out / STORE_FILE,
+        {
+            "schema_version": SCHEMA_VERSION,
+            "jaxface_version": "synthetic",
+            "recognizer": "mobilefacenet",
+            "recognizer_identity": json.dumps(identity),
+            "embedding_size": "128",
+            "gallery": "",
+            "threshold": "0.44",
+            "group_threshold": "0.44",
+        },
+    )
+    frames = int(hours * 3600 * fps)
+    length = 10 * fps
+    summary = {"status": "complete", "cameras": {}, "identities": {}, "errors": [], "run": {}}
+    for c in range(cameras):
+        cam = f"cam{c}"
+        lines, recs = [], []
+        tid = 0
+        for lane in range(2):
+            for start in range(lane * length // 2, frames, length):
+                tid += 1
+                person = int(rng.integers(people))
+                for f in range(start, min(start + length, frames)):
+                    lines.append(
+                        (
+                            f + 1,
+                            f"{f + 1},{tid},{10 + 100 * lane}.00,20.00,60.00,60.00,0.9900,-1,-1,-1,unknown,-1.0000\n",
+                        )
+                    )
+                    if (f - start) % 5 == 0:
+                        e = dirs[person] + 0.08 * rng.standard_normal(128).astype(np.float32)
+                        recs.append(
+                            (
+                                cam,
+                                tid,
+                                f,
+                                f + 1,
+                                0.99,
+                                10.0,
+                                20.0,
+                                70.0,
+                                80.0,
+                                60.0,
+                                None,
+                                0.9,
+                                0.8,
+                                (e / np.linalg.norm(e)).astype("<f4").tobytes(),
+                            )
+                        )
+        lines.sort(key=lambda x: x[0])
+        (out / f"{cam}.csv").write_text("".join(line for _, line in lines))
+        db.executemany(
+            "INSERT INTO recognitions VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)", recs
+        )
+        summary["cameras"][cam] = {
+            "path": cam,
+            "kind": "video",
+            "fps": float(fps),
+            "csv": f"{cam}.csv",
+        }
+    db.commit()
+    db.close()
+    (out / "summary.json").write_text(json.dumps(summary))
+    return identity, dirs
+
+
+def relabel_scale(tmp: Path, hours: float) -> dict:
+    from jaxface.gallery import Gallery
+
+    identity, dirs = synthetic_run(tmp / "run", hours)
+    g = Gallery.create(tmp / "g.db", identity)
+    for k in range(10):  # 10 of the 60 people enrolled
+        g.add_photo(f"person{k}", dirs[k], f"p{k}")
+    g.close()
+    out = {"hours_per_camera": hours, "cameras": 4}
+    for what, gallery in (("no_gallery", None), ("gallery_10_people", tmp / "g.db")):
+        t0 = time.perf_counter()
+        info = batch.relabel(tmp / "run", gallery, no_gallery=gallery is None)
+        out[what] = {
+            "wall_s": round(time.perf_counter() - t0, 2),
+            **{k: info[k] for k in ("tracks", "named_tracks", "groups", "recognitions")},
+        }
+    out["csv_rows"] = sum(1 for c in range(4) for _ in open(tmp / "run" / f"cam{c}.csv"))
+    out["store_mb"] = round((tmp / "run" / "tracks.db").stat().st_size / 2**20, 1)
+    return out
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--weights", default=None, help="converted weights folder")
@@ -413,8 +521,27 @@ def main(argv=None) -> int:
         help="instead: final vs online names on the identity evaluation's footage and gallery "
         "(writes eval_grouping_names.json)",
     )
+    ap.add_argument(
+        "--relabel-hours",
+        type=float,
+        default=None,
+        metavar="H",
+        help="instead: time relabel on a synthetic finished run of H hours x 4 cameras "
+        "(writes eval_grouping_relabel.json)",
+    )
     args = ap.parse_args(argv)
     import jax
+
+    if args.relabel_hours is not None:
+        with tempfile.TemporaryDirectory() as tmp:
+            result = relabel_scale(Path(tmp), args.relabel_hours)
+        result = {
+            "command": f"python experiments/eval_grouping.py --relabel-hours {args.relabel_hours}",
+            **result,
+        }
+        args.out.with_name("eval_grouping_relabel.json").write_text(json.dumps(result, indent=1))
+        print(json.dumps(result, indent=1))
+        return 0
 
     if args.names:
         with tempfile.TemporaryDirectory() as tmp:
