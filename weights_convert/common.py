@@ -6,7 +6,13 @@ from pathlib import Path
 import jax
 import numpy as np
 
-from jaxface.weights import MAX_ABS_VALUE, flatten_params, value_problems
+from jaxface.weights import (
+    MAX_ABS_VALUE,
+    expected_param_shapes,
+    flatten_params,
+    unflatten_params,
+    value_problems,
+)
 
 BN_EPS = 1e-5  # torch nn.BatchNorm default
 
@@ -114,6 +120,13 @@ def check_tree(
             f"{source} does not match the {arch} architecture ({len(problems)} problem(s)):\n"
             + "\n".join(problems)
         )
+
+
+def model_shapes(kind: str, cfg) -> dict:
+    """The Flax parameter tree of ``kind`` built from ``cfg`` as ShapeDtypeStructs, from the same cached
+    ``eval_shape`` that ``jaxface.weights.save_model`` validates against (traced once per config)."""
+    flat = expected_param_shapes(kind, cfg)
+    return unflatten_params({k: jax.ShapeDtypeStruct(s, np.float32) for k, s in flat.items()})
 
 
 def sha256_of(path: str | Path) -> str:

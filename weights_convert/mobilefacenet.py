@@ -314,15 +314,11 @@ def apply_table(rules: list, reader: StateDictReader, expected: dict | None = No
 
 
 def expected_shapes(cfg: MobileFaceNetConfig):
-    """The parameter shapes of the Flax model for ``cfg`` (``jax.eval_shape``, no compute)."""
-    import jax
-    import jax.numpy as jnp
+    """The parameter shapes of the Flax model for ``cfg`` (``jax.eval_shape``, no compute; cached per config and
+    shared with the validation in ``jaxface.weights.save_model``)."""
+    from weights_convert.common import model_shapes
 
-    from jaxface.models.mobilefacenet import MobileFaceNet
-
-    model = MobileFaceNet(cfg)
-    dummy = jax.ShapeDtypeStruct((1, *cfg.input_size, 3), jnp.float32)
-    return jax.eval_shape(model.init, jax.random.PRNGKey(0), dummy)["params"]
+    return model_shapes(KIND, cfg)
 
 
 def check_finite(params: dict, cfg: MobileFaceNetConfig, source: str) -> None:

@@ -16,6 +16,7 @@ from weights_convert.common import (
     check_tree,
     conv_kernel,
     fold_bn,
+    model_shapes,
     to_float32,
 )
 from weights_convert.torch_reader import extract_state_dict, is_tensor_dict
@@ -94,10 +95,8 @@ def convert_state_dict(state: dict, source: str, config: RetinaFaceConfig) -> di
             params[f"{head}_{level}"] = {
                 "conv1x1": {"kernel": None if w is None else conv_kernel(w), "bias": b}
             }
-    expected = jax.eval_shape(
-        lambda: RetinaFace(config).init(jax.random.PRNGKey(0), jnp.zeros((1, 64, 64, 3)))
-    )
-    check_tree(source, "RetinaFace MobileNet-0.25 (cfg_mnet)", params, reader, expected["params"])
+    expected = model_shapes(KIND, config)
+    check_tree(source, "RetinaFace MobileNet-0.25 (cfg_mnet)", params, reader, expected)
     return to_float32(params)
 
 
