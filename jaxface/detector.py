@@ -16,8 +16,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxface.models.retinaface import RetinaFace, RetinaFaceConfig, prior_boxes
+from jaxface.models.retinaface import RetinaFace, RetinaFaceConfig, prior_boxes, valid_prior_mask
 from jaxface.ops.boxes import decode_boxes, decode_landmarks
+from jaxface.ops.conv import ConvImpl
 from jaxface.ops.nms import nms_fixed
 
 
@@ -83,7 +84,7 @@ def _postprocess_one(
     landms,
     priors,
     canvas_wh,
-    image_hw,
+    prior_ok,
     min_score,
     nms_iou,
     *,
@@ -91,18 +92,15 @@ def _postprocess_one(
     pre_nms_topk,
     max_faces,
 ):
+    """One frame: ``prior_ok`` (P,) marks the priors of the frame's valid feature maps (the others see padding)."""
     scores = conf[:, 1]
-    candidate = scores > min_score
+    candidate = (scores > min_score) & prior_ok
     masked = jnp.where(candidate, scores, -1.0)
     top_scores, top_idx = jax.lax.top_k(masked, pre_nms_topk)
     top_valid = top_scores > min_score
     scale = jnp.concatenate([canvas_wh, canvas_wh])
     boxes = decode_boxes(loc[top_idx], priors[top_idx], variances) * scale
     lmk = decode_landmarks(landms[top_idx], priors[top_idx], variances) * canvas_wh
-    # a box whose centre lies in the padding of a letterboxed frame does not belong to the frame
-    centre = (boxes[:, :2] + boxes[:, 2:]) / 2
-    inside = (centre[:, 0] < image_hw[1]) & (centre[:, 1] < image_hw[0])
-    top_valid = top_valid & inside
     keep = nms_fixed(boxes, top_scores, top_valid, nms_iou)
     rank = jnp.where(keep, jnp.arange(pre_nms_topk), pre_nms_topk + jnp.arange(pre_nms_topk))
     order = jnp.argsort(rank)[:max_faces]
@@ -116,7 +114,7 @@ def _postprocess_one(
     )
 
 
-@partial(jax.jit, static_argnames=("model_config", "pre_nms_topk", "max_faces"))
+@partial(jax.jit, static_argnames=("model_config", "pre_nms_topk", "max_faces", "impl"))
 def detect_faces(
     params,
     frames_uint8,
@@ -127,19 +125,27 @@ def detect_faces(
     model_config: RetinaFaceConfig,
     pre_nms_topk: int = 512,
     max_faces: int = 64,
+    impl: ConvImpl = ConvImpl(),
 ) -> FaceDetections:
     """Detect faces in a batch of BGR frames.
 
     Args:
         params: converted RetinaFace params (the ``params`` collection).
-        frames_uint8: (N, H, W, 3) uint8 BGR canvases; frames smaller than the canvas sit in the top-left corner,
-            padded with the model mean.
+        frames_uint8: (N, H, W, 3) uint8 BGR canvases; frames smaller than the canvas sit in the top-left corner
+            (padded with anything: the network sees zeros outside each frame, as the frame alone would).
         image_hw: (N, 2) int32 real height and width of each frame inside its canvas.
         min_score, nms_iou: scalars.
+        impl: how the convolutions are computed (static; ops.conv.ConvImpl).
+
+    A frame gives the same detections on any canvas as alone (up to float32 rounding): the network zeroes the
+    activations outside each frame's valid region before every convolution wider than 1x1, and only the priors of
+    the frame's valid feature maps are candidates (tests/test_border_exact.py).
     """
     n, h, w, _ = frames_uint8.shape
     x = frames_uint8.astype(jnp.float32) - jnp.asarray(model_config.mean_bgr, jnp.float32)
-    heads, _ = RetinaFace(model_config).apply({"params": params}, x)
+    image_hw = jnp.asarray(image_hw, jnp.int32)
+    heads, _ = RetinaFace(model_config, impl).apply({"params": params}, x, valid_hw=image_hw)
+    prior_ok = valid_prior_mask(model_config, (h, w), image_hw)
     priors = jnp.asarray(prior_boxes(model_config, h, w))
     canvas_wh = jnp.asarray([w, h], jnp.float32)
     post = partial(
@@ -154,7 +160,7 @@ def detect_faces(
         heads["landms"],
         priors,
         canvas_wh,
-        image_hw,
+        prior_ok,
         min_score,
         nms_iou,
     )

@@ -3,6 +3,10 @@
 Module and parameter names mirror the upstream state-dict keys (``body/stage1/0/dw`` <- ``body.stage1.0.0``), with
 BatchNorm folded into each convolution at conversion time. ``RetinaFace.__call__`` takes a float NHWC BGR image batch
 that is already mean-subtracted and returns ``(heads, intermediates)``; decoding and NMS live in ``jaxface.ops``.
+
+Border-exact canvases: given ``valid_hw`` (the real size of each frame in the top-left corner of its canvas), every
+convolution wider than 1x1 sees zeros outside the frame's valid region of its input, which is the zero padding the
+frame alone gets; so the heads in the valid region equal those of the frame alone (tests/test_border_exact.py).
 """
 
 from dataclasses import dataclass, field
@@ -13,6 +17,9 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxface.models.layers import Conv, DepthwiseConv, leaky_relu
+from jaxface.ops.conv import ConvImpl, conv_out_hw, zero_outside
+
+_PAD1 = ((1, 1), (1, 1))
 
 
 @dataclass(frozen=True)
@@ -72,12 +79,20 @@ class ConvBNAct(nn.Module):
     kernel_size: int = 3
     stride: int = 1
     slope: float | None = 0.1  # None: no activation (conv_bn_no_relu)
+    impl: ConvImpl = ConvImpl()
 
     @nn.compact
-    def __call__(self, x):
+    def __call__(self, x, valid_hw=None):
         pad = self.kernel_size // 2
+        if valid_hw is not None and self.kernel_size > 1:
+            x = zero_outside(x, valid_hw)
         x = Conv(
-            self.features, (self.kernel_size, self.kernel_size), self.stride, pad, name="conv"
+            self.features,
+            (self.kernel_size, self.kernel_size),
+            self.stride,
+            pad,
+            impl=self.impl,
+            name="conv",
         )(x)
         return x if self.slope is None else leaky_relu(x, self.slope)
 
@@ -88,20 +103,30 @@ class ConvDW(nn.Module):
     features: int
     stride: int
     slope: float
+    impl: ConvImpl = ConvImpl()
 
     @nn.compact
-    def __call__(self, x):
-        x = leaky_relu(DepthwiseConv((3, 3), self.stride, 1, name="dw")(x), self.slope)
-        return leaky_relu(Conv(self.features, (1, 1), 1, 0, name="pw")(x), self.slope)
+    def __call__(self, x, valid_hw=None):
+        if valid_hw is not None:
+            x = zero_outside(x, valid_hw)
+        x = leaky_relu(
+            DepthwiseConv((3, 3), self.stride, 1, impl=self.impl, name="dw")(x), self.slope
+        )
+        return leaky_relu(
+            Conv(self.features, (1, 1), 1, 0, impl=self.impl, name="pw")(x), self.slope
+        )
 
 
 class MobileNetV1(nn.Module):
+    """Returns the three stage outputs and their valid sizes (N, 2) each (None without ``valid_hw``)."""
+
     config: RetinaFaceConfig
+    impl: ConvImpl = ConvImpl()
 
     @nn.compact
-    def __call__(self, x):
+    def __call__(self, x, valid_hw=None):
         c = self.config
-        feats = []
+        feats, hws = [], []
         for stage_name, blocks in (
             ("stage1", c.stage1),
             ("stage2", c.stage2),
@@ -111,27 +136,33 @@ class MobileNetV1(nn.Module):
                 blocks,
                 c.stem_channels if stage_name == "stage1" else 0,
                 c.leaky_slope,
+                self.impl,
                 name=stage_name,
             )
-            x = stage(x)
+            x, valid_hw = stage(x, valid_hw)
             feats.append(x)
-        return feats
+            hws.append(valid_hw)
+        return feats, hws
 
 
 class Stage(nn.Module):
     blocks: tuple[tuple[int, int], ...]
     stem_channels: int  # >0 only for stage1, whose entry 0 is the stem conv_bn(3, 8, stride 2)
     slope: float
+    impl: ConvImpl = ConvImpl()
 
     @nn.compact
-    def __call__(self, x):
+    def __call__(self, x, valid_hw=None):
+        """-> (output, its valid size or None)."""
         offset = 0
         if self.stem_channels:
-            x = ConvBNAct(self.stem_channels, 3, 2, self.slope, name="0")(x)
+            x = ConvBNAct(self.stem_channels, 3, 2, self.slope, self.impl, name="0")(x, valid_hw)
+            valid_hw = None if valid_hw is None else conv_out_hw(valid_hw, 3, 2, _PAD1)
             offset = 1
         for i, (features, stride) in enumerate(self.blocks):
-            x = ConvDW(features, stride, self.slope, name=str(i + offset))(x)
-        return x
+            x = ConvDW(features, stride, self.slope, self.impl, name=str(i + offset))(x, valid_hw)
+            valid_hw = None if valid_hw is None else conv_out_hw(valid_hw, 3, stride, _PAD1)
+        return x, valid_hw
 
 
 def upsample_nearest_to(x, size: tuple[int, int]):
@@ -150,19 +181,23 @@ def upsample_nearest_to(x, size: tuple[int, int]):
 
 
 class FPN(nn.Module):
+    """Lateral 1x1s, nearest upsampling and 3x3 merges. On a canvas the upsampling reads only valid cells for valid
+    cells: floor(d * ceil(n / 2) / n) = floor(d / 2) for every d < n, as for the frame alone."""
+
     out_channels: int
     slope: float
+    impl: ConvImpl = ConvImpl()
 
     @nn.compact
-    def __call__(self, feats):
-        c, s = self.out_channels, self.slope
-        out1 = ConvBNAct(c, 1, 1, s, name="output1")(feats[0])
-        out2 = ConvBNAct(c, 1, 1, s, name="output2")(feats[1])
-        out3 = ConvBNAct(c, 1, 1, s, name="output3")(feats[2])
+    def __call__(self, feats, hws=(None, None, None)):
+        c, s, impl = self.out_channels, self.slope, self.impl
+        out1 = ConvBNAct(c, 1, 1, s, impl, name="output1")(feats[0])
+        out2 = ConvBNAct(c, 1, 1, s, impl, name="output2")(feats[1])
+        out3 = ConvBNAct(c, 1, 1, s, impl, name="output3")(feats[2])
         out2 = out2 + upsample_nearest_to(out3, out2.shape[1:3])
-        out2 = ConvBNAct(c, 3, 1, s, name="merge2")(out2)
+        out2 = ConvBNAct(c, 3, 1, s, impl, name="merge2")(out2, hws[1])
         out1 = out1 + upsample_nearest_to(out2, out1.shape[1:3])
-        out1 = ConvBNAct(c, 3, 1, s, name="merge1")(out1)
+        out1 = ConvBNAct(c, 3, 1, s, impl, name="merge1")(out1, hws[0])
         return [out1, out2, out3]
 
 
@@ -171,15 +206,16 @@ class SSH(nn.Module):
 
     out_channels: int
     slope: float
+    impl: ConvImpl = ConvImpl()
 
     @nn.compact
-    def __call__(self, x):
-        c, s = self.out_channels, self.slope
-        conv3 = ConvBNAct(c // 2, 3, 1, None, name="conv3X3")(x)
-        c5_1 = ConvBNAct(c // 4, 3, 1, s, name="conv5X5_1")(x)
-        conv5 = ConvBNAct(c // 4, 3, 1, None, name="conv5X5_2")(c5_1)
-        c7_2 = ConvBNAct(c // 4, 3, 1, s, name="conv7X7_2")(c5_1)
-        conv7 = ConvBNAct(c // 4, 3, 1, None, name="conv7x7_3")(c7_2)
+    def __call__(self, x, valid_hw=None):
+        c, s, impl, hw = self.out_channels, self.slope, self.impl, valid_hw
+        conv3 = ConvBNAct(c // 2, 3, 1, None, impl, name="conv3X3")(x, hw)
+        c5_1 = ConvBNAct(c // 4, 3, 1, s, impl, name="conv5X5_1")(x, hw)
+        conv5 = ConvBNAct(c // 4, 3, 1, None, impl, name="conv5X5_2")(c5_1, hw)
+        c7_2 = ConvBNAct(c // 4, 3, 1, s, impl, name="conv7X7_2")(c5_1, hw)
+        conv7 = ConvBNAct(c // 4, 3, 1, None, impl, name="conv7x7_3")(c7_2, hw)
         return jax.nn.relu(jnp.concatenate([conv3, conv5, conv7], axis=-1))
 
 
@@ -188,39 +224,50 @@ class Head(nn.Module):
 
     num_anchors: int
     per_anchor: int
+    impl: ConvImpl = ConvImpl()
 
     @nn.compact
     def __call__(self, x):
-        y = Conv(self.num_anchors * self.per_anchor, (1, 1), 1, 0, name="conv1x1")(x)
+        y = Conv(self.num_anchors * self.per_anchor, (1, 1), 1, 0, impl=self.impl, name="conv1x1")(
+            x
+        )
         return y.reshape(y.shape[0], -1, self.per_anchor)
 
 
 class RetinaFace(nn.Module):
+    """``impl`` picks how the convolutions are computed (ops.conv.ConvImpl; same params and results either way)."""
+
     config: RetinaFaceConfig = field(default_factory=RetinaFaceConfig)
+    impl: ConvImpl = ConvImpl()
 
     @nn.compact
-    def __call__(self, x, *, softmax: bool = True):
-        """x: (N, H, W, 3) float32, BGR minus mean. Returns ({'loc', 'conf', 'landms'}, {'backbone', 'fpn', 'ssh'})."""
-        c = self.config
-        feats = MobileNetV1(c, name="body")(x)
-        fpn = FPN(c.out_channels, c.leaky_slope, name="fpn")(feats)
-        ssh = [SSH(c.out_channels, c.leaky_slope, name=f"ssh{i + 1}")(f) for i, f in enumerate(fpn)]
-        loc = jnp.concatenate(
-            [Head(c.num_anchors, 4, name=f"BboxHead_{i}")(f) for i, f in enumerate(ssh)], axis=1
-        )
-        conf = jnp.concatenate(
-            [Head(c.num_anchors, 2, name=f"ClassHead_{i}")(f) for i, f in enumerate(ssh)], axis=1
-        )
-        landms = jnp.concatenate(
-            [Head(c.num_anchors, 10, name=f"LandmarkHead_{i}")(f) for i, f in enumerate(ssh)],
-            axis=1,
-        )
+    def __call__(self, x, *, softmax: bool = True, valid_hw=None):
+        """x: (N, H, W, 3) float32, BGR minus mean. Returns ({'loc', 'conf', 'landms'}, {'backbone', 'fpn', 'ssh'}).
+
+        ``valid_hw`` (N, 2) int: each frame's real (height, width) in the top-left corner of its canvas; when given,
+        the heads inside each frame's valid feature maps are those of the frame alone (the rest is garbage: keep
+        only :func:`valid_prior_mask` priors). ``intermediates['valid_hw']`` then holds each level's valid size.
+        """
+        c, impl = self.config, self.impl
+        feats, hws = MobileNetV1(c, impl, name="body")(x, valid_hw)
+        fpn = FPN(c.out_channels, c.leaky_slope, impl, name="fpn")(feats, hws)
+        ssh = [
+            SSH(c.out_channels, c.leaky_slope, impl, name=f"ssh{i + 1}")(f, hw)
+            for i, (f, hw) in enumerate(zip(fpn, hws))
+        ]
+
+        def heads(k, name):
+            outs = [Head(c.num_anchors, k, impl, name=f"{name}_{i}")(f) for i, f in enumerate(ssh)]
+            return jnp.concatenate(outs, axis=1)
+
+        loc, conf, landms = heads(4, "BboxHead"), heads(2, "ClassHead"), heads(10, "LandmarkHead")
         if softmax:
             conf = jax.nn.softmax(conf, axis=-1)
         return {"loc": loc, "conf": conf, "landms": landms}, {
             "backbone": feats,
             "fpn": fpn,
             "ssh": ssh,
+            "valid_hw": hws,
         }
 
 
@@ -241,3 +288,23 @@ def prior_boxes(config: RetinaFaceConfig, height: int, width: int) -> np.ndarray
             )
         out.append(np.stack(for_level, axis=2).reshape(-1, 4))
     return np.concatenate(out, axis=0).astype(np.float32)
+
+
+def level_sizes(config: RetinaFaceConfig, height: int, width: int) -> list[tuple[int, int]]:
+    """Feature-map size (h, w) of each FPN level for an input of (height, width): ceil(size / step)."""
+    return [(-(-height // step), -(-width // step)) for step in config.steps]
+
+
+def valid_prior_mask(config: RetinaFaceConfig, canvas_hw: tuple[int, int], valid_hw):
+    """(N, P) bool: the priors of a (H, W) canvas that lie in each frame's valid feature maps, for frames of real
+    size ``valid_hw`` (N, 2) in the top-left corner; their order is :func:`prior_boxes`'."""
+    masks = []
+    vh = valid_hw[:, 0].astype(jnp.int32)
+    vw = valid_hw[:, 1].astype(jnp.int32)
+    for (fh, fw), step in zip(level_sizes(config, *canvas_hw), config.steps):
+        rows = jnp.arange(fh, dtype=jnp.int32)[None, :, None]
+        cols = jnp.arange(fw, dtype=jnp.int32)[None, None, :]
+        ok = (rows < -(-vh // step)[:, None, None]) & (cols < -(-vw // step)[:, None, None])
+        ok = jnp.broadcast_to(ok[..., None], (valid_hw.shape[0], fh, fw, config.num_anchors))
+        masks.append(ok.reshape(valid_hw.shape[0], -1))
+    return jnp.concatenate(masks, axis=1)
