@@ -174,6 +174,25 @@ def detect_faces(
     return FaceDetections(boxes, scores, lmk, valid, ncand, nkept)
 
 
+def host_frame_sharding(batch: int):
+    """A sharding that splits a batch of ``batch`` frames over this process's CPU devices, or None.
+
+    XLA:CPU runs these small convnets on about one core (docs/speed.md); with the process started with several host
+    devices (``JAX_NUM_CPU_DEVICES=2``, or ``jax.config.update("jax_num_cpu_devices", 2)`` before JAX is first used),
+    each device runs its share of the frames on its own thread, with the same results. None when there is one
+    device, the backend is not CPU, or no device count above 1 divides the batch.
+    """
+    from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+    devices = jax.local_devices()
+    if len(devices) < 2 or devices[0].platform != "cpu":
+        return None
+    n = max((k for k in range(1, len(devices) + 1) if batch % k == 0), default=1)
+    if n < 2:
+        return None
+    return NamedSharding(Mesh(np.array(devices[:n]), ("frames",)), PartitionSpec("frames"))
+
+
 class ImageError(ValueError):
     """An input image is missing, unreadable or unusable."""
 
@@ -532,6 +551,7 @@ class FaceDetector:
         if self.batch_size < 1:
             raise ValueError(f"batch_size must be >= 1, got {batch_size}")
         self.meta = meta
+        self._replicated: dict = {}  # mesh -> params replicated on it (host_frame_sharding)
 
     def canvas_for(self, shapes: list[tuple[int, int]]) -> tuple[int, int]:
         m = self.config.canvas_multiple
@@ -540,11 +560,23 @@ class FaceDetector:
     def detect_arrays(
         self, canvas: np.ndarray, sizes: np.ndarray, min_score: float | None = None
     ) -> FaceDetections:
-        """Run the compiled detector on prepared canvases (N, H, W, 3) uint8 with real sizes (N, 2)."""
+        """Run the compiled detector on prepared canvases (N, H, W, 3) uint8 with real sizes (N, 2); the frames are
+        split over the host CPU devices when the process has several (:func:`host_frame_sharding`)."""
+        params = self.params
+        sharding = host_frame_sharding(len(canvas))
+        if sharding is None:
+            canvas, sizes = jnp.asarray(canvas), jnp.asarray(sizes)
+        else:
+            if sharding.mesh not in self._replicated:
+                whole = jax.sharding.NamedSharding(sharding.mesh, jax.sharding.PartitionSpec())
+                self._replicated[sharding.mesh] = jax.device_put(self.params, whole)
+            params = self._replicated[sharding.mesh]
+            canvas = jax.device_put(np.asarray(canvas), sharding)
+            sizes = jax.device_put(np.asarray(sizes, np.int32), sharding)
         return detect_faces(
-            self.params,
-            jnp.asarray(canvas),
-            jnp.asarray(sizes),
+            params,
+            canvas,
+            sizes,
             jnp.float32(self.config.min_score if min_score is None else min_score),
             jnp.float32(self.config.nms_iou),
             model_config=self.model_config,
