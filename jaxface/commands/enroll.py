@@ -109,8 +109,46 @@ def add_parser(sub) -> None:
         metavar="OUT.json",
         help="also write what was enrolled and skipped as JSON",
     )
+    p.add_argument(
+        "--from-run",
+        type=Path,
+        default=None,
+        metavar="OUTDIR",
+        help="enrol a group of a finished `jaxface track` run instead of a photo folder: with --group "
+        "unknown-<k> and --name NAME, the group's best faces are added to the gallery as NAME",
+    )
+    p.add_argument(
+        "--group", default=None, metavar="LABEL", help="the group label, with --from-run"
+    )
+    p.add_argument(
+        "--name", default=None, metavar="NAME", help="the person's name, with --from-run"
+    )
     add_max_pixels_argument(p)
     p.set_defaults(run=run)
+
+
+def run_from_run(args) -> int:
+    """``enroll --from-run OUTDIR --group LABEL --name NAME --gallery FILE`` (no frame is decoded)."""
+    from jaxface.batch import BatchError, enroll_from_run
+    from jaxface.gallery import GalleryError
+
+    if args.people_dir is not None:
+        print("error: give either PEOPLE_DIR or --from-run OUTDIR, not both", file=sys.stderr)
+        return 2
+    if not args.group or not args.name or not args.name.strip():
+        print("error: --from-run needs --group LABEL and --name NAME", file=sys.stderr)
+        return 2
+    try:
+        result = enroll_from_run(args.from_run, args.group, args.name.strip(), args.gallery)
+    except (BatchError, GalleryError, ValueError, OSError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    print(
+        f"enrolled {result['added']} face(s) of {args.group} ({result['tracks']} track(s)) as "
+        f"{args.name.strip()} in {args.gallery}; {result['already_enrolled']} already there. Name the run "
+        f"again with `jaxface relabel {args.from_run} --gallery {args.gallery}`"
+    )
+    return 0
 
 
 @dataclass
@@ -315,6 +353,11 @@ def run(args) -> int:
     from jaxface.recognizer import CLI_BUCKETS, DEFAULT_RECOGNIZER, Recognizer
     from jaxface.weights import WeightsError
 
+    if args.from_run is not None:
+        return run_from_run(args)
+    if args.group is not None or args.name is not None:
+        print("error: --group and --name go with --from-run OUTDIR", file=sys.stderr)
+        return 2
     if args.list or args.remove:
         try:
             gallery = Gallery.open(args.gallery, read_only=not args.remove)
