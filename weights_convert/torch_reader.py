@@ -228,9 +228,10 @@ class _PickleMachine:
         self.storages: dict[str, _Storage] = {}
         self._globals: dict[tuple[str, str], _Global] = {}
         self._key_costs: dict[int, tuple[Any, int, int]] = {}
-        self._copy_budget = (
-            self.end - start
-        ) + 4096  # elements REDUCE may copy (list(x), dict(x)...)
+        # elements REDUCE may copy (list(x), dict(x)...), and sets (4 units each: a set is ~220 bytes): what the
+        # pickle's own bytes allow, so the machine holds under 100 bytes per pickle byte (worst: EMPTY_DICT, 72)
+        self._copy_budget = (self.end - start) + 4096
+        self._clipped = False
         self._op_pos = start
 
     # -- errors and raw reads --------------------------------------------------------------------------------
@@ -346,9 +347,15 @@ class _PickleMachine:
         self._copy_budget -= len(items)
         if self._copy_budget < 0:
             raise self.error(
-                f"{what} copies more elements than the pickle's size allows (an expansion bomb)"
+                f"{what} makes more objects than the pickle's size allows (an expansion bomb)"
             )
         return items
+
+    def _new_set(self, items, frozen: bool):
+        for item in items:
+            self._check_key(item)
+        self._copy(range(4), "a set")
+        return frozenset(items) if frozen else set(items)
 
     def _items_of(self, arg, what: str) -> list:
         if type(arg) in _SEQUENCES or type(arg) in (set, frozenset):
@@ -484,9 +491,7 @@ class _PickleMachine:
             return out
         items = self._items_of(args[0], func.qualname) if args else []
         if kind in ("set", "frozenset"):
-            for item in items:
-                self._check_key(item)
-            return set(items) if kind == "set" else frozenset(items)
+            return self._new_set(items, frozen=kind == "frozenset")
         if kind == "list":
             return items
         if kind == "Size":
@@ -501,6 +506,7 @@ class _PickleMachine:
         """Interpret one pickle; returns the object and the position just after its STOP."""
         if self.end - self.pos > MAX_PICKLE_BYTES:
             self.end = self.pos + MAX_PICKLE_BYTES
+            self._clipped = True
         self.stack: list = []
         self.marks: list[int] = []
         self.memo: dict[int, Any] = {}
@@ -509,9 +515,9 @@ class _PickleMachine:
         while True:
             if self.pos >= self.end:
                 raise self.error(
-                    "pickle ends without STOP (truncated?)"
-                    if self.end - self.pos < MAX_PICKLE_BYTES
-                    else f"pickle longer than {MAX_PICKLE_BYTES} bytes"
+                    f"pickle longer than the bound of {MAX_PICKLE_BYTES} bytes"
+                    if self._clipped
+                    else "pickle ends without STOP (truncated?)"
                 )
             self._op_pos = self.pos
             op = data[self.pos]
@@ -571,7 +577,7 @@ class _PickleMachine:
             elif op == 0x5D:  # EMPTY_LIST
                 push([])
             elif op == 0x8F:  # EMPTY_SET
-                push(set())
+                push(self._new_set((), frozen=False))
             elif op == 0x73:  # SETITEM
                 value = self._pop()
                 key = self._pop()
@@ -594,10 +600,7 @@ class _PickleMachine:
                     self._check_key(item)
                 target.update(items)
             elif op == 0x91:  # FROZENSET
-                items = self._pop_mark()
-                for item in items:
-                    self._check_key(item)
-                push(frozenset(items))
+                push(self._new_set(self._pop_mark(), frozen=True))
             elif op == 0x6C:  # LIST
                 push(self._pop_mark())
             elif op == 0x64:  # DICT
