@@ -289,6 +289,9 @@ def names_gallery(path: Path, clips, weights):
     return g
 
 
+JOB_THRESHOLD = 0.44  # the gallery's default threshold (foamliu), which the job ran with
+
+
 def score_names(out_dir: Path, cams, labels: dict, gallery_names: set) -> dict:
     """Per labelled frame: correct (the person's face carries their name), wrong (another gallery name), missed;
     false positives: faces outside the labelled box that carry a gallery name (e.g. a bystander named Obama)."""
@@ -303,7 +306,7 @@ def score_names(out_dir: Path, cams, labels: dict, gallery_names: set) -> dict:
         for line in (out_dir / info["csv"]).read_text().splitlines():
             fields = line.split(",")
             frame, tid = int(fields[0]), int(fields[1])
-            name = labels[(cam, tid)]
+            name = labels.get((cam, tid, frame)) or labels[(cam, tid)]
             x, y, bw, bh = (float(v) for v in fields[2:6])
             cx, cy = x + bw / 2, y + bh / 2
             b = boxes[frame - 1]
@@ -329,6 +332,17 @@ def score_names(out_dir: Path, cams, labels: dict, gallery_names: set) -> dict:
     }
 
 
+def csv_labels(out_dir: Path) -> dict:
+    """(camera, track id, frame) -> the identity the job wrote on that row (online names)."""
+    summary = json.loads((out_dir / "summary.json").read_text())
+    out = {}
+    for cam, info in summary["cameras"].items():
+        for line in (out_dir / info["csv"]).read_text().splitlines():
+            f = line.split(",")
+            out[(cam, int(f[1]), int(f[0]))] = f[10]
+    return out
+
+
 def names_eval(weights, tmp: Path, scales, thresholds) -> dict:
     from jaxface.gallery import Gallery
     from jaxface.pipeline import FacePipeline, PipelineConfig
@@ -338,7 +352,10 @@ def names_eval(weights, tmp: Path, scales, thresholds) -> dict:
     clips = load_clips()
     cams = names_cameras(tmp, clips)
     t0 = time.perf_counter()
-    gallery = names_gallery(tmp / "gallery.db", clips, weights)
+    if (tmp / "gallery.db").is_file():
+        gallery = Gallery.open(tmp / "gallery.db")
+    else:
+        gallery = names_gallery(tmp / "gallery.db", clips, weights)
     gallery_s = time.perf_counter() - t0
     gallery_names = {n for n, _ in gallery.people()}
     out = {
@@ -351,11 +368,18 @@ def names_eval(weights, tmp: Path, scales, thresholds) -> dict:
     }
     for scale in scales:
         run_dir = tmp / f"run_{scale:.3f}"
-        pipe = FacePipeline(gallery, weights, config=PipelineConfig(scale=scale))
-        sink = attach_store(pipe, DirectorySink(run_dir, checkpoint_every=100))
-        t0 = time.perf_counter()
-        report = run_job(pipe, [str(c[0]) for c in cams], sink, progress=False)
-        wall = time.perf_counter() - t0
+        if (run_dir / "report.json").is_file():
+            report = json.loads((run_dir / "report.json").read_text())
+        else:
+            pipe = FacePipeline(gallery, weights, config=PipelineConfig(scale=scale))
+            # online: the CSVs keep the names the job wrote row by row; the final names are decided below
+            sink = attach_store(pipe, DirectorySink(run_dir, checkpoint_every=100), online=True)
+            t0 = time.perf_counter()
+            report = run_job(pipe, [str(c[0]) for c in cams], sink, progress=False)
+            report["wall_s"] = time.perf_counter() - t0
+            (run_dir / "report.json").write_text(json.dumps(report, default=str))
+        wall = report["wall_s"]
+        written = csv_labels(run_dir)
         db = open_store(run_dir)
         evidence = batch.load_evidence(db)
         db.close()
@@ -373,18 +397,18 @@ def names_eval(weights, tmp: Path, scales, thresholds) -> dict:
         for t in thresholds:
             g = Gallery.open(gallery.path)
             rows = {}
-            for variant, weighted in (
-                ("final_quality_weighted", True),
-                ("final_unweighted", False),
-            ):
-                d = batch.decide(evidence, csv_tracks, g, t, float(t), order, weighted)
-                rows[variant] = score_names(
-                    run_dir, cams, {k: v.identity for k, v in d.items()}, gallery_names
-                )
-                if weighted:
-                    rows["online"] = score_names(
-                        run_dir, cams, {k: v.online_identity for k, v in d.items()}, gallery_names
-                    )
+            variants = [
+                ("final_quality_weighted", True, 0.0),
+                ("final_unweighted", False, 0.0),
+                ("final_quality_weighted_share_0.3", True, 0.3),
+                ("final_quality_weighted_share_0.5", True, 0.5),
+            ]
+            for variant, weighted, share in variants:
+                d = batch.decide(evidence, csv_tracks, g, t, float(t), order, weighted, 0.0, share)
+                labels = {k: v.identity for k, v in d.items()}
+                rows[variant] = score_names(run_dir, cams, labels, gallery_names)
+            if t == JOB_THRESHOLD:  # the names the job wrote (at the gallery's threshold)
+                rows["online_as_written"] = score_names(run_dir, cams, written, gallery_names)
             g.close()
             entry["thresholds"].append({"threshold": t, **rows})
         out["runs"].append(entry)
@@ -545,7 +569,9 @@ def main(argv=None) -> int:
 
     if args.names:
         with tempfile.TemporaryDirectory() as tmp:
-            result = names_eval(args.weights, Path(tmp), [1.0, 1 / 3], [0.35, 0.44])
+            tmp = Path(args.keep) if args.keep else Path(tmp)
+            tmp.mkdir(parents=True, exist_ok=True)
+            result = names_eval(args.weights, tmp, [1.0, 1 / 3], [0.35, JOB_THRESHOLD])
         result = {
             "command": "python experiments/eval_grouping.py --names",
             "jax": jax.__version__,
@@ -556,10 +582,11 @@ def main(argv=None) -> int:
         path.write_text(json.dumps(result, indent=1))
         for entry in result["runs"]:
             for t in entry["thresholds"]:
-                for v in ("online", "final_unweighted", "final_quality_weighted"):
-                    r = t[v]
+                for v, r in t.items():
+                    if v == "threshold":
+                        continue
                     print(
-                        f"scale {entry['scale']:.2f} t {t['threshold']} {v:24s} P {r['precision']:.3f} "
+                        f"scale {entry['scale']:.2f} t {t['threshold']} {v:34s} P {r['precision']:.3f} "
                         f"R {r['recall']:.3f} F {r['f']:.3f} wrong {r['wrong_name']} fp {r['false_positive']}"
                     )
         return 0

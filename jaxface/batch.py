@@ -24,6 +24,7 @@ import json
 import os
 import shutil
 import sqlite3
+import sys
 import time
 import uuid
 from collections import defaultdict
@@ -167,12 +168,13 @@ def read_csv_tracks(out_dir: Path, cameras: dict) -> CsvTracks:
 
 # ---- names ---------------------------------------------------------------------------------------------------------
 def decide_name(
-    names, similarity, known, quality, weighted: bool = True
+    names, similarity, known, quality, weighted: bool = True, min_share: float = 0.0
 ) -> tuple[str | None, float]:
     """The final name of one track from all its recognitions (in step order): every known match votes for its
     person with ``weight x similarity`` (weight = face quality, or 1 with ``weighted=False`` or when every quality
     is 0); the largest vote wins (ties: the person voted first). Returns (name or None, weighted mean similarity
-    of the winner's votes)."""
+    of the winner's votes). With ``min_share`` > 0 the winner also needs that share of the track's total weight
+    (an experiment option, off by default: eval_grouping --names measures it)."""
     q = np.asarray(quality, np.float64)
     w = q if (weighted and q.sum() > 0) else np.ones_like(q)
     votes: dict[str, float] = {}
@@ -184,6 +186,10 @@ def decide_name(
     if not votes:
         return None, -1.0
     best = max(votes, key=votes.get)
+    if weights[best] < min_share * float(
+        w.sum()
+    ):  # too little of the track's (weighted) faces say so
+        return None, -1.0
     return best, votes[best] / weights[best]
 
 
@@ -236,6 +242,7 @@ def decide(
     camera_order: list[str],
     weighted: bool = True,
     min_group_quality: float = 0.0,
+    min_share: float = 0.0,
 ) -> dict[tuple[str, int], Decision]:
     """Final label of every reported track (a gallery name, ``unknown-<k>`` or ``unknown``). An unnamed track
     whose best face quality is below ``min_group_quality`` has no usable face: it stays ``unknown``."""
@@ -251,7 +258,7 @@ def decide(
             m = gallery.match(np.stack(ev.embeddings), threshold)
             sims, known, names = m.similarity, m.known, m.names
             on_name, on_sim = online_name(names, sims, known)
-            name, sim = decide_name(names, sims, known, ev.quality, weighted)
+            name, sim = decide_name(names, sims, known, ev.quality, weighted, min_share)
         else:
             on_name, on_sim, name, sim = UNKNOWN, -1.0, None, -1.0
         if name is None:
@@ -492,7 +499,7 @@ def _write_report(out_dir: Path) -> None:
     try:
         write_report(out_dir)
     except Exception as exc:  # the report is a view; a failure there must not undo the names
-        print(f"warning: writing the report page failed: {exc}")
+        print(f"warning: writing the report page failed: {exc}", file=sys.stderr)
 
 
 # ---- relabel and enrol from a run ------------------------------------------------------------------------------

@@ -300,7 +300,10 @@ class StoreSink:
 
     def write(self, c: int, rows, frame=None, scale: float = 1.0):
         self.inner.write(c, rows, frame, scale)
+        # the job writes a camera's rows right after the step's recognitions: the crops come from this frame
         pending = self._pending.pop(c, None)
+        if pending and rows and any(r.frame != pending[0][2] for r in rows):
+            pending = None  # not the frame those faces were seen on (a runner that reorders): no thumbnail
         if pending and frame is not None and self.db is not None:
             t0 = time.perf_counter()
             self.db.executemany(
