@@ -213,6 +213,12 @@ def test_replacement_exceptions_clean_up_and_keep_the_old(tmp_path, monkeypatch,
     assert len(versions(tmp_path)) == 1
 
 
+def child_env() -> dict:
+    """The children import the same jaxface as this test process."""
+    root = str(Path(W.__file__).resolve().parents[1])
+    return {**os.environ, "PYTHONPATH": os.pathsep.join([root, os.environ.get("PYTHONPATH", "")])}
+
+
 CHILD = textwrap.dedent(
     """
     import sys
@@ -245,6 +251,7 @@ def test_sigkill_mid_conversion_leaves_a_loadable_model(tmp_path):
             stdout=subprocess.PIPE,
             stderr=subprocess.PIPE,
             text=True,
+            env=child_env(),
         )
         try:
             first = (
@@ -271,6 +278,61 @@ def test_sigkill_mid_conversion_leaves_a_loadable_model(tmp_path):
     }
     save(folder, W.unflatten_params(base), "rf", "final")
     assert hidden(folder) == [".lock", *versions(folder)] and len(versions(folder)) == 1
+
+
+CONCURRENT_CHILD = textwrap.dedent(
+    """
+    import os, sys, time
+    import numpy as np
+    import jaxface.weights as W
+    from jaxface.models.retinaface import RetinaFaceConfig
+
+    folder, name, go = sys.argv[1], sys.argv[2], sys.argv[3]
+    shapes = W.expected_param_shapes("retinaface", RetinaFaceConfig())
+    params = W.unflatten_params({k: np.full(s, 0.01, np.float32) for k, s in shapes.items()})
+    print("ready", flush=True)
+    while not os.path.exists(go):
+        time.sleep(0.005)
+    end, i = time.monotonic() + 4.0, 0
+    while time.monotonic() < end:
+        W.save_model(folder, name, "retinaface", params, RetinaFaceConfig().to_dict(), {"tag": i})
+        i += 1
+    print(i - 1, flush=True)
+    """
+)
+
+
+def test_concurrent_conversions_into_one_folder(tmp_path):
+    """Two processes converting different models into one folder at the same time for 4 s: neither takes the
+    other's unfinished version for a stale one (one lock per weights folder)."""
+    folder = tmp_path / "weights"
+    script = tmp_path / "child.py"
+    script.write_text(CONCURRENT_CHILD)
+    go = tmp_path / "go"
+    procs = {
+        name: subprocess.Popen(
+            [sys.executable, str(script), str(folder), name, str(go)],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+            env=child_env(),
+        )
+        for name in ("one", "two")
+    }
+    for proc in procs.values():
+        assert proc.stdout.readline().strip() == "ready", proc.stderr.read()
+    go.write_text("")
+    last = {}
+    for name, proc in procs.items():
+        out, err = proc.communicate(timeout=300)
+        assert proc.returncode == 0, err
+        last[name] = int(out.split()[-1])
+        assert last[name] >= 3, (name, last[name])
+    assert list_models(folder) == {"one": "retinaface", "two": "retinaface"}
+    for name in ("one", "two"):
+        assert load_model(folder, name)[1]["tag"] == last[name]
+    assert hidden(folder) == sorted([".lock", *versions(folder, "one"), *versions(folder, "two")])
+    assert len(hidden(folder)) == 3
 
 
 def test_stale_temp_folders_are_ignored_then_cleaned(tmp_path, params):
