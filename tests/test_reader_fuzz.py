@@ -66,6 +66,8 @@ def oracle(numel: int, size, stride, offset):
     if any(not 0 <= n <= 2**31 - 1 for n in size) or any(abs(s) > 2**48 for s in stride):
         return None
     count = math.prod(size)
+    if math.prod(max(n, 1) for n in size) > 2**40:
+        return None
     if count == 0:
         return np.zeros(size, np.float32)
     if count > numel:
@@ -196,3 +198,4 @@ def test_the_oracle_agrees_with_hand_cases():
     assert oracle(6, (7,), (0,), 0) is None
     assert oracle(6, (0, 2**31 - 1), (1, 1), 2**40).shape == (0, 2**31 - 1)
     assert oracle(1, (), (), 0).tolist() == 0.5
+    assert oracle(0, (0, 2**31 - 1, 2**31 - 1), (0, 0, 0), 0) is None  # found by the long fuzz run

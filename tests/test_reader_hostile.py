@@ -71,6 +71,7 @@ BAD_VIEWS = {
     "negative size": dict(size=(-1, 6), stride=(6, 1), offset=0),
     "huge size": dict(size=(2**40,), stride=(1,), offset=0),
     "huge size times zero": dict(size=(0, 2**62), stride=(1, 1), offset=0),
+    "empty but numpy-impossible": dict(size=(0, 2**31 - 1, 2**31 - 1), stride=(0, 0, 0), offset=0),
     "33 dimensions": dict(size=(1,) * 33, stride=(1,) * 33, offset=0),
     "size and stride lengths differ": dict(size=(2, 3), stride=(3,), offset=0),
     "stride beyond int64": dict(size=(2,), stride=(2**70,), offset=0),
@@ -88,7 +89,7 @@ def test_out_of_storage_views_are_refused(tmp_path, fmt, case):
     )
     refused(
         path,
-        r"outside its storage|more than its storage|tensor (size|stride|storage offset)|dimensions|same length",
+        r"outside its storage|more than its storage|tensor (size|stride|storage offset)|dimensions|same length|too large",
     )
 
 

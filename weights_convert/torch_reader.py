@@ -444,6 +444,8 @@ class _PickleMachine:
         size = tuple(self._int_arg(n, "tensor size", 0, 2**31 - 1) for n in size)
         stride = tuple(self._int_arg(s, "tensor stride", -(2**48), 2**48) for s in stride)
         count = math.prod(size)
+        if math.prod(max(n, 1) for n in size) > 2**40:  # numpy refuses such shapes even when empty
+            raise self.error(f"tensor of size {size} is too large, even empty")
         if count:
             low = offset + sum((n - 1) * s for n, s in zip(size, stride) if s < 0)
             high = offset + sum((n - 1) * s for n, s in zip(size, stride) if s > 0)
