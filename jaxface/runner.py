@@ -1218,16 +1218,23 @@ def run_to_directory(
     max_frames: int | None = None,
     force: bool = False,
     names: list[str] | None = None,
+    store: bool = True,
+    online: bool = False,
 ) -> dict:
     """Run the job into ``out_dir`` (layout in the module docstring). A non-empty ``out_dir`` is refused unless
     ``resume`` (continue its checkpoint, after checking it is this job's) or ``force`` (delete this job's earlier
-    outputs there first; other files stay)."""
+    outputs there first; other files stay). ``store`` also writes ``tracks.db`` and, when the job completes, gives
+    every track its final name (``jaxface.trackstore``, docs/batch.md); ``online`` keeps the online names."""
     if resume and force:
         raise JobError(
             "resume and force exclude each other: resume continues a run, force starts it again"
         )
     _check_job_arguments(inputs, names, fps, max_frames)
     sink = DirectorySink(out_dir, video=video, checkpoint_every=checkpoint_every, force=force)
+    if store:
+        from jaxface.trackstore import attach_store
+
+        sink = attach_store(pipe, sink, online=online)
     return run_job(
         pipe,
         inputs,

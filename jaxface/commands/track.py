@@ -171,6 +171,12 @@ def add_parser(sub) -> None:
         help="stop after this many steps (>= 1)",
     )
     p.add_argument("--quiet", action="store_true", help="no progress display")
+    p.add_argument(
+        "--online",
+        action="store_true",
+        help="keep the names decided while the job ran (default: at the end every track is named from all its "
+        "faces and unnamed people are grouped across cameras as unknown-1, unknown-2, ...; docs/batch.md)",
+    )
     p.set_defaults(run=run)
 
 
@@ -218,6 +224,7 @@ def run(args) -> int:
             checkpoint_every=args.checkpoint_every,
             max_frames=args.max_frames,
             force=args.force,
+            online=args.online,
         )
     except (OutputError, JobError) as exc:
         print(f"error: {exc}", file=sys.stderr)
