@@ -187,7 +187,16 @@ def evaluate(out_dir: Path, cams) -> dict:
     grid += [(default, True, q) for q in MIN_QUALITIES if q not in (0.0, batch.MIN_GROUP_QUALITY)]
     for t, weighted, min_q in grid:
         t0 = time.perf_counter()
-        d = batch.decide(evidence, csv_tracks, None, 1.0, t, order, weighted, min_q)
+        d = batch.decide(
+            evidence,
+            csv_tracks,
+            None,
+            1.0,
+            t,
+            order,
+            min_group_quality=min_q,
+            weighted_templates=weighted,
+        )
         elapsed = time.perf_counter() - t0
         # a track left plain 'unknown' (no usable face) is a group of its own
         pred = {
@@ -215,7 +224,9 @@ def evaluate(out_dir: Path, cams) -> dict:
             v["found_as_one_group"] for v in entry["people"].values()
         )
         sweep.append(entry)
-    d = batch.decide(evidence, csv_tracks, None, 1.0, default, order, True, batch.MIN_GROUP_QUALITY)
+    d = batch.decide(
+        evidence, csv_tracks, None, 1.0, default, order, min_group_quality=batch.MIN_GROUP_QUALITY
+    )
     details = [
         {
             "camera": k[0],

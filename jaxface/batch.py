@@ -5,9 +5,10 @@ Everything here reads the run folder only (``tracks.db``, the CSVs, ``summary.js
 network runs, so it takes seconds for hours of footage.
 
 * **Final names** (:func:`decide_name`): every stored recognition of a track is matched against the gallery; each
-  match above the threshold votes for its person with weight ``quality x similarity`` (quality: detection score x
-  size x frontalness, :func:`jaxface.trackstore.face_quality`); the person with the largest vote names the whole
-  track, every row of it.
+  match above the threshold votes for its person with its similarity; the person with the largest vote names the
+  whole track, every row of it. ``weighted=True`` multiplies each vote by the face's quality (detection score x
+  size x frontalness, :func:`jaxface.trackstore.face_quality`): measured, it removed no false name and cost a
+  little recall at 1/3 scale (docs/batch.md), so it is off by default.
 * **Groups** (:func:`group_tracks`): the tracks left without a name are clustered over all cameras by their
   quality-weighted mean embedding with SciPy's average-linkage hierarchical clustering (cosine distance), cut at
   ``1 - group_threshold``; two tracks seen in the same frame of the same camera get an infinite distance
@@ -75,12 +76,13 @@ class TrackEvidence:
     quality: list = field(default_factory=list)
     embeddings: list = field(default_factory=list)
 
-    def template(self) -> np.ndarray:
-        """Quality-weighted mean of the unit embeddings, normalised (uniform weights when every quality is 0)."""
+    def template(self, weighted: bool = True) -> np.ndarray:
+        """Quality-weighted mean of the unit embeddings, normalised (uniform weights when every quality is 0, or
+        with ``weighted=False``)."""
         emb = np.stack(self.embeddings).astype(np.float64)
         emb /= np.maximum(np.linalg.norm(emb, axis=1, keepdims=True), 1e-12)
         w = np.asarray(self.quality, np.float64)
-        if not w.sum() > 0:
+        if not weighted or not w.sum() > 0:
             w = np.ones_like(w)
         mean = (w[:, None] * emb).sum(0)
         return mean / max(np.linalg.norm(mean), 1e-12)
@@ -240,9 +242,10 @@ def decide(
     threshold: float,
     group_threshold: float,
     camera_order: list[str],
-    weighted: bool = True,
+    weighted: bool = False,
     min_group_quality: float = 0.0,
     min_share: float = 0.0,
+    weighted_templates: bool = True,
 ) -> dict[tuple[str, int], Decision]:
     """Final label of every reported track (a gallery name, ``unknown-<k>`` or ``unknown``). An unnamed track
     whose best face quality is below ``min_group_quality`` has no usable face: it stays ``unknown``."""
@@ -275,7 +278,9 @@ def decide(
         index = {k: i for i, k in enumerate(unnamed)}
         links = [(index[a], index[b]) for a, b in csv_tracks.together if a in index and b in index]
         labels = group_tracks(
-            np.stack([evidence[k].template() for k in unnamed]), links, group_threshold
+            np.stack([evidence[k].template(weighted_templates) for k in unnamed]),
+            links,
+            group_threshold,
         )
         first_seen = {}
         for k, lab in zip(unnamed, labels):
@@ -334,7 +339,7 @@ def finalize(
     threshold: float | None = None,
     online: bool = False,
     group_threshold: float | None = None,
-    weighted: bool = True,
+    weighted: bool = False,
     min_group_quality: float = MIN_GROUP_QUALITY,
 ) -> dict:
     """Decide every track's label from the store, write the ``tracks`` table and rewrite the CSVs and
@@ -422,7 +427,8 @@ def finalize(
             "gallery": None if gallery is None else str(Path(gallery.path).resolve()),
             "threshold": threshold,
             "group_threshold": group_threshold,
-            "quality_weighted": weighted,
+            "names_quality_weighted": weighted,
+            "templates_quality_weighted": True,
             "min_group_quality": min_group_quality,
             "clustering": "scipy.cluster.hierarchy average linkage, cosine distance, cannot-link by co-occurrence",
             "tracks": len(decisions),
