@@ -188,11 +188,18 @@ def main(argv=None) -> int:
                         entries = list(cache.glob("*.xla"))
                         record["entries"] = len(entries)
                         record["cache_mb"] = round(sum(e.stat().st_size for e in entries) / 1e6, 2)
+                    if mode == "warm":  # entries the warm run had to write: programs that changed
+                        cold_entries = results[name]["cold"][-1]["entries"]
+                        record["misses"] = len(list(cache.glob("*.xla"))) - cold_entries
                     if name == "tracker88":
                         summary = json.loads((out / "summary.json").read_text())
-                        record["phases"] = summary.get("timings", {})
+                        timings = summary.get("timings", {})
+                        record["phases"] = {k: v for k, v in timings.items() if k.endswith("_s")}
                     results[name][mode].append(record)
-                    print(f"[{repeat}] {name:10s} {mode:5s} {wall:7.2f} s wall {cpu:6.2f} s cpu")
+                    print(
+                        f"[{repeat}] {name:10s} {mode:5s} {wall:7.2f} s wall {cpu:6.2f} s cpu"
+                        + (f" ({record['misses']} misses)" if mode == "warm" else "")
+                    )
                 if name == "tracker88":
                     out = work / f"numpy{repeat}"
                     script = ROOT / "experiments" / "sort_numpy_loop.py"
@@ -219,6 +226,8 @@ def main(argv=None) -> int:
             if mode == "cold":
                 row[mode]["entries"] = runs[-1]["entries"]
                 row[mode]["cache_mb"] = runs[-1]["cache_mb"]
+            if mode == "warm":
+                row[mode]["misses_per_run"] = [r["misses"] for r in runs]
             if name == "tracker88" and mode != "numpy":
                 phases = [r["phases"] for r in runs]
                 row[mode]["phases_s"] = {
