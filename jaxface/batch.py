@@ -45,6 +45,9 @@ from jaxface.trackstore import (
 UNKNOWN = "unknown"
 GROUP_PREFIX = "unknown-"
 PENDING_DIR = ".jaxface_batch"
+# the job's own CSVs as it wrote them (hard links, no extra space), kept by the job's batch pass so that --resume of
+# the finished run finds the files its checkpoint recorded (jaxface.trackstore.StoreSink.begin puts them back)
+ONLINE_DIR = ".jaxface_online"
 # average linkage can never bring a cluster pair holding such a pair under the cut
 CANNOT_LINK_DISTANCE = 1e9
 # A track is grouped only when one of its faces reaches this quality (else it has no usable face and stays
@@ -341,6 +344,7 @@ def finalize(
     group_threshold: float | None = None,
     weighted: bool = False,
     min_group_quality: float = MIN_GROUP_QUALITY,
+    keep_online: bool = False,
 ) -> dict:
     """Decide every track's label from the store, write the ``tracks`` table and rewrite the CSVs and
     ``summary.json`` with the final labels (atomically as a whole; see the module docstring). With
@@ -384,6 +388,8 @@ def finalize(
         batch_id = uuid.uuid4().hex
         files = []
         pending = out_dir / PENDING_DIR
+        if not online and keep_online:
+            _keep_online(out_dir, [info["csv"] for info in cameras.values()])
         if not online:
             pending.mkdir()
             from jaxface.runner import SummaryBuilder
@@ -493,6 +499,61 @@ def finalize(
         recover(out_dir)  # moves the committed files into place
     _write_report(out_dir)
     return info
+
+
+def _keep_online(out_dir: Path, csvs: list[str]) -> None:
+    keep = out_dir / ONLINE_DIR
+    if keep.exists():
+        shutil.rmtree(keep)
+    keep.mkdir()
+    for name in csvs:
+        try:
+            os.link(out_dir / name, keep / name)
+        except OSError:  # a file system without hard links
+            shutil.copy2(out_dir / name, keep / name)
+
+
+def _link(src: Path, dst: Path) -> None:
+    try:
+        os.link(src, dst)
+    except OSError:
+        shutil.copy2(src, dst)
+
+
+def restore_online(out_dir: str | Path):
+    """Put the job's own CSVs back (after finishing or undoing a pending batch pass), so that ``--resume`` of a
+    finished run sees the files its checkpoint recorded. Returns None when there were none, else ``undo()`` (puts
+    the final CSVs back: the resume was refused) and ``done()`` (forget the final ones) functions."""
+    out_dir = Path(out_dir)
+    keep = out_dir / ONLINE_DIR
+    if not keep.is_dir():
+        return None
+    try:
+        recover(out_dir)
+    except StoreError:
+        shutil.rmtree(out_dir / PENDING_DIR, ignore_errors=True)
+    aside = out_dir / f"{ONLINE_DIR}.final"
+    if aside.exists():
+        shutil.rmtree(aside)
+    aside.mkdir()
+    names = sorted(f.name for f in keep.iterdir())
+    for n in names:
+        if (out_dir / n).exists():
+            _link(out_dir / n, aside / n)
+        os.replace(keep / n, out_dir / n)
+
+    def undo():
+        for n in names:
+            _link(out_dir / n, keep / n)
+            if (aside / n).exists():
+                os.replace(aside / n, out_dir / n)
+        shutil.rmtree(aside, ignore_errors=True)
+
+    def done():
+        shutil.rmtree(aside, ignore_errors=True)
+        shutil.rmtree(keep, ignore_errors=True)
+
+    return undo, done
 
 
 def _write_report(out_dir: Path) -> None:

@@ -78,6 +78,8 @@ _FIXED_OUTPUTS = (
     f".{SUMMARY_FILE}.tmp",
     RESERVE_FILE,
     ".jaxface_write_test",
+    "tracks.db",  # the track store (jaxface.trackstore) and its SQLite journal
+    "tracks.db-journal",
 )
 
 

@@ -14,6 +14,7 @@ error / checkpoint / finish), every call passed on, the store written beside it.
 """
 
 import json
+import shutil
 import sqlite3
 import sys
 import time
@@ -189,7 +190,19 @@ class StoreSink:
 
     # -- the sink interface --
     def begin(self, infos, meta, resume: bool):
-        restored = self.inner.begin(infos, meta, resume)
+        from jaxface.batch import ONLINE_DIR, restore_online
+
+        # a finished run: its CSVs as the job wrote them (the checkpoint's) go back first, and return to their
+        # final names when the resume is refused
+        swap = restore_online(self.out_dir) if resume else None
+        try:
+            restored = self.inner.begin(infos, meta, resume)
+        except BaseException:
+            if swap is not None:
+                swap[0]()
+            raise
+        if swap is not None:
+            swap[1]()
         self.infos = infos
         self.names = [i.name for i in infos]
         cfg = self.pipe.config
@@ -222,6 +235,7 @@ class StoreSink:
             self.enabled = False
             return restored
         else:
+            shutil.rmtree(self.out_dir / ONLINE_DIR, ignore_errors=True)
             self.db = create_store(self.path, self._meta(meta))
         with self.db:
             self.db.executemany(
@@ -348,6 +362,7 @@ class StoreSink:
                 gallery=self.pipe.gallery,
                 threshold=self.pipe.threshold,
                 online=self.online,
+                keep_online=True,
             )
             report["batch"] = result
         except (BatchError, StoreError, OSError, sqlite3.Error) as exc:

@@ -520,3 +520,20 @@ def test_relabel_command(tmp_path, capsys):
     assert main(["relabel", str(run), "--gallery", str(g), "--no-gallery"]) == 2
     assert main(["relabel", str(run), "--gallery", str(tmp_path / "missing.db")]) == 2
     assert "missing.db does not exist" in capsys.readouterr().err
+
+
+def test_the_jobs_own_csvs_are_kept_for_resume_and_put_back_only_when_it_goes_ahead(tmp_path):
+    run = _fake_run(tmp_path / "run", {"cam": {1: [(1, _axis(1), 0.9), (2, _axis(1), 0.9)]}})
+    online = (run / "cam.csv").read_bytes()
+    finalize(run, None, keep_online=True)
+    final = (run / "cam.csv").read_bytes()
+    assert final != online and b"unknown-1" in final
+    undo, done = batch.restore_online(run)
+    assert (run / "cam.csv").read_bytes() == online  # what the job's checkpoint recorded
+    undo()  # the resume was refused: the final names are back, the job's CSVs kept again
+    assert (run / "cam.csv").read_bytes() == final
+    assert (run / batch.ONLINE_DIR / "cam.csv").read_bytes() == online
+    _undo, done = batch.restore_online(run)
+    done()
+    assert (run / "cam.csv").read_bytes() == online and not (run / batch.ONLINE_DIR).exists()
+    assert batch.restore_online(run) is None
