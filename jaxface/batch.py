@@ -21,6 +21,7 @@ network runs, so it takes seconds for hours of footage.
 """
 
 import csv
+import hashlib
 import json
 import os
 import shutil
@@ -48,6 +49,7 @@ PENDING_DIR = ".jaxface_batch"
 # the job's own CSVs as it wrote them (hard links, no extra space), kept by the job's batch pass so that --resume of
 # the finished run finds the files its checkpoint recorded (jaxface.trackstore.StoreSink.begin puts them back)
 ONLINE_DIR = ".jaxface_online"
+FINAL_MANIFEST = "final_sha256.json"
 # average linkage can never bring a cluster pair holding such a pair under the cut
 CANNOT_LINK_DISTANCE = 1e9
 # A track is grouped only when one of its faces reaches this quality (else it has no usable face and stays
@@ -388,6 +390,7 @@ def finalize(
         batch_id = uuid.uuid4().hex
         files = []
         pending = out_dir / PENDING_DIR
+        final_sha: dict[str, str] = {}
         if not online and keep_online:
             _keep_online(out_dir, [info["csv"] for info in cameras.values()])
         if not online:
@@ -411,8 +414,14 @@ def finalize(
                             info.get("fps") or 25.0,
                             _Row(int(fields[0]), int(fields[1]), d.identity),
                         )
-                _fsync_write(pending / info["csv"], "".join(lines))
+                text = "".join(lines)
+                _fsync_write(pending / info["csv"], text)
                 files.append(info["csv"])
+                final_sha[info["csv"]] = hashlib.sha256(text.encode("utf-8")).hexdigest()
+            if (
+                keep_online
+            ):  # which final CSVs may be swapped back on --resume (not ones edited since)
+                _fsync_write(out_dir / ONLINE_DIR / FINAL_MANIFEST, json.dumps(final_sha))
             people = builder.to_json({c: i.get("fps") or 25.0 for c, i in cameras.items()})
             summary["identities"] = {
                 k: v for k, v in people.items() if not k.startswith(GROUP_PREFIX)
@@ -513,6 +522,13 @@ def _keep_online(out_dir: Path, csvs: list[str]) -> None:
             shutil.copy2(out_dir / name, keep / name)
 
 
+def _sha256(path: Path) -> str | None:
+    try:
+        return hashlib.sha256(path.read_bytes()).hexdigest()
+    except OSError:
+        return None
+
+
 def _link(src: Path, dst: Path) -> None:
     try:
         os.link(src, dst)
@@ -532,11 +548,20 @@ def restore_online(out_dir: str | Path):
         recover(out_dir)
     except StoreError:
         shutil.rmtree(out_dir / PENDING_DIR, ignore_errors=True)
+    try:
+        manifest = json.loads((keep / FINAL_MANIFEST).read_text())
+    except (OSError, ValueError):
+        manifest = None
+    names = sorted(f.name for f in keep.iterdir() if f.name != FINAL_MANIFEST)
+    for (
+        n
+    ) in names:  # a CSV edited since the batch pass wrote it is left for the job's check to refuse
+        if manifest is None or manifest.get(n) != _sha256(out_dir / n):
+            return None
     aside = out_dir / f"{ONLINE_DIR}.final"
     if aside.exists():
         shutil.rmtree(aside)
     aside.mkdir()
-    names = sorted(f.name for f in keep.iterdir())
     for n in names:
         if (out_dir / n).exists():
             _link(out_dir / n, aside / n)

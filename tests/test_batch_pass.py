@@ -537,3 +537,7 @@ def test_the_jobs_own_csvs_are_kept_for_resume_and_put_back_only_when_it_goes_ah
     done()
     assert (run / "cam.csv").read_bytes() == online and not (run / batch.ONLINE_DIR).exists()
     assert batch.restore_online(run) is None
+    # a final CSV edited after the pass is not swapped: the job's own check then refuses the resume
+    finalize(run, None, keep_online=True)
+    (run / "cam.csv").write_bytes(b"9" + (run / "cam.csv").read_bytes()[1:])
+    assert batch.restore_online(run) is None
