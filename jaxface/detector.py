@@ -545,7 +545,8 @@ class FaceDetector:
         )
         params, meta = load_model(weights_dir, name, "retinaface")
         self.model_config = RetinaFaceConfig.from_dict(meta["config"])
-        self.params = jax.tree_util.tree_map(jnp.asarray, params)
+        # one transfer for the whole tree (tree_map(jnp.asarray) compiled one program per shape)
+        self.params = jax.device_put(params)
         self.config = config
         self.batch_size = int(batch_size)
         if self.batch_size < 1:

@@ -138,7 +138,8 @@ class LandmarkDetector:
         self.name = name
         self.meta = meta
         self.config = PFLDConfig.from_dict(meta["config"])
-        self.params = jax.tree_util.tree_map(jnp.asarray, params)
+        # one transfer for the whole tree (tree_map(jnp.asarray) compiled one program per shape)
+        self.params = jax.device_put(params)
         self._detect = compiled_detect(self.config)
 
     def detect(self, frames_bgr, boxes_xyxy, valid) -> LandmarkResult:

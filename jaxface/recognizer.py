@@ -163,7 +163,8 @@ class Recognizer:
         self.name = name
         self.meta = meta
         self.config = MobileFaceNetConfig.from_dict(meta["config"])
-        self.params = jax.tree_util.tree_map(jnp.asarray, params)
+        # one transfer for the whole tree (tree_map(jnp.asarray) compiled one program per shape)
+        self.params = jax.device_put(params)
         self.chunk_size = chunk_size
         if not buckets or any(b < 1 for b in buckets) or list(buckets) != sorted(buckets):
             raise ValueError(f"buckets must be increasing positive face counts, got {buckets}")
