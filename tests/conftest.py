@@ -1,9 +1,21 @@
+import atexit
+import os
+import shutil
+import tempfile
+
 import jax
 import pytest
 
 from jaxface._shared import shared_dir, shared_path
 
 jax.config.update("jax_default_matmul_precision", "highest")
+
+# The commands' persistent compilation cache goes to one folder per test session (shared by the subprocesses the
+# tests start, removed at exit), never to the user's own cache; a test that checks the cache sets its own folder.
+if "JAXFACE_CACHE" not in os.environ:
+    _session_cache = tempfile.mkdtemp(prefix="jaxface_test_cache_")
+    os.environ["JAXFACE_CACHE"] = _session_cache
+    atexit.register(shutil.rmtree, _session_cache, ignore_errors=True)
 
 
 def require_shared(*parts: str):
