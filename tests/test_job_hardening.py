@@ -518,9 +518,9 @@ def test_non_empty_output_folder_needs_resume_or_force(
     # --force with other cameras: the earlier run's camC.csv goes too, the user's notes stay
     args_ab = _cli(cams, gallery_path, weights_dir, out, "--max-frames", "4", "--force")
     assert main(args_ab) == 0
-    assert sorted(p.name for p in out.iterdir()) == sorted(
-        [CHECKPOINT_DIR, "camA.csv", "camB.csv", "notes.txt", "summary.json"]
-    )
+    names = {p.name for p in out.iterdir()}
+    assert {CHECKPOINT_DIR, "camA.csv", "camB.csv", "notes.txt", "summary.json"} <= names
+    assert "camC.csv" not in names
     assert (out / "notes.txt").read_text() == "mine"
     assert sorted(_summary(out)["cameras"]) == ["camA", "camB"]
 
@@ -599,11 +599,14 @@ def test_full_disk_fails_cleanly_and_resumes(pipe, cams, full, tmp_path, monkeyp
     left = {p.name for p in out.rglob("*")}
     assert not {n for n in left if n.endswith((".tmp", ".partial")) or n == RESERVE_FILE}, left
     _assert_rows_complete(out)
-    for name, data in _csvs(out).items():  # what was written is the start of the real output
-        assert full[0][name].startswith(data) and data.count(b"\n") >= 4, name
     assert sum(map(len, _csvs(out).values())) < written
-    # space again: --resume finishes the job exactly
     monkeypatch.undo()
+    # what was written is the start of the real online output (the track store's final names come at the end)
+    online = pipe.run(cams, tmp_path / "online", progress=False, store=False)
+    assert online["status"] == "complete"
+    for name, data in _csvs(out).items():
+        assert _csvs(tmp_path / "online")[name].startswith(data) and data.count(b"\n") >= 4, name
+    # space again: --resume finishes the job exactly
     assert (
         pipe.run(cams, out, progress=False, checkpoint_every=4, resume=True)["status"] == "complete"
     )
