@@ -58,7 +58,8 @@ def add_parser(sub) -> None:
         "--gallery",
         type=Path,
         default=None,
-        help="gallery file made by `jaxface enroll` (without it every track is 'unknown')",
+        help="gallery file made by `jaxface enroll` (without it, faces are still embedded and people "
+        "are grouped as unknown-1, unknown-2, ...; with --online every track is 'unknown')",
     )
     p.add_argument("--out", type=Path, required=True, metavar="OUTDIR", help="output folder")
     add_weights_argument(p)
