@@ -2,6 +2,7 @@
 
 import csv
 import json
+import re
 
 import cv2
 import numpy as np
@@ -158,10 +159,17 @@ def test_hamilton_clip_names_lin_manuel_miranda(weights_dir, hamilton_gallery, t
     # Lin-Manuel Miranda sings alone on stage from about frame 100 (checked by eye on the clip)
     lin = [r for r in rows if 110 <= int(r[0]) <= 160]
     assert lin and sum(r[10] == "lin_manuel_miranda" for r in lin) >= 0.8 * len(lin)
-    named = {r[10] for r in rows}
-    assert named <= {"lin_manuel_miranda", "alex_lacamoire", "obama", "unknown"}, named
+    named = {r[10] for r in rows if not re.fullmatch(r"unknown(-[1-9][0-9]*)?", r[10])}
+    assert named <= {"lin_manuel_miranda", "alex_lacamoire", "obama"}, named
+    # final names (the default): every row of a track carries one label
+    labels_per_track = {}
+    for r in rows:
+        labels_per_track.setdefault(r[1], set()).add(r[10])
+    assert all(len(labels) == 1 for labels in labels_per_track.values()), labels_per_track
     summary = json.loads((out / "summary.json").read_text())
     assert "lin_manuel_miranda" in summary["identities"]
+    assert all(re.fullmatch(r"unknown-[1-9][0-9]*", g) for g in summary.get("groups", {}))
+    assert (out / "tracks.db").is_file() and (out / "report.html").is_file()
     assert summary["run"]["config"]["recognize_every"] == 5
 
 
