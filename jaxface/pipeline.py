@@ -15,7 +15,7 @@ again every ``recognize_every`` frames, and in between the identity is read from
 import math
 import time
 from collections import defaultdict
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from functools import partial
 from pathlib import Path
 from typing import NamedTuple
@@ -379,6 +379,10 @@ class FacePipeline:
     def new_identities(self) -> "TrackIdentities":
         return TrackIdentities(self.config.idnet_link_threshold, self.config.idnet_memory_frames)
 
+    def restore_identities(self, data: dict) -> "TrackIdentities":
+        """The identity evidence saved by ``TrackIdentities.to_json`` (a job's checkpoint)."""
+        return TrackIdentities.from_json(data)
+
     # ---- the compiled pieces ------------------------------------------------------------------------------------
     def _detect_track(self, frames, sizes, cam_valid, state):
         dc = self.detector.config
@@ -412,6 +416,10 @@ class FacePipeline:
 
     def init_state(self, num_cameras: int):
         return tracking.init_state(self.sort_config, num_cameras)
+
+    def _predict_track(self, state):
+        """Kalman prediction only (the steps without detection, ``detect_every > 1``)."""
+        return predict_track_step(state, sort_config=self.sort_config)
 
     # ---- one step on the host ------------------------------------------------------------------------------------
     def recognise(
@@ -574,17 +582,3 @@ class FacePipeline:
         from jaxface.runner import run_to_directory
 
         return run_to_directory(self, inputs, out_dir, **kwargs)
-
-
-def pipeline_metadata(pipe: FacePipeline) -> dict:
-    return {
-        "config": asdict(pipe.config),
-        "threshold": pipe.threshold,
-        "detector": {
-            "name": pipe.detector.meta.get("name"),
-            "source": pipe.detector.meta.get("source_checkpoint"),
-            "sha256": pipe.detector.meta.get("source_sha256"),
-        },
-        "recognizer": pipe.recognizer.identity,
-        "gallery": None if pipe.gallery is None else str(pipe.gallery.path),
-    }

@@ -41,11 +41,12 @@ import socket
 import sys
 import threading
 import time
+from dataclasses import asdict
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
-from jaxface.pipeline import FacePipeline, TrackIdentities, TrackRow, pipeline_metadata
 from jaxface.video import (
     IMAGE_SUFFIXES,
     CameraReader,
@@ -55,6 +56,9 @@ from jaxface.video import (
     open_source,
     safe_name,
 )
+
+if TYPE_CHECKING:  # the job loop is driven by the facade and never imports it
+    from jaxface.pipeline import FacePipeline, TrackIdentities, TrackRow
 
 CHECKPOINT_DIR = ".jaxface_checkpoint"
 CHECKPOINT_FILE = "checkpoint.jxc"
@@ -182,7 +186,7 @@ class SummaryBuilder:
         self.gap_s = gap_s
         self.data: dict = {}
 
-    def add(self, camera: str, fps: float, row: TrackRow) -> None:
+    def add(self, camera: str, fps: float, row: "TrackRow") -> None:
         ident = self.data.setdefault(row.identity, {})
         cam = ident.setdefault(
             camera,
@@ -251,7 +255,7 @@ class MemorySink:
         self.rows = [[] for _ in infos]
         return None
 
-    def write(self, c: int, rows: list[TrackRow], frame=None, scale: float = 1.0):
+    def write(self, c: int, rows: list["TrackRow"], frame=None, scale: float = 1.0):
         self.rows[c].extend(rows)
         for r in rows:
             self.summary.add(self.infos[c].name, self.infos[c].fps, r)
@@ -281,7 +285,7 @@ def csv_text(value: str) -> str:
     return text
 
 
-def format_row(r: TrackRow) -> str:
+def format_row(r: "TrackRow") -> str:
     """One CSV line (MOTChallenge columns, then identity and similarity); the identity is escaped by csv_text."""
     x1, y1, x2, y2 = r.box_xyxy
     name = csv_text(r.identity)
@@ -560,7 +564,7 @@ class DirectorySink:
             raise OutputError(f"cannot open video writer for {path}")
         return writer
 
-    def write(self, c: int, rows: list[TrackRow], frame=None, scale: float = 1.0):
+    def write(self, c: int, rows: list["TrackRow"], frame=None, scale: float = 1.0):
         if rows:
             data = "".join(format_row(r) for r in rows).encode("utf-8")
             _write_all(self._files[c], data, self._paths[c])
@@ -578,7 +582,7 @@ class DirectorySink:
         if entry not in self.errors:  # a resumed run reports its unopenable cameras again
             self.errors.append(entry)
 
-    def checkpoint(self, step: int, state, identities: TrackIdentities):
+    def checkpoint(self, step: int, state, identities: "TrackIdentities"):
         for f, path in zip(self._files, self._paths):
             try:
                 os.fsync(f.fileno())
@@ -769,7 +773,22 @@ def describe_input(item, name: str) -> dict:
     }
 
 
-def job_fingerprint(pipe: FacePipeline, inputs: list, names: list[str], fps) -> dict:
+def pipeline_metadata(pipe: "FacePipeline") -> dict:
+    """What the job records of its pipeline (config, threshold, weights, gallery)."""
+    return {
+        "config": asdict(pipe.config),
+        "threshold": pipe.threshold,
+        "detector": {
+            "name": pipe.detector.meta.get("name"),
+            "source": pipe.detector.meta.get("source_checkpoint"),
+            "sha256": pipe.detector.meta.get("source_sha256"),
+        },
+        "recognizer": pipe.recognizer.identity,
+        "gallery": None if pipe.gallery is None else str(pipe.gallery.path),
+    }
+
+
+def job_fingerprint(pipe: "FacePipeline", inputs: list, names: list[str], fps) -> dict:
     """Everything that decides a job's output: inputs (sizes, mtimes), config, threshold, gallery content, weights,
     jaxface version. ``--resume`` refuses a checkpoint whose fingerprint differs."""
     from jaxface import __version__
@@ -859,7 +878,7 @@ class _InterruptGuard:
         return False
 
 
-def annotate(frame, rows: list[TrackRow], scale: float = 1.0):
+def annotate(frame, rows: list["TrackRow"], scale: float = 1.0):
     import cv2
 
     out = frame.copy()
@@ -907,7 +926,7 @@ class Progress:
 
 
 def run_job(
-    pipe: FacePipeline,
+    pipe: "FacePipeline",
     inputs: list,
     sink,
     names: list[str] | None = None,
@@ -933,7 +952,6 @@ def run_job(
     import tracking
     from jaxface import __version__
     from jaxface.detector import letterbox
-    from jaxface.pipeline import predict_track_step
 
     _check_job_arguments(inputs, names, fps, max_frames)
     cfg = pipe.config
@@ -997,7 +1015,7 @@ def run_job(
             ck, arrays = restored
             start = int(ck["step"])
             state = tracking.SortState(**{k: jnp.asarray(arrays[k]) for k in state._fields})
-            identities = TrackIdentities.from_json(ck["identities"])
+            identities = pipe.restore_identities(ck["identities"])
         readers = [
             CameraReader(s, start=start, transform=resizer(hw)) for s, hw in zip(sources, proc_hw)
         ]
@@ -1090,7 +1108,7 @@ def run_job(
                     )
                     tracks_dev, det_dev = out.tracks, out.detections
                 else:
-                    state, tracks_dev = predict_track_step(state, sort_config=pipe.sort_config)
+                    state, tracks_dev = pipe._predict_track(state)
                     det_dev = None
                 batch = gather()  # decode/assemble the next step while the device works
                 tracks = jax.device_get(tracks_dev)
@@ -1208,7 +1226,7 @@ def _check_job_arguments(inputs, names, fps, max_frames) -> None:
 
 
 def run_to_directory(
-    pipe: FacePipeline,
+    pipe: "FacePipeline",
     inputs: list,
     out_dir,
     *,
