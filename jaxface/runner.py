@@ -47,6 +47,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from jaxface._fs import fsync_dir
 from jaxface.video import (
     IMAGE_SUFFIXES,
     CameraReader,
@@ -118,19 +119,6 @@ def _write_all(f, data: bytes, path) -> None:
         raise OSError(exc.errno, exc.strerror or str(exc), str(path)) from exc
 
 
-def _fsync_dir(folder: Path) -> None:
-    try:
-        fd = os.open(folder, os.O_RDONLY)
-    except OSError:  # not possible on every platform; the rename itself is atomic anyway
-        return
-    try:
-        os.fsync(fd)
-    except OSError:
-        pass
-    finally:
-        os.close(fd)
-
-
 def _atomic_write(path: Path, data: bytes, durable: bool = False) -> None:
     """Replace ``path`` by ``data`` with one rename: readers see the old file or the new one, never a mix. A failed
     write removes its temporary file (a killed process leaves it; the next write overwrites it)."""
@@ -148,7 +136,7 @@ def _atomic_write(path: Path, data: bytes, durable: bool = False) -> None:
             pass
         raise
     if durable:
-        _fsync_dir(path.parent)
+        fsync_dir(path.parent)
 
 
 def strict_json(obj):

@@ -32,6 +32,8 @@ from typing import Any
 
 import numpy as np
 
+from jaxface._fs import fsync_dir
+
 FORMAT_VERSION = 1
 MAX_NAME_LENGTH = 64
 _NAME_RE = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]*")
@@ -468,19 +470,6 @@ def _umask() -> int:
     return mask
 
 
-def _fsync_dir(path: Path) -> None:
-    try:
-        fd = os.open(path, os.O_RDONLY)
-    except OSError:
-        return
-    try:
-        os.fsync(fd)
-    except OSError:
-        pass
-    finally:
-        os.close(fd)
-
-
 def _exchange(a: Path, b: Path) -> bool:
     """Atomically swap two paths (Linux ``renameat2(RENAME_EXCHANGE)``); False where unsupported."""
     if not sys.platform.startswith("linux"):
@@ -655,7 +644,7 @@ def save_model(
             _write_synced(version / "params.npz", lambda f: np.savez(f, **flat))
             _write_synced(version / "model.json", lambda f: f.write(text))
             os.chmod(version, 0o777 & ~_umask())
-            _fsync_dir(version)
+            fsync_dir(version)
             os.symlink(version.name, link)
             if legacy:
                 if _exchange(link, target):  # target is the new link now, `link` the old folder
@@ -668,7 +657,7 @@ def save_model(
             else:
                 os.replace(link, target)
                 linked = True
-            _fsync_dir(weights_dir)
+            fsync_dir(weights_dir)
         except BaseException:
             if not linked:
                 for leftover in (link, version):

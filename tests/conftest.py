@@ -46,3 +46,27 @@ def weights_dir(tmp_path_factory):
     log = io.StringIO()
     convert_folder(source, target, out=log)
     return target
+
+
+def retinaface_fixture(name: str):
+    """A RetinaFace golden fixture of ../shared/fixtures (``retinaface_<name>.npz``), skipping when absent."""
+    import numpy as np
+
+    return np.load(require_shared("fixtures", f"retinaface_{name}.npz"), allow_pickle=False)
+
+
+def retinaface_model_name(fixture: str) -> str:
+    """The converted model a fixture was made with (the zip-checkpoint fixtures use the retrained weights)."""
+    return "retinaface_mnet025_retrained_zip" if fixture.startswith("zipckpt") else "retinaface"
+
+
+@pytest.fixture(scope="module")
+def detectors(weights_dir):
+    """Both converted RetinaFaces at the upstream's reference settings, one frame per call."""
+    from jaxface.detector import DetectorConfig, FaceDetector
+
+    cfg = DetectorConfig.reference()
+    return {
+        n: FaceDetector(weights_dir, n, cfg, batch_size=1)
+        for n in ("retinaface", "retinaface_mnet025_retrained_zip")
+    }

@@ -7,7 +7,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from conftest import require_shared
+from conftest import retinaface_fixture, retinaface_model_name
 
 from jaxface.detector import DetectorConfig, FaceDetector, detect_faces, letterbox
 from jaxface.models.retinaface import (
@@ -32,21 +32,8 @@ FIXTURES = [
 MARGIN = (37, 5)
 
 
-def _fixture(name):
-    return np.load(require_shared("fixtures", f"retinaface_{name}.npz"), allow_pickle=False)
-
-
-def _model_name(name):
-    return "retinaface_mnet025_retrained_zip" if name.startswith("zipckpt") else "retinaface"
-
-
-@pytest.fixture(scope="module")
-def detectors(weights_dir):
-    cfg = DetectorConfig.reference()
-    return {
-        n: FaceDetector(weights_dir, n, cfg, batch_size=1)
-        for n in ("retinaface", "retinaface_mnet025_retrained_zip")
-    }
+_fixture = retinaface_fixture
+_model_name = retinaface_model_name
 
 
 @jax.jit

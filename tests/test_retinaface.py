@@ -4,7 +4,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from conftest import require_shared
+from conftest import require_shared, retinaface_fixture, retinaface_model_name
 
 from jaxface.detector import DetectorConfig, FaceDetector, detect_faces, letterbox
 from jaxface.models.retinaface import RetinaFace, RetinaFaceConfig, prior_boxes, upsample_nearest_to
@@ -27,21 +27,8 @@ FIXTURES = [
 ATOL, RTOL = 1e-4, 1e-5
 
 
-def _fixture(name):
-    return np.load(require_shared("fixtures", f"retinaface_{name}.npz"), allow_pickle=False)
-
-
-def _model_name(name):
-    return "retinaface_mnet025_retrained_zip" if name.startswith("zipckpt") else "retinaface"
-
-
-@pytest.fixture(scope="module")
-def detectors(weights_dir):
-    cfg = DetectorConfig.reference()
-    return {
-        n: FaceDetector(weights_dir, n, cfg, batch_size=1)
-        for n in ("retinaface", "retinaface_mnet025_retrained_zip")
-    }
+_fixture = retinaface_fixture
+_model_name = retinaface_model_name
 
 
 @pytest.mark.parametrize("name", FIXTURES)
