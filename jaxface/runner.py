@@ -48,6 +48,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from jaxface._fs import fsync_dir
+from jaxface._text import spreadsheet_safe
 from jaxface.video import (
     IMAGE_SUFFIXES,
     CameraReader,
@@ -258,16 +259,13 @@ class MemorySink:
         self.report = report
 
 
-_FORMULA_START = ("=", "+", "-", "@")
-
-
 def csv_text(value: str) -> str:
     """A text field that CSV readers parse back and spreadsheets do not run (OWASP "CSV injection"): control
     characters (newlines, tabs...) become spaces, a field starting with ``= + - @`` gets a leading ``'``, and a field
     holding ``,`` or ``"`` is quoted with ``"`` doubled (RFC 4180), so ``csv.reader`` returns the escaped text."""
-    text = "".join(" " if ord(ch) < 32 or ord(ch) == 127 else ch for ch in str(value))
-    if text.lstrip().startswith(_FORMULA_START):
-        text = "'" + text
+    text = spreadsheet_safe(
+        "".join(" " if ord(ch) < 32 or ord(ch) == 127 else ch for ch in str(value))
+    )
     if "," in text or '"' in text:
         text = '"' + text.replace('"', '""') + '"'
     return text

@@ -19,8 +19,9 @@ import numpy as np
 import pytest
 from conftest import require_shared
 
+from jaxface._text import spreadsheet_safe
 from jaxface.cli import main
-from jaxface.commands.common import spreadsheet_safe, unique_output_names
+from jaxface.commands.common import unique_output_names
 from jaxface.detector import (
     MAX_DECODE_PIXELS,
     ImageError,
@@ -209,7 +210,7 @@ def test_unique_output_names():
 
 
 def test_spreadsheet_safe():
-    for risky in ("=HYPERLINK(1)", "+1", "-2+3", "@SUM(A1)", "\tx", "\rx"):
+    for risky in ("=HYPERLINK(1)", "+1", "-2+3", "@SUM(A1)", "\tx", "\rx", "  =1+1"):
         assert spreadsheet_safe(risky) == "'" + risky
     assert spreadsheet_safe("Obama") == "Obama" and spreadsheet_safe("") == ""
 

@@ -122,10 +122,3 @@ def unique_output_names(sources: list[str], suffix: str, taken=()) -> list[str]:
         taken.add(name.casefold())
         names.append(name)
     return names
-
-
-def spreadsheet_safe(text: str) -> str:
-    """A cell value that spreadsheet programs will not run as a formula (OWASP CSV injection): a value starting
-    with =, +, -, @, tab or carriage return gets a leading single quote."""
-    text = str(text)
-    return "'" + text if text[:1] in ("=", "+", "-", "@", "\t", "\r") else text

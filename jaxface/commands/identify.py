@@ -15,6 +15,7 @@ import json
 import sys
 from pathlib import Path
 
+from jaxface._text import spreadsheet_safe
 from jaxface.commands.common import (
     add_max_pixels_argument,
     add_weights_argument,
@@ -23,7 +24,6 @@ from jaxface.commands.common import (
     check_threshold,
     expand_inputs,
     max_pixels,
-    spreadsheet_safe,
     weights_dir,
     write_text_atomically,
 )
