@@ -42,9 +42,10 @@ import os
 import re
 import sqlite3
 import sys
-import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
+
+from jaxface._fs import write_text_atomically
 
 REPORT_NAME = "report.html"
 SUMMARY_NAME = "summary.json"
@@ -936,22 +937,8 @@ def write_report(out_dir, *, problems: list[str] | None = None, warn=True) -> Pa
         for p in located:
             print(f"warning: report: {p}", file=sys.stderr)
     target = out / REPORT_NAME
-    tmp = None
     try:
-        fd, tmp = tempfile.mkstemp(prefix=".report.", suffix=".html.partial", dir=out)
-        with os.fdopen(fd, "w", encoding="utf-8") as f:
-            f.write(report.html)
-            f.flush()
-            os.fsync(f.fileno())
-        os.chmod(tmp, 0o644)
-        os.replace(tmp, target)
-        tmp = None
+        write_text_atomically(target, report.html)
     except OSError as exc:
         raise ReportError(f"{target}: cannot be written: {exc.strerror or exc}") from exc
-    finally:
-        if tmp is not None:
-            try:
-                os.unlink(tmp)
-            except OSError:
-                pass
     return target

@@ -32,7 +32,7 @@ from typing import Any
 
 import numpy as np
 
-from jaxface._fs import fsync_dir
+from jaxface._fs import current_umask, fsync_dir
 
 FORMAT_VERSION = 1
 MAX_NAME_LENGTH = 64
@@ -457,19 +457,6 @@ _STALE_RE = re.compile(
 )
 
 
-def _umask() -> int:
-    try:
-        with open("/proc/self/status") as f:
-            for line in f:
-                if line.startswith("Umask:"):
-                    return int(line.split()[1], 8)
-    except (OSError, ValueError, IndexError):
-        pass
-    mask = os.umask(0o022)
-    os.umask(mask)
-    return mask
-
-
 def _exchange(a: Path, b: Path) -> bool:
     """Atomically swap two paths (Linux ``renameat2(RENAME_EXCHANGE)``); False where unsupported."""
     if not sys.platform.startswith("linux"):
@@ -643,7 +630,7 @@ def save_model(
         try:
             _write_synced(version / "params.npz", lambda f: np.savez(f, **flat))
             _write_synced(version / "model.json", lambda f: f.write(text))
-            os.chmod(version, 0o777 & ~_umask())
+            os.chmod(version, 0o777 & ~current_umask())
             fsync_dir(version)
             os.symlink(version.name, link)
             if legacy:

@@ -97,17 +97,6 @@ def check_output_file(path: Path | None, inputs: list[Path], what: str) -> None:
             raise ValueError(f"{what} {path} is also an input; writing it would destroy that input")
 
 
-def write_text_atomically(path: Path, text: str) -> None:
-    """Write ``path`` through a temporary file beside it, so a failed write leaves no half-written file."""
-    tmp = path.with_name(path.name + ".partial")
-    try:
-        tmp.write_text(text)
-        tmp.replace(path)
-    except OSError:
-        tmp.unlink(missing_ok=True)
-        raise
-
-
 def unique_output_names(sources: list[str], suffix: str, taken=()) -> list[str]:
     """One file name per source (its stem plus ``suffix``), unique by construction, also on file systems that
     ignore case, and none of the names in ``taken``: a later source whose name is taken gets ``-2``, ``-3``, ...

@@ -5,6 +5,7 @@ import sys
 from dataclasses import replace
 from pathlib import Path
 
+from jaxface._fs import write_text_atomically
 from jaxface.commands.common import (
     add_max_pixels_argument,
     add_weights_argument,
@@ -14,7 +15,6 @@ from jaxface.commands.common import (
     max_pixels,
     unique_output_names,
     weights_dir,
-    write_text_atomically,
 )
 
 

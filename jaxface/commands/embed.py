@@ -14,6 +14,7 @@ import json
 import sys
 from pathlib import Path
 
+from jaxface._fs import write_text_atomically
 from jaxface.commands.common import (
     add_max_pixels_argument,
     add_weights_argument,
@@ -21,7 +22,6 @@ from jaxface.commands.common import (
     check_output_file,
     max_pixels,
     weights_dir,
-    write_text_atomically,
 )
 
 

@@ -26,6 +26,7 @@ import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from jaxface._fs import write_text_atomically
 from jaxface.commands.common import (
     add_max_pixels_argument,
     add_weights_argument,
@@ -34,7 +35,6 @@ from jaxface.commands.common import (
     check_threshold,
     max_pixels,
     weights_dir,
-    write_text_atomically,
 )
 from jaxface.video import IMAGE_SUFFIXES
 

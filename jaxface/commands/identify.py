@@ -15,6 +15,7 @@ import json
 import sys
 from pathlib import Path
 
+from jaxface._fs import write_text_atomically
 from jaxface._text import spreadsheet_safe
 from jaxface.commands.common import (
     add_max_pixels_argument,
@@ -25,7 +26,6 @@ from jaxface.commands.common import (
     expand_inputs,
     max_pixels,
     weights_dir,
-    write_text_atomically,
 )
 
 
