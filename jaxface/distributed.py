@@ -171,13 +171,13 @@ class SegmentWorker:
         except Exception:  # outside an actor (tests) or an older Ray
             self.restarted = False
         self.warm_s = 0.0
-        if (
-            warm_hw is not None
-        ):  # compile the step for this camera size now (through the shared cache)
+        self.warm_shapes = _warm_shapes(warm_hw)
+        if self.warm_shapes:
+            # compile the step for the cameras of its first task now (batch and canvas; the shared cache)
             import numpy as np
 
             t1 = time.perf_counter()
-            self.pipe.process([np.zeros((2, *warm_hw, 3), np.uint8)])
+            self.pipe.process([np.zeros((2, *hw, 3), np.uint8) for hw in self.warm_shapes])
             self.warm_s = time.perf_counter() - t1
         self.start_s = time.perf_counter() - t0
         self.cache_at_start = cache_stats()
@@ -190,20 +190,28 @@ class SegmentWorker:
             "pid": self.pid,
             "start_s": round(self.start_s, 3),
             "warm_s": round(self.warm_s, 3),
+            "warm_shapes": [list(hw) for hw in self.warm_shapes],
             "restarted": self.restarted,
             "cache": cache_stats(),
             "rss_mb": _rss_mb(),
             "env": {k: os.environ.get(k) for k in ("XLA_FLAGS", "JAX_PLATFORMS", "JAXFACE_CACHE")},
         }
 
-    def _status(self, seg, state: str) -> None:
+    def _status(self, seg, state: str, segments=None) -> None:
         folder = Path(self.out_dir) / RAY_STATE_DIR / "workers"
+        segments = [seg] if segments is None else list(segments)
         try:
             folder.mkdir(parents=True, exist_ok=True)
             tmp = folder / f".{self.pid}.json.tmp"
             tmp.write_text(
                 json.dumps(
-                    {"pid": self.pid, "state": state, "segment": asdict(seg), "time": time.time()}
+                    {
+                        "pid": self.pid,
+                        "state": state,
+                        "segment": asdict(seg),
+                        "segments": [asdict(s) for s in segments],
+                        "time": time.time(),
+                    }
                 )
             )
             os.replace(tmp, folder / f"{self.pid}.json")
@@ -250,6 +258,70 @@ class SegmentWorker:
                 "cache": cache_stats(),
             },
         }
+
+    def run_task(self, index: int, segments, fingerprints) -> dict:
+        """Run one task (:mod:`jaxface.segment_tasks`: several cameras' segments of one frame range in one run_job;
+        a task of one segment is :meth:`run`'s). Returns the task's times and a report per segment."""
+        from jaxface.compile_cache import cache_stats
+        from jaxface.segment_tasks import run_task
+        from jaxface.segments import run_segment
+
+        segments = list(segments)
+        self._status(segments[0], "running", segments)
+        wall0, cpu0 = time.perf_counter(), time.process_time()
+        started = time.time()
+        try:
+            if len(segments) == 1:
+                reports = [
+                    run_segment(
+                        self.pipe,
+                        segments[0],
+                        self.out_dir,
+                        fps=self.fps,
+                        fingerprint=fingerprints[0],
+                    )
+                ]
+            else:
+                reports = run_task(self.pipe, segments, self.out_dir, self.fps, fingerprints)[
+                    "segments"
+                ]
+        except Exception as exc:
+            names = ", ".join(
+                f"{s.camera} segment {s.index} (frames {s.own_start + 1}-{s.own_stop})"
+                for s in segments
+            )
+            raise SegmentFailed(f"task {index}: {names}: {type(exc).__name__}: {exc}") from exc
+        finally:
+            self._status(segments[0], "idle", segments)
+        self.segments += len(segments)
+        wall = time.perf_counter() - wall0
+        cpu = time.process_time() - cpu0
+        keys = ("status", "steps", "camera_frames", "errors", "failed_cameras")
+        return {
+            "task": index,
+            "segments": [asdict(s) for s in segments],
+            "reports": [{k: r.get(k) for k in keys} for r in reports],
+            "worker": {
+                "pid": self.pid,
+                "restarted": self.restarted,
+                "segments_run": self.segments,
+                "started": started,
+                "wall_s": round(wall, 3),
+                "cpu_s": round(cpu, 3),
+                "cores_used": round(cpu / wall, 3) if wall > 0 else None,
+                "rss_mb": _rss_mb(),
+                "cache": cache_stats(),
+            },
+        }
+
+
+def _warm_shapes(warm_hw) -> list:
+    """``warm_hw``: None, one (height, width), or a list of them (the cameras of a task) -> a list of (h, w)."""
+    if warm_hw is None:
+        return []
+    if len(warm_hw) == 2 and all(isinstance(v, int) for v in warm_hw):
+        return [tuple(warm_hw)]
+    return [tuple(int(v) for v in hw) for hw in warm_hw]
 
 
 class SegmentFailed(RuntimeError):
@@ -413,6 +485,7 @@ def run_with_ray(
     object_store_mb: int = DEFAULT_OBJECT_STORE_MB,
     ray_temp_dir=None,
     keep_ray: bool = False,
+    cameras_per_task: int | None = None,
 ) -> dict:
     """Run the job's segments on Ray workers and merge them into ``out_dir`` (see the module docstring).
 
@@ -420,6 +493,9 @@ def run_with_ray(
     ``detector`` and ``config``, a dict of PipelineConfig fields); ``pipe``: the driver's own pipeline of the same
     arguments when it already has one (metadata and fingerprints; else it is built here, without compiling).
     ``segment_frames`` None: whole cameras. ``keep_ray``: leave the Ray instance running (tests, benchmarks).
+    The segments to run are grouped into tasks (:func:`jaxface.segment_tasks.plan_tasks`: the cameras' segments of
+    one frame range together, whole cameras split into ``workers`` tasks; ``cameras_per_task`` caps a task, 1 runs
+    one camera per task); each task is one run_job on one worker, its cameras batched.
 
     Returns the merge report with ``engine`` (workers, cluster, per-segment times, retries, Ray's overhead). Raises
     RayEngineError / JobError / OutputError (the CLI's exit 2) before any segment runs.
@@ -446,6 +522,12 @@ def run_with_ray(
             "resume and force exclude each other: resume continues a run, force starts it again"
         )
     check_engine_arguments(workers, cpus_per_worker, gpus_per_worker, retries, address)
+    from jaxface.segment_tasks import plan_tasks
+
+    try:
+        plan_tasks([], workers, cameras_per_task)
+    except ValueError as exc:
+        raise RayEngineError(str(exc)) from None
     overlap = DEFAULT_OVERLAP if overlap is None else overlap
     config = pipe.config if pipe is not None else pipeline_config(pipeline_kwargs)
     open_errors: list = []
@@ -480,6 +562,7 @@ def run_with_ray(
         fingerprints[(s.camera, s.index)] = {"job": per_camera[s.camera], "segment": asdict(s)}
     done = [s for s in segments if resume and is_done(out, s, fingerprints[(s.camera, s.index)])]
     todo = [s for s in segments if s not in done]
+    tasks = plan_tasks(todo, workers, cameras_per_task, plan=segments)
     if resume:
         print(
             f"note: --resume: {len(done)} of {len(segments)} segment(s) already done, {len(todo)} to run",
@@ -501,7 +584,10 @@ def run_with_ray(
         "retries": retries,
         "segments_total": len(segments),
         "segments_skipped": len(done),
+        "tasks_total": len(tasks),
+        "cameras_per_task": cameras_per_task,
         "segments": [],
+        "tasks": [],
         "failed": [],
     }
     status = "complete"
@@ -525,10 +611,10 @@ def run_with_ray(
                 ray,
                 pipeline_kwargs,
                 out,
-                todo,
+                tasks,
                 fingerprints,
                 fps,
-                workers=min(workers, len(todo)),
+                workers=min(workers, len(tasks)),
                 cpus_per_worker=cpus_per_worker,
                 gpus_per_worker=gpus_per_worker,
                 retries=retries,
@@ -599,20 +685,37 @@ def _summarise(engine: dict) -> dict:
     import statistics
 
     out = dict(engine)
-    segs = engine.get("segments", [])
-    overheads = [s["driver_s"] - s["worker"]["wall_s"] for s in segs if "driver_s" in s]
-    if overheads:
-        out["overhead_per_segment_s"] = {
-            "median": round(statistics.median(overheads), 4),
-            "max": round(max(overheads), 4),
-        }
+    tasks = engine.get("tasks", [])
+    # Ray's own time per task (the driver's wait minus the worker's run), and spread over the task's segments
+    per_task = [t["driver_s"] - t["worker"]["wall_s"] for t in tasks if "driver_s" in t]
+    per_segment = [
+        (t["driver_s"] - t["worker"]["wall_s"]) / max(1, len(t["segments"]))
+        for t in tasks
+        if "driver_s" in t
+        for _ in t["segments"]
+    ]
+    for key, values in (("overhead_per_task_s", per_task), ("overhead_per_segment_s", per_segment)):
+        if values:
+            out[key] = {
+                "median": round(statistics.median(values), 4),
+                "max": round(max(values), 4),
+            }
     per_worker: dict = {}
-    for s in segs:
-        w = s["worker"]
+    for t in tasks:
+        w = t["worker"]
         d = per_worker.setdefault(
-            w["pid"], {"segments": 0, "wall_s": 0.0, "cpu_s": 0.0, "rss_mb": [], "restarted": False}
+            w["pid"],
+            {
+                "tasks": 0,
+                "segments": 0,
+                "wall_s": 0.0,
+                "cpu_s": 0.0,
+                "rss_mb": [],
+                "restarted": False,
+            },
         )
-        d["segments"] += 1
+        d["tasks"] += 1
+        d["segments"] += len(t["segments"])
         d["wall_s"] = round(d["wall_s"] + w["wall_s"], 3)
         d["cpu_s"] = round(d["cpu_s"] + w["cpu_s"], 3)
         d["rss_mb"].append(w["rss_mb"])
@@ -622,11 +725,31 @@ def _summarise(engine: dict) -> dict:
     return out
 
 
+def _task_shapes(task, fps, config) -> list | None:
+    """The processed sizes of a task's cameras (what its run_job compiles for), None when a camera cannot be
+    opened (it reports its own problem). The automatic scale is taken as 1 (the probe decides in the worker)."""
+    from jaxface.video import open_source
+
+    scale = (dict(config).get("scale", 1.0) if config else 1.0) or 1.0
+    shapes = []
+    for seg in task.segments:
+        try:
+            src = open_source(seg.source, seg.camera, fps)
+        except Exception:  # the segment reports its own camera problems
+            return None
+        try:
+            hw = (src.info.height, src.info.width)
+        finally:
+            src.close()
+        shapes.append((max(1, round(hw[0] * scale)), max(1, round(hw[1] * scale))))
+    return shapes
+
+
 def _run_on_actors(
     ray,
     pipeline_kwargs,
     out: Path,
-    todo,
+    tasks,
     fingerprints,
     fps,
     *,
@@ -639,21 +762,11 @@ def _run_on_actors(
     bar,
 ) -> str:
     """Start the actors (the first one alone, so that the others find its programs in the cache), run every
-    segment of ``todo`` through an ActorPool, record results in ``engine``. Returns complete / interrupted."""
+    task of ``tasks`` (:class:`jaxface.segment_tasks.Task`) through an ActorPool, record results in ``engine``.
+    Worker ``i`` is warmed up for the cameras of task ``i`` (the pool hands the first tasks out in order), so its
+    first task does not compile. Returns complete / interrupted."""
     from ray.util import ActorPool
 
-    from jaxface.video import open_source
-
-    warm_hw = None
-    try:
-        first = open_source(todo[0].source, todo[0].camera, fps)
-        warm_hw = (first.info.height, first.info.width)
-        first.close()
-    except Exception:  # the segment reports its own camera problems
-        warm_hw = None
-    if warm_hw is not None and pipeline_kwargs.get("config"):
-        scale = dict(pipeline_kwargs["config"]).get("scale", 1.0) or 1.0
-        warm_hw = (max(1, round(warm_hw[0] * scale)), max(1, round(warm_hw[1] * scale)))
     actor = _actor_class(ray).options(
         num_cpus=cpus_per_worker,
         num_gpus=gpus_per_worker,
@@ -661,18 +774,23 @@ def _run_on_actors(
         max_task_retries=retries,
         runtime_env={"env_vars": worker_environment(cpus_per_worker, gpus_per_worker, cache_dir)},
     )
-    args = (pipeline_kwargs, str(out.absolute()), fps, warm_hw)
+    config = pipeline_kwargs.get("config")
+    warm = [_task_shapes(tasks[i % len(tasks)], fps, config) for i in range(workers)]
+
+    def start(i):
+        return actor.remote(pipeline_kwargs, str(out.absolute()), fps, warm[i])
+
     t0 = time.perf_counter()
     # a cold cache: the first worker compiles alone and the others load its programs; a cache that already holds
     # programs: all start at once (waiting would cost the first worker's start time on every run)
     stagger = workers > 1 and not _cache_has_programs(cache_dir)
     engine["staggered_start"] = stagger
-    actors = [actor.remote(*args) for _ in range(1 if stagger else workers)]
+    actors = [start(i) for i in range(1 if stagger else workers)]
     ready = []
     try:
         if stagger:
             ready.append(ray.get(actors[0].ready.remote()))
-            actors += [actor.remote(*args) for _ in range(workers - 1)]
+            actors += [start(i) for i in range(1, workers)]
         ready += ray.get([a.ready.remote() for a in actors[len(ready) :]])
     except ray.exceptions.RayActorError as exc:
         for a in actors:
@@ -683,12 +801,16 @@ def _run_on_actors(
     pool = ActorPool(actors)
     submitted: dict = {}
 
-    def call(a, seg):
-        submitted[(seg.camera, seg.index)] = time.perf_counter()
-        return a.run.remote(seg, fingerprints[(seg.camera, seg.index)])
+    def call(a, task):
+        submitted[task.index] = time.perf_counter()
+        return a.run_task.remote(
+            task.index,
+            list(task.segments),
+            [fingerprints[(s.camera, s.index)] for s in task.segments],
+        )
 
-    for seg in todo:
-        pool.submit(call, seg)
+    for task in tasks:
+        pool.submit(call, task)
     finished = set()
     try:
         while pool.has_next():
@@ -701,38 +823,56 @@ def _run_on_actors(
                 engine["failed"].append({"error": message})
                 continue
             except ray.exceptions.RayActorError as exc:  # the worker died more often than retried
-                message = f"a worker died {retries + 1} time(s) running a segment: {exc}"
+                message = f"a worker died {retries + 1} time(s) running a task: {exc}"
                 print(f"error: {message.splitlines()[0]}", file=sys.stderr)
                 engine["failed"].append({"error": message.splitlines()[0]})
                 continue
-            key = (result["segment"]["camera"], result["segment"]["index"])
-            finished.add(key)
-            seg, w = result["segment"], result["worker"]
-            engine["segments"].append(
+            index, w = result["task"], result["worker"]
+            finished.add(index)
+            driver_s = round(time.perf_counter() - submitted[index], 4)
+            engine["tasks"].append(
                 {
-                    "camera": seg["camera"],
-                    "index": seg["index"],
-                    "frames": seg["stop"] - seg["start"],
-                    "status": result["report"].get("status"),
-                    "errors": result["report"].get("errors"),
-                    "driver_s": round(time.perf_counter() - submitted[key], 4),
+                    "task": index,
+                    "segments": [[seg["camera"], seg["index"]] for seg in result["segments"]],
+                    "frames": sum(seg["stop"] - seg["start"] for seg in result["segments"]),
+                    "driver_s": driver_s,
+                    "overhead_s": round(driver_s - w["wall_s"], 4),
                     "worker": w,
                 }
             )
-            bar.add(seg["stop"] - seg["start"])
-            if result["report"].get("status") != "complete":  # merge_segments names it too
-                engine["failed"].append(
+            for seg, rep in zip(result["segments"], result["reports"]):
+                engine["segments"].append(
                     {
                         "camera": seg["camera"],
                         "index": seg["index"],
-                        "error": f"{seg['camera']} segment {seg['index']}: status {result['report'].get('status')}",
+                        "task": index,
+                        "frames": seg["stop"] - seg["start"],
+                        "status": rep.get("status"),
+                        "errors": rep.get("errors"),
+                        "driver_s": driver_s,
+                        "worker": w,
                     }
                 )
+                bar.add(seg["stop"] - seg["start"])
+                if rep.get("status") != "complete":  # merge_segments names it too
+                    engine["failed"].append(
+                        {
+                            "camera": seg["camera"],
+                            "index": seg["index"],
+                            "task": index,
+                            "error": f"{seg['camera']} segment {seg['index']}: status {rep.get('status')}",
+                        }
+                    )
     except KeyboardInterrupt:
         for a in actors:
             ray.kill(a)
         return "interrupted"
-    missing = [f"{c} segment {i}" for c, i in submitted if (c, i) not in finished]
+    missing = [
+        f"{s.camera} segment {s.index}"
+        for t in tasks
+        if t.index in submitted and t.index not in finished
+        for s in t.segments
+    ]
     for entry in engine["failed"]:
         if "camera" not in entry and missing:
             entry["segments_not_done"] = missing

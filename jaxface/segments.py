@@ -723,10 +723,14 @@ def run_segmented(
     progress: bool | None = None,
     iou_threshold: float | None = None,
     min_frames: int | None = None,
+    cameras_per_task: int | None = None,
 ) -> dict:
     """The job in time segments, one after another in this process: plan, run every segment that is not done yet
     (``resume``: segments whose DONE record matches this job are kept), merge. Returns merge_segments' report
-    (``status`` interrupted when a segment was interrupted: continue with ``resume``)."""
+    (``status`` interrupted when a segment was interrupted: continue with ``resume``).
+
+    Segments of different cameras with the same frame range run together as one task (one run_job, the cameras
+    batched: :mod:`jaxface.segment_tasks`); ``cameras_per_task`` caps a task (1: one camera per run_job)."""
     if resume and force:
         raise JobError(
             "resume and force exclude each other: resume continues a run, force starts it again"
@@ -754,22 +758,35 @@ def run_segmented(
     fingerprints: dict[str, dict] = {}
     t0 = time.perf_counter()
     kept = ran = 0
+    from jaxface.segment_tasks import plan_tasks, run_tasks_in_process
+
+    if cameras_per_task is not None:
+        plan_tasks([], 1, cameras_per_task)  # a bad value is refused before any work
+    seg_fps: dict = {}
+    todo = []
     for seg in plan:
         fp = fingerprints.get(seg.camera)
         if fp is None:
             fp = fingerprints[seg.camera] = segment_fingerprint(pipe, seg, fps)["job"]
-        seg_fp = {"job": fp, "segment": asdict(seg)}
-        if resume and is_done(out, seg, seg_fp):
+        seg_fps[(seg.camera, seg.index)] = {"job": fp, "segment": asdict(seg)}
+        if resume and is_done(out, seg, seg_fps[(seg.camera, seg.index)]):
             kept += 1
-            continue
+        else:
+            todo.append(seg)
+    tasks = plan_tasks(todo, 1, cameras_per_task, plan=plan)
+    for task in tasks:
         if progress is not False and sys.stderr.isatty():
             print(
-                f"segment {seg.camera} {seg.index}: frames {seg.start + 1}-{seg.stop}",
+                f"{task.describe()}"
+                if len(task.segments) > 1
+                else f"segment {task.segments[0].camera} {task.segments[0].index}: "
+                f"frames {task.segments[0].start + 1}-{task.segments[0].stop}",
                 file=sys.stderr,
             )
-        report = run_segment(pipe, seg, out, fps, seg_fp, progress=progress)
-        ran += 1
-        if report.get("status") == "interrupted":
+        _, reports = next(run_tasks_in_process(pipe, [task], out, fps, seg_fps, progress))
+        ran += len(task.segments)
+        if any(r.get("status") == "interrupted" for r in reports):
+            seg = task.segments[0]
             payload = {
                 "status": "interrupted",
                 "cameras": {},
@@ -778,6 +795,7 @@ def run_segmented(
                 "run": {
                     "segments_planned": len(plan),
                     "interrupted_segment": asdict(seg),
+                    "interrupted_task": [asdict(s) for s in task.segments],
                     "note": "continue with the same command and --resume: finished segments are kept",
                 },
             }
@@ -807,6 +825,7 @@ def run_segmented(
             "segments_kept": kept,
             "segment_frames": segment_frames,
             "overlap": overlap,
+            "tasks": [[[s.camera, s.index] for s in t.segments] for t in tasks],
         },
     )
     report["steps"] = max((s.stop for s in plan), default=0)
