@@ -4,10 +4,16 @@ frame folder made by looping the clip). Every variant is the whole command (``py
 wall time a user waits), run in turns (plain, ray1, ray2, plain, ...) so that they share the machine's load, after
 one untimed warm-up of each that fills the compilation cache; medians over ``--repeats``.
 
+Since tasks (jaxface.segment_tasks) a Ray worker runs several cameras' segments of one frame range in one run_job,
+batched: 4 whole cameras on 2 workers are 2 tasks of 2 cameras. ``ray2_percam`` is the engine before tasks (one
+camera per task, ``cameras_per_task=1``, through the Python API in a subprocess: ``jaxface track`` has no option
+for it) on the 4-camera job, in the same turns; the long job is one camera, where tasks change nothing.
+
 Also recorded, from each Ray run's ``summary.json`` (``run.engine``): Ray's start, the workers' start (pipeline
-build + compile from the cache), the segments' own time, the merge and batch pass, Ray's overhead per segment (the
-driver's time for a segment minus the worker's own), the cores each one-CPU worker used (its CPU time / wall time)
-and each worker's resident memory after every segment (flat = no growth after the first).
+build + compile from the cache: ``start_s``, of which ``warm_s`` compiles the first task's batch), the tasks (their
+cameras), the segments' own time, the merge and batch pass, Ray's overhead per task and per segment (the driver's
+time for a task minus the worker's own), the cores each one-CPU worker used (its CPU time / wall time) and each
+worker's resident memory after every task (flat = no growth after the first).
 
     python experiments/bench_ray.py --quick          # 1 repeat, 4 x 120 frames and 1,100 frames (a few minutes)
     python experiments/bench_ray.py --repeats 3      # 4 x 275 frames and 2,200 frames
@@ -64,21 +70,50 @@ def _weights(arg, tmp: Path) -> str:
     return str(target)
 
 
-def _run(inputs, out: Path, weights: str, extra: list[str], env: dict) -> dict:
+# what ``jaxface track ... --workers N`` does (build the pipeline, run_with_ray with it), with cameras_per_task
+_API_DRIVER = """
+import json, sys
+from dataclasses import asdict
+from jaxface.compile_cache import enable_compilation_cache
+from jaxface.distributed import run_with_ray
+from jaxface.pipeline import FacePipeline, PipelineConfig
+a = json.loads(sys.argv[1])
+enable_compilation_cache()
+config = PipelineConfig(scale=None)
+pipe = FacePipeline(None, a["weights"], config=config)
+kw = {"gallery": None, "weights": a["weights"], "config": asdict(config)}
+r = run_with_ray(kw, a["inputs"], a["out"], pipe=pipe, workers=a["workers"], progress=False,
+                 cameras_per_task=a["cameras_per_task"], segment_frames=a["segment_frames"],
+                 overlap=a["overlap"])
+sys.exit(0 if r["status"] == "complete" and not r.get("errors") else 1)
+"""
+
+
+def _api_cmd(inputs, out: Path, weights: str, extra: dict) -> list[str]:
+    args = {"inputs": inputs, "out": str(out), "weights": weights, "segment_frames": None}
+    args.update(overlap=None, **extra)
+    return [sys.executable, "-c", _API_DRIVER, json.dumps(args)]
+
+
+def _run(inputs, out: Path, weights: str, extra, env: dict) -> dict:
     if out.exists():
         shutil.rmtree(out)
-    cmd = [
-        sys.executable,
-        "-m",
-        "jaxface",
-        "track",
-        *inputs,
-        "--out",
-        str(out),
-        "--weights",
-        weights,
-    ]
-    cmd += ["--quiet", *extra]
+    if isinstance(extra, dict):  # through the Python API (_API_DRIVER)
+        cmd = _api_cmd(inputs, out, weights, extra)
+    else:
+        cmd = [
+            sys.executable,
+            "-m",
+            "jaxface",
+            "track",
+            *inputs,
+            "--out",
+            str(out),
+            "--weights",
+            weights,
+            "--quiet",
+            *extra,
+        ]
     load0 = _load()
     t0 = time.perf_counter()
     r = subprocess.run(cmd, env=env, capture_output=True, text=True)
@@ -100,6 +135,9 @@ def _run(inputs, out: Path, weights: str, extra: list[str], env: dict) -> dict:
             ],
             segments_s=engine.get("elapsed_segments_s"),
             merge_s=run.get("merge_s"),
+            tasks=[t["segments"] for t in engine.get("tasks", [])],
+            task_wall_s=[t["worker"]["wall_s"] for t in engine.get("tasks", [])],
+            overhead_per_task_s=engine.get("overhead_per_task_s"),
             overhead_per_segment_s=engine.get("overhead_per_segment_s"),
             cores_used=[s["worker"]["cores_used"] for s in segs],
             rss_mb_per_worker={pid: w["rss_mb"] for pid, w in engine.get("per_worker", {}).items()},
@@ -128,6 +166,11 @@ def main(argv=None) -> int:
     ap.add_argument("--overlap", type=int, default=25)
     ap.add_argument("--weights", default=os.environ.get("JAXFACE_WEIGHTS"))
     ap.add_argument("--only", choices=("cams4", "long"), default=None)
+    ap.add_argument(
+        "--no-percam",
+        action="store_true",
+        help="leave out ray2_percam (2 workers, one camera per task: the engine before tasks)",
+    )
     ap.add_argument("--out", default=str(RESULTS / "bench_ray.json"))
     args = ap.parse_args(argv)
     repeats = 1 if args.quick else args.repeats
@@ -163,6 +206,8 @@ def main(argv=None) -> int:
             "ray1": lambda seg: ["--workers", "1", *seg],
             "ray2": lambda seg: ["--workers", "2", "--cpus-per-worker", "1", *seg],
         }
+        if not args.no_percam:
+            variants["ray2_percam"] = lambda seg: {"workers": 2, "cameras_per_task": 1}
         results: dict = {
             "machine": _machine(),
             "settings": {
@@ -176,26 +221,35 @@ def main(argv=None) -> int:
             "jobs": {},
         }
         for job, (inputs, seg) in jobs.items():
-            runs: dict = {v: [] for v in variants}
-            for v, make in list(variants.items())[
-                :2
-            ]:  # untimed: fills the compilation cache (ray2 = ray1's)
+            # one camera: tasks are one segment each, ray2_percam would be ray2 again
+            job_variants = {
+                v: m for v, m in variants.items() if job == "cams4" or v != "ray2_percam"
+            }
+            runs: dict = {v: [] for v in job_variants}
+            # untimed: fills the compilation cache (batch 1 for the per-camera engine and the long camera,
+            # batch 2 for 2 workers' tasks, batch 4 for the plain process and 1 worker's task)
+            for v, make in job_variants.items():
                 print(f"[{job}] warm-up {v}", file=sys.stderr)
                 _run(inputs, tmp / "out", weights, make(seg), env)
             for r in range(repeats):
-                for v, make in variants.items():
+                for v, make in job_variants.items():
                     rec = _run(inputs, tmp / "out", weights, make(seg), env)
                     runs[v].append(rec)
                     print(
                         f"[{job}] repeat {r + 1} {v}: {rec['wall_s']:.1f} s, load {rec['load_before']}",
                         file=sys.stderr,
                     )
-            med = {v: statistics.median(x["wall_s"] for x in runs[v]) for v in variants}
+            med = {v: statistics.median(x["wall_s"] for x in runs[v]) for v in job_variants}
             results["jobs"][job] = {
                 "inputs": f"{len(inputs)} camera(s) x {cam_frames if job == 'cams4' else long_frames} frames",
                 "median_wall_s": med,
                 "speedup_ray2_over_ray1": round(med["ray1"] / med["ray2"], 3),
                 "speedup_ray2_over_plain": round(med["plain"] / med["ray2"], 3),
+                **(
+                    {"speedup_tasks_over_percam": round(med["ray2_percam"] / med["ray2"], 3)}
+                    if "ray2_percam" in med
+                    else {}
+                ),
                 "runs": runs,
             }
             print(json.dumps({job: results["jobs"][job]["median_wall_s"]}), file=sys.stderr)

@@ -320,8 +320,10 @@ def _watch_and_kill(out: Path, camera: str, killed: dict, stop: threading.Event)
                 st = json.loads(f.read_text())
             except (OSError, ValueError):
                 continue
-            seg = st["segment"]
-            if st["state"] != "running" or seg["camera"] != camera:
+            seg = next(
+                (x for x in st.get("segments", [st["segment"]]) if x["camera"] == camera), None
+            )
+            if st["state"] != "running" or seg is None:
                 continue
             seg_dir = out / ".jaxface_segments" / camera / f"{seg['index']:05d}"
             csv = seg_dir / f"{camera}.csv"
@@ -385,9 +387,10 @@ def test_a_bad_segment_is_reported_and_the_rest_processed(
 def test_driver_interrupted_then_resumed_gives_the_same_outputs(
     cams, weights_dir, reference, tmp_path
 ):
-    """SIGINT to the driver once a segment is done: exit 130, nothing merged; --resume runs only the others."""
+    """SIGINT to the driver while its one task (both whole cameras, batched) is writing rows: exit 130, nothing
+    merged; --resume runs what is not done (the task in flight may still finish in its worker)."""
     out = tmp_path / "out"
-    # one worker: the cameras run one after the other, so the second is still running when the first is done
+    # one worker: both cameras are one task (jaxface.segment_tasks.plan_tasks)
     args = [*cams, "--out", str(out), "--weights", str(weights_dir), "--workers", "1", "--quiet"]
     proc = subprocess.Popen(
         [sys.executable, "-m", "jaxface", "track", *args],
@@ -399,7 +402,8 @@ def test_driver_interrupted_then_resumed_gives_the_same_outputs(
     try:
         deadline = time.time() + 400
         while time.time() < deadline and proc.poll() is None:
-            if list((out / ".jaxface_segments").glob("*/*/DONE.json")):
+            # rows of the task on disk: it is mid-way
+            if any(p.stat().st_size > 0 for p in (out / ".jaxface_segments").glob("*/*/*.csv")):
                 break
             time.sleep(0.05)
         assert proc.poll() is None, proc.communicate()
@@ -413,10 +417,72 @@ def test_driver_interrupted_then_resumed_gives_the_same_outputs(
     assert json.loads((out / "summary.json").read_text())["status"] == "interrupted"
     r = _cli(*args, "--resume")
     assert r.returncode == 0, r.stderr
-    # the segment in flight at the SIGINT may still finish in its worker (a separate process) before Ray stops it
+    # the task in flight at the SIGINT may still finish in its worker (a separate process) before Ray stops it
     done = re.search(r"(\d) of 2 segment\(s\) already done, (\d) to run", r.stderr)
-    assert done and int(done[1]) >= 1 and int(done[1]) + int(done[2]) == 2, r.stderr
+    assert done and int(done[1]) + int(done[2]) == 2, r.stderr
     snap = _snapshot(out)
     assert snap["csv"] == reference["whole"]["csv"]
     assert snap["identities"] == reference["whole"]["identities"]
     assert snap["groups"] == reference["whole"]["groups"]
+
+
+@pytest.fixture(scope="module")
+def cams4(cams, tmp_path_factory):
+    """Four whole cameras: camA (40 frames), camB (24) and two more real 320x240 clips of 24 frames."""
+    root = tmp_path_factory.mktemp("raycams4")
+    return [
+        *cams,
+        _copy_frames(_clip("Albert_Brooks"), root / "camC", 24),
+        _copy_frames(_clip("Agbani_Darego"), root / "camD", 24),
+    ]
+
+
+@pytest.mark.slow
+def test_four_cameras_on_two_workers_run_as_two_batched_tasks_and_survive_a_killed_worker(
+    cluster, pipe_kwargs, pipe, cams4, tmp_path
+):
+    """4 whole cameras on 2 workers: 2 tasks of 2 cameras (one run_job each, batch 2); the worker running camA's
+    task is SIGKILLed once it has written rows: Ray retries the task, its segment folders are replaced, and the
+    outputs are those of one camera per segment in this process and (CSVs) of the plain single process."""
+    from jaxface.runner import run_to_directory
+
+    _sequential(pipe, cams4, tmp_path / "ref", None, 0)
+    reference = _snapshot(tmp_path / "ref")
+    out = tmp_path / "out"
+    killed: dict = {}
+    stop = threading.Event()
+    watcher = threading.Thread(target=_watch_and_kill, args=(out, "camA", killed, stop))
+    watcher.start()
+    try:
+        report = _run(pipe_kwargs, pipe, cams4, out)
+    finally:
+        stop.set()
+        watcher.join()
+    assert killed, "the worker was never caught mid-task: the test proved nothing"
+    assert report["status"] == "complete" and report["errors"] == 0, report
+    got = _snapshot(out)
+    assert got == reference
+    run_to_directory(pipe, cams4, tmp_path / "single", progress=False)
+    assert got["csv"] == _snapshot(tmp_path / "single")["csv"]
+    engine = report["engine"]
+    assert engine["tasks_total"] == 2
+    assert sorted(t["segments"] for t in engine["tasks"]) == [
+        [["camA", 0], ["camB", 0]],
+        [["camC", 0], ["camD", 0]],
+    ]
+    # progress and the summary stay per segment, each with its task
+    assert sorted((s["camera"], s["task"]) for s in engine["segments"]) == [
+        ("camA", 0),
+        ("camB", 0),
+        ("camC", 1),
+        ("camD", 1),
+    ]
+    summary = json.loads((out / "summary.json").read_text())
+    assert len(summary["run"]["engine"]["segments"]) == 4
+    # Ray's own time for the task that was not killed (the killed one's includes the restart and the rerun)
+    assert min(t["overhead_s"] for t in summary["run"]["engine"]["tasks"]) < 2.0
+    # each worker compiled for its first task's cameras: a batch of two 320x240 cameras
+    for w in engine["worker_start"]:
+        assert w["warm_shapes"] == [[240, 320], [240, 320]]
+    assert str(killed["pid"]) not in engine["per_worker"]
+    assert any(w["restarted"] for w in engine["per_worker"].values())
