@@ -252,7 +252,13 @@ def _embed_gathered(rec_params, frames_uint8, cams, landmarks5, valid, *, config
     from jaxface.recognizer import embed_faces
 
     return embed_faces(
-        rec_params, frames_uint8[cams], landmarks5, valid, config=config, chunk_size=chunk_size
+        rec_params,
+        frames_uint8[cams],
+        landmarks5,
+        valid,
+        config=config,
+        chunk_size=chunk_size,
+        compute_prefix=True,  # the wanted faces come first: the padding of the bucket costs nothing
     )
 
 

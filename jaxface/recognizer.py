@@ -33,10 +33,14 @@ BATCH_BUCKETS = (1, 8, 32, 128)
 CLI_BUCKETS = (8, 32, 128)
 
 
-def _network(params, x, config: MobileFaceNetConfig, chunk_size: int | None):
+def _network(params, x, config: MobileFaceNetConfig, chunk_size: int | None, count=None):
     """Raw embeddings of preprocessed input x (N, h, w, 3). With ``chunk_size`` the batch runs as a sequential
     ``lax.map`` over chunks of that many faces (padded up to a multiple), which keeps activations cache-sized on CPU
-    (experiments/bench_recognition.py: 2-3x faster than one batch of 128)."""
+    (experiments/bench_recognition.py: 2-3x faster than one batch of 128).
+
+    ``count`` (a traced integer, with ``chunk_size``): only the chunks holding rows ``[0, count)`` are computed (a
+    loop with a run-time trip count), the rows after them are zero; so a batch padded to a fixed bucket costs what
+    its faces cost, not what the bucket costs. Each computed chunk is the same computation as without ``count``."""
     model = MobileFaceNet(config)
     apply = lambda batch: model.apply({"params": params}, batch)[0]  # noqa: E731
     n = x.shape[0]
@@ -45,6 +49,16 @@ def _network(params, x, config: MobileFaceNetConfig, chunk_size: int | None):
     padded = -(-n // chunk_size) * chunk_size
     if padded != n:
         x = jnp.concatenate([x, jnp.zeros((padded - n, *x.shape[1:]), x.dtype)])
+    if count is not None:
+        out_shape = jax.eval_shape(apply, x[:chunk_size])
+        todo = (jnp.clip(count, 0, n) + chunk_size - 1) // chunk_size
+
+        def body(i, out):
+            chunk = jax.lax.dynamic_slice_in_dim(x, i * chunk_size, chunk_size)
+            return jax.lax.dynamic_update_slice_in_dim(out, apply(chunk), i * chunk_size, 0)
+
+        out = jnp.zeros((padded, *out_shape.shape[1:]), out_shape.dtype)
+        return jax.lax.fori_loop(0, todo, body, out)[:n]
     chunks = x.reshape(padded // chunk_size, chunk_size, *x.shape[1:])
     return jax.lax.map(apply, chunks).reshape(padded, -1)[:n]
 
@@ -77,6 +91,7 @@ def embed_faces(
     *,
     config: MobileFaceNetConfig,
     chunk_size: int | None = None,
+    compute_prefix: bool = False,
 ):
     """Align, preprocess, embed and L2-normalise every face of every camera.
 
@@ -88,6 +103,8 @@ def embed_faces(
         valid: (C, K) bool mask of the slots holding a face.
         config: the recogniser's config (static): decides the crop size, template and normalisation.
         chunk_size: optional static chunking of the C*K crops.
+        compute_prefix: with ``chunk_size``, run the network only on the chunks up to the last valid slot (in
+            C*K order): the cost follows the faces when they are packed at the front of a padded batch.
 
     Returns:
         (C, K, D) float32 embeddings, unit length for valid slots and zero elsewhere.
@@ -98,9 +115,12 @@ def embed_faces(
         frames_uint8, landmarks5, valid, crop_hw=crop_hw, template=template_for(crop_hw)
     )
     flat = crops.reshape(c * k, *crop_hw, 3)
-    emb = l2_normalize(_network(params, preprocess(flat, config), config, chunk_size)).reshape(
-        c, k, -1
-    )
+    count = None
+    if compute_prefix:
+        count = jnp.max(jnp.where(valid.reshape(-1), jnp.arange(1, c * k + 1), 0))
+    emb = l2_normalize(
+        _network(params, preprocess(flat, config), config, chunk_size, count)
+    ).reshape(c, k, -1)
     return jnp.where(ok[..., None], emb, 0.0)
 
 

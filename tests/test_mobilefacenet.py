@@ -249,6 +249,40 @@ def test_embed_faces_from_frames_matches_opencv_crops(recognizer):
                 assert cos.min() > 0.999, cos
 
 
+def test_compute_prefix_embeds_only_the_faces_and_gives_the_same_bits(recognizer):
+    """``compute_prefix`` (the job's gathered faces, packed at the front of a padded bucket) runs only the chunks
+    up to the last valid slot: the embeddings of the faces are bit-identical to computing the whole bucket, the
+    slots after them are zero, one compiled program serves every face count, and a mask with holes is honoured."""
+    align = np.load(require_shared("fixtures", "align.npz"))
+    frame = np.load(require_shared("fixtures", "retinaface_crowd_1024x624.npz"))["image_bgr"]
+    rec = recognizer
+    steps = {
+        pref: jax.jit(
+            lambda p, f, l, v, pref=pref: embed_faces(
+                p, f, l, v, config=rec.config, chunk_size=4, compute_prefix=pref
+            )
+        )
+        for pref in (False, True)
+    }
+    frames = jnp.asarray(frame[None])
+    width = 16
+    count_available = len(align["landmarks5"])
+    for pattern in ([0, 1, 2], list(range(9)), [0, 5, 6], list(range(min(width, count_available)))):
+        lm = np.zeros((1, width, 5, 2), np.float32)
+        valid = np.zeros((1, width), bool)
+        for j in pattern:
+            lm[0, j] = align["landmarks5"][j % count_available]
+            valid[0, j] = True
+        full, prefix = (
+            np.asarray(steps[pref](rec.params, frames, jnp.asarray(lm), jnp.asarray(valid)))
+            for pref in (False, True)
+        )
+        assert np.array_equal(full[valid], prefix[valid]), pattern
+        assert np.all(prefix[~valid] == 0) and np.all(full[~valid] == 0)
+        np.testing.assert_allclose(np.linalg.norm(prefix[valid], axis=1), 1.0, atol=1e-5)
+    assert steps[True]._cache_size() == 1  # the face count is data, not a shape
+
+
 def test_recognizer_buckets_do_not_recompile(recognizer):
     rec = recognizer
     data = np.load(require_shared("fixtures", "mobilefacenet_xiaoccer.npz"))
