@@ -1264,6 +1264,7 @@ def run_job(
         "jaxface": __version__,
         "jax": jax.__version__,
         "backend": jax.default_backend(),
+        "devices": jax.local_device_count(),  # the camera axis is split over them (jaxface.camera_sharding)
         **pipeline_metadata(pipe),
         "processing": processing,
         "started": time.strftime("%Y-%m-%dT%H:%M:%S"),
@@ -1316,6 +1317,9 @@ def run_job(
         # one tracker state per group (job-wide again for checkpoints), identities seen with group camera numbers
         states = [_slice_state(state, cams) for _, cams in groups]
         views = [_GroupIdentities(identities, cams) for _, cams in groups]
+        committed = list(
+            states
+        )  # the states after the last step processed to the end (see the loop)
         readers = [
             CameraReader(s, start=start, transform=resizer(c)) for c, s in enumerate(sources)
         ]
@@ -1387,6 +1391,30 @@ def run_job(
         try:
             if restored is None:  # step 0: --resume after an early stop starts from here
                 sink.checkpoint(step, state, identities)
+
+            def launch(at_step, canvases, valid):
+                """Dispatch step ``at_step``'s compiled detect + SORT (or Kalman prediction) for every group with a
+                frame; advances ``states``. Returns (group, device frames, tracks, detections) per launched group."""
+                out = []
+                for g, ((_, cams), (canvas, sizes)) in enumerate(zip(groups, canvases)):
+                    group_valid = valid[cams]
+                    if not group_valid.any():
+                        continue  # a group whose cameras all ended or all lost this frame costs nothing
+                    frames_device = jnp.asarray(canvas)
+                    if at_step % cfg.detect_every == 0:
+                        states[g], o = pipe._detect_track(
+                            frames_device, jnp.asarray(sizes), jnp.asarray(group_valid), states[g]
+                        )
+                        out.append((g, frames_device, o.tracks, o.detections))
+                    else:
+                        states[g], tracks_dev = pipe._predict_track(states[g])
+                        out.append((g, frames_device, tracks_dev, None))
+                return out
+
+            # the tracker states after the last step processed to the end (``states`` may be one step ahead: the
+            # next step's detection is dispatched before this step's faces are embedded and its rows written, so
+            # the device works on it meanwhile; tracking never depends on recognition, so the rows are the same)
+            ahead = None  # (step, launched) dispatched early
             batch = gather()
             while any(active) and (max_frames is None or step < max_frames):
                 if guard.is_set():
@@ -1402,25 +1430,20 @@ def run_job(
                     continue
                 t0 = time.perf_counter()
                 detector_ran = step % cfg.detect_every == 0
-                launched = []  # per group that has a frame this step: (group, device frames, tracks, detections)
-                for g, ((_, cams), (canvas, sizes)) in enumerate(zip(groups, canvases)):
-                    group_valid = valid[cams]
-                    if not group_valid.any():
-                        continue  # a group whose cameras all ended or all lost this frame costs nothing
-                    frames_device = jnp.asarray(canvas)
-                    if detector_ran:
-                        states[g], out = pipe._detect_track(
-                            frames_device, jnp.asarray(sizes), jnp.asarray(group_valid), states[g]
-                        )
-                        launched.append((g, frames_device, out.tracks, out.detections))
-                    else:
-                        states[g], tracks_dev = pipe._predict_track(states[g])
-                        launched.append((g, frames_device, tracks_dev, None))
+                if ahead is not None and ahead[0] == step:
+                    launched = ahead[1]
+                else:
+                    launched = launch(step, canvases, valid)
+                ahead = None
                 batch = gather()  # decode/assemble the next step while the device works
                 fetched = [
                     (g, frames_device, jax.device_get(t), None if d is None else jax.device_get(d))
                     for g, frames_device, t, d in launched
                 ]
+                committed = list(states)
+                next_valid = batch[2]
+                if next_valid.any() and (max_frames is None or step + 1 < max_frames):
+                    ahead = (step + 1, launch(step + 1, batch[0], next_valid))
                 pipe.timings["detect_track_s"] += time.perf_counter() - t0
                 identities.step = step
                 for g, frames_device, tracks, dets in fetched:
@@ -1442,7 +1465,7 @@ def run_job(
                 step += 1
                 bar.update(step, camera_frames)
                 if step % getattr(sink, "checkpoint_every", 10**12) == 0:
-                    sink.checkpoint(step, _merge_states(states, groups, num), identities)
+                    sink.checkpoint(step, _merge_states(committed, groups, num), identities)
             if status == "complete" and guard.is_set():  # came during the last step
                 status, clean_stop = "interrupted", True
         except KeyboardInterrupt:  # outside the main thread, or raised by a callee: may be mid-step
@@ -1466,7 +1489,7 @@ def run_job(
         elapsed = time.perf_counter() - t_start
         # a clean stop is resumable from exactly here; an exception mid-step may leave that step half written, and
         # --resume restarts from the last periodic checkpoint instead
-        state = _merge_states(states, groups, num)
+        state = _merge_states(committed, groups, num)
         if status == "complete" or clean_stop:
             try:
                 sink.checkpoint(step, state, identities)
