@@ -184,3 +184,59 @@ def test_cli_csvs_are_byte_identical_with_one_and_two_host_devices(weights_dir, 
     assert s1["identities"] == s2["identities"] and s1["groups"] == s2["groups"]
     # the batch pass grouped the unenrolled faces (the CSVs carry unknown-<k>), so names are compared too
     assert len(s1["groups"]) >= 1, s1["groups"]
+
+
+def test_automatic_cpu_devices_rule():
+    from jaxface.commands.track import MAX_CPU_DEVICES, choose_cpu_devices
+
+    # auto: one device per camera up to the cores (and at most MAX_CPU_DEVICES); onnxruntime: one
+    assert choose_cpu_devices(None, 4, "jax", cores=2) == 2
+    assert choose_cpu_devices(None, 1, "jax", cores=16) == 1
+    assert choose_cpu_devices(None, 3, "jax", cores=16) == 3
+    assert choose_cpu_devices(None, 40, "jax", cores=64) == MAX_CPU_DEVICES
+    assert choose_cpu_devices(None, 4, "onnxruntime", cores=2) == 1
+    assert choose_cpu_devices(3, 1, "onnxruntime", cores=2) == 3  # asked for: given
+
+
+def test_cli_cpu_devices_option_sets_the_devices_and_keeps_the_rows(weights_dir, tmp_path):
+    """Without JAX_NUM_CPU_DEVICES, `--cpu-devices 2` runs the job on two host devices (summary.json says so) and
+    gives the CSVs of `--cpu-devices 1`; a bad value is refused before anything runs."""
+    clip = require_shared("data", "videos", "fr_short_hamilton_clip.mp4")
+    cams = []
+    for c in range(2):
+        (tmp_path / f"cam{c}").mkdir()
+        cams.append(str(shutil.copyfile(clip, tmp_path / f"cam{c}" / clip.name)))
+    env = {**os.environ, "JAX_PLATFORMS": "cpu", "JAXFACE_CACHE": str(tmp_path / "c")}
+    env.pop("JAX_NUM_CPU_DEVICES", None)
+    env.pop("XLA_FLAGS", None)
+    outs = {}
+    for devices in (1, 2):
+        out_dir = tmp_path / f"out{devices}"
+        res = subprocess.run(
+            [sys.executable, "-m", "jaxface", "track", *cams, "--out", str(out_dir)]
+            + ["--max-frames", "12", "--weights", str(weights_dir), "--quiet"]
+            + ["--cpu-devices", str(devices), "--scale", "1"],
+            env=env,
+            capture_output=True,
+            text=True,
+            timeout=900,
+        )
+        assert res.returncode == 0, res.stderr[-3000:]
+        summary = json.loads((out_dir / "summary.json").read_text())
+        assert summary["run"]["devices"] == devices
+        outs[devices] = out_dir
+    csvs = sorted(p.name for p in outs[1].glob("*.csv"))
+    assert len(csvs) == 2, csvs
+    for name in csvs:
+        one, two = (outs[1] / name).read_bytes(), (outs[2] / name).read_bytes()
+        assert one == two and one.count(b"\n") > 12, name
+    bad = subprocess.run(
+        [sys.executable, "-m", "jaxface", "track", *cams, "--out", str(tmp_path / "bad")]
+        + ["--cpu-devices", "0"],
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert bad.returncode == 2 and "--cpu-devices" in bad.stderr
+    assert not (tmp_path / "bad").exists()

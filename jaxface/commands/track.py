@@ -214,8 +214,71 @@ def add_parser(sub) -> None:
         help="frames each segment also decodes before its own, where its tracks are matched with the segment "
         "before it (default: 25; must be less than --segment-frames)",
     )
+    p.add_argument(
+        "--cpu-devices",
+        type=_cpu_devices_value,
+        default=None,
+        metavar="auto|N",
+        help="host devices the camera axis of the compiled step is split over on CPU (jax.sharding; rows are the "
+        "same as on one device): auto (default) uses min(cores, cameras, 8) with --backend jax and 1 with "
+        "onnxruntime; JAX_NUM_CPU_DEVICES, when set, decides instead; Ray workers use their own CPUs",
+    )
     _add_ray_arguments(p)
     p.set_defaults(run=run)
+
+
+MAX_CPU_DEVICES = 8  # automatic host devices at most (more cameras than that share devices)
+
+
+def _cpu_devices_value(text: str) -> int | None:
+    """``--cpu-devices``: ``auto`` (None) or an integer in [1, 64]."""
+    if text.strip().lower() == "auto":
+        return None
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"expected auto or an integer in [1, 64], got {text!r}"
+        ) from None
+    if not 1 <= value <= 64:
+        raise argparse.ArgumentTypeError(f"expected auto or an integer in [1, 64], got {value}")
+    return value
+
+
+def choose_cpu_devices(requested: int | None, num_inputs: int, backend: str, cores: int) -> int:
+    """The host-device count for ``--cpu-devices`` (None: automatic, see its help)."""
+    if requested is not None:
+        return requested
+    if backend != "jax":
+        return 1  # onnxruntime runs the networks on its own threads; the JAX part is small
+    return max(1, min(cores, num_inputs, MAX_CPU_DEVICES))
+
+
+def _set_cpu_devices(args) -> int | None:
+    """Give this process the host devices ``--cpu-devices`` asks for, before JAX starts its backends; returns the
+    count set, or None when left as it is (JAX_NUM_CPU_DEVICES set, or JAX already started in this process: then an
+    explicit request that cannot be honoured is said)."""
+    import os
+
+    from jaxface.ort_backend import default_threads
+
+    if os.environ.get("JAX_NUM_CPU_DEVICES"):
+        return None
+    n = choose_cpu_devices(args.cpu_devices, len(args.inputs), args.backend, default_threads())
+    import jax
+    from jax._src import xla_bridge
+
+    if xla_bridge.backends_are_initialized():
+        have = jax.local_device_count("cpu") if jax.default_backend() == "cpu" else None
+        if args.cpu_devices is not None and have is not None and have != n:
+            print(
+                f"note: --cpu-devices {n} not applied: JAX already runs with {have} host device(s) in "
+                "this process (set JAX_NUM_CPU_DEVICES before it starts)",
+                file=sys.stderr,
+            )
+        return None
+    jax.config.update("jax_num_cpu_devices", n)
+    return n
 
 
 def _positive_float(text: str) -> float:
@@ -434,6 +497,8 @@ def run(args) -> int:
             )
             if address is not None:
                 check_address(address)
+        if not on_ray:  # a Ray worker's devices follow its own CPUs (jaxface.distributed)
+            _set_cpu_devices(args)
         pipe = FacePipeline(args.gallery, weights_dir(args), args.recognizer, args.detector, config)
     except (ValueError, WeightsError, GalleryError) as exc:
         print(f"error: {exc}", file=sys.stderr)
