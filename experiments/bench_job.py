@@ -43,9 +43,9 @@ def _shared(*parts):
     return path
 
 
-def _run(cmd, env) -> tuple[float, int, str]:
+def _run(cmd, env, cwd=None) -> tuple[float, int, str]:
     t0 = time.perf_counter()
-    out = subprocess.run(cmd, env=env, capture_output=True, text=True)
+    out = subprocess.run(cmd, env=env, capture_output=True, text=True, cwd=cwd)
     return time.perf_counter() - t0, out.returncode, out.stderr[-2000:]
 
 
@@ -57,7 +57,20 @@ def main(argv=None) -> int:
     )
     ap.add_argument("--cameras", type=int, nargs="+", default=[1, 4, 8])
     ap.add_argument("--detect-every", type=int, nargs="+", default=[1, 2])
-    ap.add_argument("--devices", type=int, nargs="+", default=[1])
+    ap.add_argument(
+        "--devices",
+        nargs="+",
+        default=["auto"],
+        help="host devices per variant: auto (the command's own --cpu-devices default, JAX_NUM_CPU_DEVICES "
+        "unset) or a count (JAX_NUM_CPU_DEVICES=N)",
+    )
+    ap.add_argument(
+        "--trees",
+        nargs="+",
+        default=None,
+        help="source trees to compare side by side (each run as `python -m jaxface` with that tree first on "
+        "sys.path; e.g. a `git worktree` of an earlier commit); default: the installed jaxface",
+    )
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--max-frames", type=int, default=None)
     ap.add_argument("--extra", default="", help="more `jaxface track` options for every variant")
@@ -90,22 +103,35 @@ def main(argv=None) -> int:
         shutil.copyfile(clip, d / clip.name)
         cams.append(str(d / clip.name))
 
+    trees = [str(Path(t).resolve()) for t in args.trees] if args.trees else [None]
     variants = [
-        (n, k, dev) for n in args.cameras for k in args.detect_every for dev in args.devices
+        (n, k, dev, tree)
+        for n in args.cameras
+        for k in args.detect_every
+        for dev in args.devices
+        for tree in trees
     ]
 
-    def command(n, k, out_dir):
-        cmd = ["jaxface", "track", *cams[:n], "--gallery", gallery, "--out", str(out_dir)]
+    def command(n, k, out_dir, tree):
+        head = ["jaxface"] if tree is None else [sys.executable, "-m", "jaxface"]
+        cmd = [*head, "track", *cams[:n], "--gallery", gallery, "--out", str(out_dir)]
         cmd += ["--force", "--quiet", "--detect-every", str(k)]
         if args.max_frames:
             cmd += ["--max-frames", str(args.max_frames)]
         return cmd + args.extra.split()
 
-    def run_variant(n, k, dev, tag):
-        out_dir = work / f"out_{n}_{k}_{dev}_{tag}"
-        wall, rc, err = _run(command(n, k, out_dir), {**env, "JAX_NUM_CPU_DEVICES": str(dev)})
+    def run_variant(n, k, dev, tree, tag):
+        out_dir = work / f"out_{n}_{k}_{dev}_{trees.index(tree)}_{tag}"
+        run_env = {k_: v for k_, v in env.items() if k_ != "JAX_NUM_CPU_DEVICES"}
+        if dev != "auto":
+            run_env["JAX_NUM_CPU_DEVICES"] = str(int(dev))
+        if tree is not None:
+            run_env["PYTHONPATH"] = tree
+        wall, rc, err = _run(command(n, k, out_dir, tree), run_env, cwd=tree)
         if rc != 0:
-            raise RuntimeError(f"cameras={n} detect_every={k} devices={dev} failed ({rc}):\n{err}")
+            raise RuntimeError(
+                f"cameras={n} detect_every={k} devices={dev} tree={tree} failed ({rc}):\n{err}"
+            )
         summary = json.loads((out_dir / "summary.json").read_text())
         csvs = {p.name: p.read_bytes() for p in sorted(out_dir.glob("*.csv"))}
         shutil.rmtree(out_dir)
@@ -113,8 +139,8 @@ def main(argv=None) -> int:
         return wall, summary, csvs, run
 
     print(f"load average {os.getloadavg()}", file=sys.stderr)
-    for n, k, dev in [] if args.no_warm else variants:  # warm the cache for every variant
-        run_variant(n, k, dev, "warm")
+    for v in [] if args.no_warm else variants:  # warm the cache for every variant
+        run_variant(*v, "warm")
     results = {v: [] for v in variants}
     first_csvs = {}
     differ = set()
@@ -123,7 +149,9 @@ def main(argv=None) -> int:
         for v in variants:
             wall, summary, csvs, _ = run_variant(*v, f"r{r}")
             results[v].append((wall, summary))
-            key = v[:2]  # cameras, detect_every: every device count must give the same CSVs
+            key = v[
+                :2
+            ]  # cameras, detect_every: every device count and tree must give the same CSVs
             first_csvs.setdefault(key, csvs)
             if csvs != first_csvs[key]:
                 differ.add(key)
@@ -132,7 +160,7 @@ def main(argv=None) -> int:
         loads.append(os.getloadavg()[0])
 
     rows = []
-    for (n, k, dev), runs in results.items():
+    for (n, k, dev, tree), runs in results.items():
         walls = [w for w, _ in runs]
         med = statistics.median(walls)
         mid = sorted(runs, key=lambda x: x[0])[len(runs) // 2][1]
@@ -145,6 +173,8 @@ def main(argv=None) -> int:
                 "cameras": n,
                 "detect_every": k,
                 "host_devices": dev,
+                "devices_used": _find(mid, "devices"),
+                "tree": tree,
                 "wall_s": walls,
                 "median_wall_s": round(med, 2),
                 "upstream_s": round(upstream, 1),
@@ -157,13 +187,14 @@ def main(argv=None) -> int:
         )
     same = {f"{n} cameras, detect every {k}": (n, k) not in differ for n, k in first_csvs}
     print(
-        "| cameras | --detect-every | host devices | median wall s | upstream s | speed-up | detect+SORT s | embed s |"
+        "| cameras | --detect-every | host devices | tree | median wall s | upstream s | speed-up | detect+SORT s | embed s |"
     )
-    print("|---|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|")
     for row in rows:
         t = row["timings_s"]
         print(
-            f"| {row['cameras']} | {row['detect_every']} | {row['host_devices']} | {row['median_wall_s']} "
+            f"| {row['cameras']} | {row['detect_every']} | {row['host_devices']} "
+            f"({row['devices_used']}) | {row['tree'] or 'installed'} | {row['median_wall_s']} "
             f"| {row['upstream_s']} | {row['speedup_vs_upstream']}x | {t.get('detect_track_s')} "
             f"| {t.get('embed_s')} |"
         )

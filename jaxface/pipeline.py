@@ -540,9 +540,16 @@ class FacePipeline:
         """Embeddings of N faces, face j taken from camera ``cams[j]``: (N, 1, D)."""
         if getattr(self, "ort", None) is not None:
             return self._embed_gathered_ort(frames_device, cams, landmarks, valid)
+        params = self.recognizer.params
+        device = self._embedding_device()
+        if device is not None:  # a device of its own: runs while the next step's detection runs
+            params, frames_device = (
+                self._recognizer_params_on(device),
+                jax.device_put(frames_device, device),
+            )
         return np.asarray(
             _embed_gathered(
-                self.recognizer.params,
+                params,
                 frames_device,
                 jnp.asarray(cams),
                 jnp.asarray(landmarks),
@@ -551,6 +558,21 @@ class FacePipeline:
                 chunk_size=self.recognizer.chunk_size,
             )
         )
+
+    def _embedding_device(self):
+        """Where the job's embeddings run: the last local device when there are several and ``embed_apart`` is on
+        (None: where the frames are). With one camera the detection uses only the first device, so the embedding
+        of a step overlaps the next step's detection (jaxface.runner dispatches that first)."""
+        if not getattr(self, "embed_apart", True):
+            return None
+        devices = jax.local_devices()
+        return devices[-1] if len(devices) > 1 else None
+
+    def _recognizer_params_on(self, device):
+        cache = self.__dict__.setdefault("_recognizer_params_by_device", {})
+        if device not in cache:
+            cache[device] = jax.device_put(self.recognizer.params, device)
+        return cache[device]
 
     def init_state(self, num_cameras: int):
         return tracking.init_state(self.sort_config, num_cameras)
