@@ -3,16 +3,22 @@ run as Ray actor tasks, the driver merges them into the outputs a single-process
 
 * The driver (this process) validates everything, builds the pipeline once for its metadata and the segments'
   fingerprints (no compilation), plans the segments (:func:`jaxface.segments.plan_segments`), skips the verified
-  ones with ``resume`` (:func:`jaxface.segments.is_done`), and hands the rest to a :class:`ray.util.ActorPool`.
+  ones with ``resume`` (:func:`jaxface.segments.is_done`), groups the rest into tasks
+  (:func:`jaxface.segment_tasks.plan_tasks`: the cameras' segments of one frame range together, whole cameras split
+  over the workers) and hands the tasks to a :class:`ray.util.ActorPool`.
 * Each worker is a Ray actor holding ``cpus_per_worker`` CPUs (and ``gpus_per_worker`` GPUs): it builds the
-  :class:`~jaxface.pipeline.FacePipeline` once, compiles its step for the first camera's size through the shared
-  persistent compilation cache (the first worker compiles, the others start once its programs are in the cache), and
-  then runs segment after segment with :func:`jaxface.segments.run_segment` into ``OUTDIR/.jaxface_segments/``.
+  :class:`~jaxface.pipeline.FacePipeline` once, compiles its step for the cameras of its first task (their batch and
+  canvas) through the shared persistent compilation cache (the first worker compiles, the others start once its
+  programs are in the cache), and then runs task after task: one run_job of the task's cameras, batched
+  (:func:`jaxface.segment_tasks.run_task`; a task of one segment: :func:`jaxface.segments.run_segment`), each
+  camera's outputs in its own segment folder under ``OUTDIR/.jaxface_segments/``.
   XLA's threads follow the CPUs it holds (environment in the actor's ``runtime_env``: one CPU turns XLA:CPU's Eigen
   thread pool off, so the worker uses one core).
-* Faults: a worker that dies (killed, out of memory) is restarted by Ray and its segment retried
-  (``max_task_retries``); a segment that still fails, or a bad segment (corrupt frames: reported by run_job, the rest
-  of the segment processed), is reported and the others go on; the run then exits 1. Ctrl-C stops the driver and the
+* Faults: a worker that dies (killed, out of memory) is restarted by Ray and its task retried
+  (``max_task_retries``; the task's segment folders are replaced); a task that still fails, or a bad segment
+  (corrupt frames: reported by run_job in that camera's segment, the rest processed), is reported and the others go
+  on; the run then exits 1. Progress and ``summary.json``'s ``run.engine.segments[]`` stay per segment (each with
+  its ``task``); ``run.engine.tasks[]`` has each task's times and Ray's overhead. Ctrl-C stops the driver and the
   workers; ``--resume`` runs only the segments without a verified ``DONE.json``.
 * The driver merges (:func:`jaxface.segments.merge_segments`: stitching, CSVs, summary.json, tracks.db, the batch
   pass, the report page). Merging and the batch pass are the serial part of the job.

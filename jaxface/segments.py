@@ -14,7 +14,9 @@ by a worker), and stitched into one run's outputs (docs/scale.md, "Time segments
   track stores are merged (each segment's recognitions of its own frames, under the merged ids: the identity
   evidence of a stitched track is that of all its parts), and OUTDIR gets the CSVs, ``summary.json`` and
   ``tracks.db`` of a single run; then the batch pass (final names, groups) and the report page run once.
-* :func:`run_segmented`: the in-process sequential driver (``jaxface track --segment-frames N --overlap K``).
+* :func:`run_segmented`: the in-process sequential driver (``jaxface track --segment-frames N --overlap K``). The
+  cameras' segments of one frame range run together, batched, as one task (:mod:`jaxface.segment_tasks`); every
+  segment keeps its own folder and ``DONE.json``.
 
 Videos are read frame-exactly without seeking: frames before a segment's start are decoded and dropped
 (``cv2.VideoCapture.grab``, no colour conversion), because container seeks land on key frames and raw streams
