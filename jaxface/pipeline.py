@@ -29,7 +29,9 @@ from jaxface.detector import DetectorConfig, FaceDetections, FaceDetector, detec
 from jaxface.recognizer import Recognizer, bucket_size
 
 UNKNOWN = "unknown"
-EMBED_BUCKETS = (1, 2, 4, 8, 16, 32, 64, 128)
+# the job's face-count buckets: the network runs only the chunks holding faces (embed_faces compute_prefix), so few
+# buckets cost little compute and save a trace + compile (or cache load) per bucket in every process
+EMBED_BUCKETS = (8, 32, 128)
 # Capacity bounds of the compiled step. NMS compares the 4 x max_faces best candidates pairwise, so its memory grows
 # with max_faces squared: XLA's temporary buffers per camera (memory_analysis of detect_track_step, max_tracks 64)
 # measured 7 MB at max_faces 32 / 256, 37 MB at 1024 and 147 MB at 2048 on 640x360 frames, 68 MB at 1024 and

@@ -50,14 +50,14 @@ def _network(params, x, config: MobileFaceNetConfig, chunk_size: int | None, cou
     if padded != n:
         x = jnp.concatenate([x, jnp.zeros((padded - n, *x.shape[1:]), x.dtype)])
     if count is not None:
-        out_shape = jax.eval_shape(apply, x[:chunk_size])
         todo = (jnp.clip(count, 0, n) + chunk_size - 1) // chunk_size
 
         def body(i, out):
             chunk = jax.lax.dynamic_slice_in_dim(x, i * chunk_size, chunk_size)
             return jax.lax.dynamic_update_slice_in_dim(out, apply(chunk), i * chunk_size, 0)
 
-        out = jnp.zeros((padded, *out_shape.shape[1:]), out_shape.dtype)
+        # the output's shape from the config: asking jax.eval_shape would trace the network once more
+        out = jnp.zeros((padded, config.embedding_size), jnp.float32)
         return jax.lax.fori_loop(0, todo, body, out)[:n]
     chunks = x.reshape(padded // chunk_size, chunk_size, *x.shape[1:])
     return jax.lax.map(apply, chunks).reshape(padded, -1)[:n]

@@ -1435,15 +1435,15 @@ def run_job(
                 else:
                     launched = launch(step, canvases, valid)
                 ahead = None
+                committed = list(states)  # (futures of) the states after this step
                 batch = gather()  # decode/assemble the next step while the device works
+                next_valid = batch[2]
+                if next_valid.any() and (max_frames is None or step + 1 < max_frames):
+                    ahead = (step + 1, launch(step + 1, batch[0], next_valid))
                 fetched = [
                     (g, frames_device, jax.device_get(t), None if d is None else jax.device_get(d))
                     for g, frames_device, t, d in launched
                 ]
-                committed = list(states)
-                next_valid = batch[2]
-                if next_valid.any() and (max_frames is None or step + 1 < max_frames):
-                    ahead = (step + 1, launch(step + 1, batch[0], next_valid))
                 pipe.timings["detect_track_s"] += time.perf_counter() - t0
                 identities.step = step
                 for g, frames_device, tracks, dets in fetched:

@@ -152,8 +152,69 @@ def _module_and_input(kind: str, cfg) -> tuple[Any, tuple[int, ...]]:
     return PFLD(cfg), (1, cfg.input_size, cfg.input_size, 3)
 
 
+def _shapes_cache_file(kind: str, cfg) -> "Path | None":
+    """Where the expected shapes of (kind, cfg) are kept between processes: a file in the active compilation cache
+    folder (jaxface.compile_cache), named by a digest of the kind, the config, the jaxface version and the model
+    code; None when no cache is active."""
+    import hashlib
+
+    from jaxface import __version__
+    from jaxface.compile_cache import active_cache_dir
+
+    folder = active_cache_dir()
+    if folder is None:
+        return None
+    h = hashlib.blake2b(digest_size=16)
+    h.update(f"{kind}\n{cfg!r}\n{__version__}\n".encode())
+    for source in sorted((Path(__file__).parent / "models").glob("*.py")):
+        h.update(source.read_bytes())
+    return Path(folder) / "param_shapes" / f"{kind}-{h.hexdigest()}.json"
+
+
+def _read_shapes(path: Path):
+    """The shapes a cache file holds, or None when it is missing or not exactly a list of [path, [ints]]."""
+    try:
+        data = json.loads(path.read_text())
+    except (OSError, ValueError):
+        return None
+    if not isinstance(data, list) or not data:
+        return None
+    out = []
+    for item in data:
+        if not (
+            isinstance(item, list)
+            and len(item) == 2
+            and isinstance(item[0], str)
+            and isinstance(item[1], list)
+            and all(isinstance(d, int) and not isinstance(d, bool) and d >= 0 for d in item[1])
+        ):
+            return None
+        out.append((item[0], tuple(item[1])))
+    return tuple(out)
+
+
 @functools.lru_cache(maxsize=64)
 def _expected_shapes_cached(kind: str, cfg) -> tuple[tuple[str, tuple[int, ...]], ...]:
+    """The parameter shapes of the model (kind, cfg), from the cache folder when a process before this one worked
+    them out (tracing the model's init takes ~1 s per network), else by ``jax.eval_shape`` and written there."""
+    cache_file = _shapes_cache_file(kind, cfg)
+    if cache_file is not None:
+        cached = _read_shapes(cache_file)
+        if cached is not None:
+            return cached
+    shapes = _trace_expected_shapes(kind, cfg)
+    if cache_file is not None:
+        try:
+            from jaxface._fs import write_text_atomically
+
+            cache_file.parent.mkdir(parents=True, exist_ok=True)
+            write_text_atomically(cache_file, json.dumps([[k, list(v)] for k, v in shapes]))
+        except OSError:
+            pass  # an unwritable cache only costs the trace next time
+    return shapes
+
+
+def _trace_expected_shapes(kind: str, cfg) -> tuple[tuple[str, tuple[int, ...]], ...]:
     import jax
     import jax.numpy as jnp
 

@@ -304,7 +304,10 @@ def test_jaxface_detect_second_run_is_served_from_the_cache(tmp_path, detector_w
     assert len(_entries(cache)) == first["writes"]
     second = _run(tmp_path, "jaxface", [*args, tmp_path / "b.json"], cache)
     assert second["status"] == 0 and second["writes"] == 0
-    assert second["hits"] == first["writes"]
+    # everything the second run runs comes from the cache; it runs less: the expected parameter shapes are read
+    # from the cache folder too (jaxface.weights), so the PRNG key of the first run's shape trace is not compiled
+    assert 0 < second["hits"] <= first["writes"]
+    assert list((cache / "param_shapes").glob("retinaface-*.json"))
     assert (tmp_path / "a.json").read_text() == (tmp_path / "b.json").read_text()
     off = _run(tmp_path, "jaxface", ["--no-cache", *args, tmp_path / "c.json"], cache)
     assert off["status"] == 0 and off["hits"] == 0 and off["writes"] == 0
