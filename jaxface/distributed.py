@@ -141,6 +141,23 @@ def worker_environment(cpus_per_worker: float, gpus_per_worker: float, cache_dir
     return env
 
 
+def worker_cpu_sets(workers: int, cpus_per_worker: float) -> list[list[int]] | None:
+    """The CPUs each worker of a local instance is pinned to: worker i gets the i-th run of ``cpus_per_worker`` of
+    this process's CPUs, so "one CPU each" is one core each (unpinned, a one-CPU worker used 1.3-1.5 cores: its
+    decoding thread and XLA's threads outside the limited pool). None (no pinning) for fractional CPUs or when the
+    workers need more CPUs than this process has."""
+    if cpus_per_worker < 1 or float(cpus_per_worker) != int(cpus_per_worker):
+        return None
+    try:
+        mine = sorted(os.sched_getaffinity(0))
+    except (AttributeError, OSError):
+        return None
+    per = int(cpus_per_worker)
+    if workers * per > len(mine):
+        return None
+    return [mine[i * per : (i + 1) * per] for i in range(workers)]
+
+
 def _rss_mb() -> float | None:
     try:
         with open("/proc/self/statm") as f:
@@ -153,10 +170,19 @@ class SegmentWorker:
     """One Ray worker: a pipeline built and compiled once, then segments one after another (made a Ray actor by
     :func:`_actor_class`; usable in-process for tests)."""
 
-    def __init__(self, pipeline_kwargs: dict, out_dir: str, fps=None, warm_hw=None):
+    def __init__(self, pipeline_kwargs: dict, out_dir: str, fps=None, warm_hw=None, cpus=None):
         import ray
 
         t0 = time.perf_counter()
+        self.cpus = None
+        if (
+            cpus
+        ):  # before JAX starts its threads, which inherit it (a restarted actor is pinned again)
+            try:
+                os.sched_setaffinity(0, set(cpus))
+                self.cpus = sorted(os.sched_getaffinity(0))
+            except (AttributeError, OSError, ValueError):
+                self.cpus = None
         threads = int(os.environ.get("JAXFACE_WORKER_THREADS", "0") or 0)
         if threads:
             import cv2
@@ -197,6 +223,7 @@ class SegmentWorker:
             "start_s": round(self.start_s, 3),
             "warm_s": round(self.warm_s, 3),
             "warm_shapes": [list(hw) for hw in self.warm_shapes],
+            "cpus": self.cpus,
             "restarted": self.restarted,
             "cache": cache_stats(),
             "rss_mb": _rss_mb(),
@@ -226,7 +253,6 @@ class SegmentWorker:
 
     def run(self, seg, fingerprint: dict | None = None) -> dict:
         """Run one segment; returns what the driver reports (the segment, run_job's report, times, memory)."""
-        from jaxface.compile_cache import cache_stats
         from jaxface.segments import run_segment
 
         self._status(seg, "running")
@@ -252,23 +278,28 @@ class SegmentWorker:
                 k: report.get(k)
                 for k in ("status", "steps", "camera_frames", "errors", "failed_cameras")
             },
-            "worker": {
-                "pid": self.pid,
-                "restarted": self.restarted,
-                "segments_run": self.segments,
-                "started": started,
-                "wall_s": round(wall, 3),
-                "cpu_s": round(cpu, 3),
-                "cores_used": round(cpu / wall, 3) if wall > 0 else None,
-                "rss_mb": _rss_mb(),
-                "cache": cache_stats(),
-            },
+            "worker": self._record(started, wall, cpu),
+        }
+
+    def _record(self, started: float, wall: float, cpu: float) -> dict:
+        """This worker after a segment or task: its process, what it ran, the task's wall / CPU time, memory, cache."""
+        from jaxface.compile_cache import cache_stats
+
+        return {
+            "pid": self.pid,
+            "restarted": self.restarted,
+            "segments_run": self.segments,
+            "started": started,
+            "wall_s": round(wall, 3),
+            "cpu_s": round(cpu, 3),
+            "cores_used": round(cpu / wall, 3) if wall > 0 else None,
+            "rss_mb": _rss_mb(),
+            "cache": cache_stats(),
         }
 
     def run_task(self, index: int, segments, fingerprints) -> dict:
         """Run one task (:mod:`jaxface.segment_tasks`: several cameras' segments of one frame range in one run_job;
         a task of one segment is :meth:`run`'s). Returns the task's times and a report per segment."""
-        from jaxface.compile_cache import cache_stats
         from jaxface.segment_tasks import run_task
         from jaxface.segments import run_segment
 
@@ -307,17 +338,7 @@ class SegmentWorker:
             "task": index,
             "segments": [asdict(s) for s in segments],
             "reports": [{k: r.get(k) for k in keys} for r in reports],
-            "worker": {
-                "pid": self.pid,
-                "restarted": self.restarted,
-                "segments_run": self.segments,
-                "started": started,
-                "wall_s": round(wall, 3),
-                "cpu_s": round(cpu, 3),
-                "cores_used": round(cpu / wall, 3) if wall > 0 else None,
-                "rss_mb": _rss_mb(),
-                "cache": cache_stats(),
-            },
+            "worker": self._record(started, wall, cpu),
         }
 
 
@@ -627,6 +648,9 @@ def run_with_ray(
                 cache_dir=cache_dir,
                 engine=engine,
                 bar=bar,
+                pin=worker_cpu_sets(min(workers, len(tasks)), cpus_per_worker)
+                if address is None
+                else None,
             )
     finally:
         bar.close()
@@ -766,6 +790,7 @@ def _run_on_actors(
     cache_dir,
     engine,
     bar,
+    pin=None,
 ) -> str:
     """Start the actors (the first one alone, so that the others find its programs in the cache), run every
     task of ``tasks`` (:class:`jaxface.segment_tasks.Task`) through an ActorPool, record results in ``engine``.
@@ -783,8 +808,12 @@ def _run_on_actors(
     config = pipeline_kwargs.get("config")
     warm = [_task_shapes(tasks[i % len(tasks)], fps, config) for i in range(workers)]
 
+    engine["cpu_sets"] = pin
+
     def start(i):
-        return actor.remote(pipeline_kwargs, str(out.absolute()), fps, warm[i])
+        return actor.remote(
+            pipeline_kwargs, str(out.absolute()), fps, warm[i], None if pin is None else pin[i]
+        )
 
     t0 = time.perf_counter()
     # a cold cache: the first worker compiles alone and the others load its programs; a cache that already holds

@@ -288,7 +288,24 @@ def test_whole_cameras_on_two_workers_equal_the_in_process_run(
     for w in engine["worker_start"]:
         assert "--xla_cpu_multi_thread_eigen=false" in w["env"]["XLA_FLAGS"]
         assert w["env"]["JAX_PLATFORMS"] == "cpu"
+    # a local instance pins each one-CPU worker to its own core
+    sets = distributed.worker_cpu_sets(2, 1)
+    assert sets is not None and engine["cpu_sets"] == sets
+    assert sorted(w["cpus"] for w in engine["worker_start"]) == sorted(sets)
     assert not (tmp_path / "out" / RAY_STATE_DIR).exists()
+
+
+def test_worker_cpu_sets():
+    import os
+
+    mine = sorted(os.sched_getaffinity(0))
+    n = len(mine)
+    assert distributed.worker_cpu_sets(1, 1) == [mine[:1]]
+    assert distributed.worker_cpu_sets(n, 1) == [[c] for c in mine]
+    assert distributed.worker_cpu_sets(n + 1, 1) is None  # more than the process has: no pinning
+    assert distributed.worker_cpu_sets(1, 0.5) is None  # fractions share cores: no pinning
+    if n >= 2:
+        assert distributed.worker_cpu_sets(1, 2) == [mine[:2]]
 
 
 @pytest.mark.slow
