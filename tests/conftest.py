@@ -84,3 +84,20 @@ def detectors(weights_dir):
         n: FaceDetector(weights_dir, n, cfg, batch_size=1)
         for n in ("retinaface", "retinaface_mnet025_retrained_zip")
     }
+
+
+def copy_frames(src, dst, n: int) -> str:
+    """The first ``n`` files of a frame folder copied into a new folder ``dst`` (a short camera); returns its path."""
+    from pathlib import Path
+
+    dst = Path(dst)
+    dst.mkdir(parents=True)
+    for f in sorted(Path(src).iterdir())[:n]:
+        shutil.copyfile(f, dst / f.name)
+    return str(dst)
+
+
+def youtube_clip(person: str):
+    """The first clip folder of ``person`` in the shared YouTube Faces sample (skips when absent)."""
+    root = require_shared("data", "youtube_faces", person)
+    return next(p for p in sorted(root.iterdir()) if p.is_dir())

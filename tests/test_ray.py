@@ -20,9 +20,11 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import require_shared
 
 ray = pytest.importorskip("ray", reason="ray is an optional extra (pip install 'jaxface[ray]')")
+
+from conftest import copy_frames as _copy_frames  # noqa: E402
+from conftest import youtube_clip as _clip  # noqa: E402
 
 from jaxface import distributed  # noqa: E402
 from jaxface.distributed import (  # noqa: E402
@@ -182,18 +184,6 @@ def test_local_instance_listens_on_loopback_only_and_has_no_dashboard(cluster):
     assert cluster.get_runtime_context().gcs_address.startswith("127.0.0.1:")
 
 
-def _copy_frames(src: Path, dst: Path, n: int) -> str:
-    dst.mkdir(parents=True)
-    for f in sorted(src.iterdir())[:n]:
-        shutil.copyfile(f, dst / f.name)
-    return str(dst)
-
-
-def _clip(person: str) -> Path:
-    root = require_shared("data", "youtube_faces", person)
-    return next(p for p in sorted(root.iterdir()) if p.is_dir())
-
-
 @pytest.fixture(scope="module")
 def cams(tmp_path_factory):
     """camA: 40 frames, camB: 24 frames (320x240 real footage)."""
@@ -328,6 +318,20 @@ def test_segments_on_two_workers_equal_the_in_process_segments_and_memory_stays_
     assert engine["overhead_per_segment_s"]["median"] < 2.0
 
 
+def _run_killing_a_worker(pipe_kwargs, pipe, cams, out: Path, camera: str):
+    """The Ray run with the worker that runs ``camera`` SIGKILLed once it has written rows; (report, killed)."""
+    killed: dict = {}
+    stop = threading.Event()
+    watcher = threading.Thread(target=_watch_and_kill, args=(out, camera, killed, stop))
+    watcher.start()
+    try:
+        report = _run(pipe_kwargs, pipe, cams, out)
+    finally:
+        stop.set()
+        watcher.join()
+    return report, killed
+
+
 def _watch_and_kill(out: Path, camera: str, killed: dict, stop: threading.Event):
     """SIGKILL the worker that runs ``camera``'s segment as soon as it has written rows of it."""
     folder = out / RAY_STATE_DIR / "workers"
@@ -356,15 +360,7 @@ def test_a_worker_killed_mid_segment_is_retried_and_the_outputs_are_the_same(
     cluster, pipe_kwargs, pipe, cams, reference, tmp_path
 ):
     out = tmp_path / "out"
-    killed: dict = {}
-    stop = threading.Event()
-    watcher = threading.Thread(target=_watch_and_kill, args=(out, "camA", killed, stop))
-    watcher.start()
-    try:
-        report = _run(pipe_kwargs, pipe, cams, out)
-    finally:
-        stop.set()
-        watcher.join()
+    report, killed = _run_killing_a_worker(pipe_kwargs, pipe, cams, out, "camA")
     assert killed, "the worker was never caught mid-segment: the test proved nothing"
     assert report["status"] == "complete" and report["errors"] == 0, report
     assert _snapshot(out) == reference["whole"]
@@ -466,15 +462,7 @@ def test_four_cameras_on_two_workers_run_as_two_batched_tasks_and_survive_a_kill
     _sequential(pipe, cams4, tmp_path / "ref", None, 0)
     reference = _snapshot(tmp_path / "ref")
     out = tmp_path / "out"
-    killed: dict = {}
-    stop = threading.Event()
-    watcher = threading.Thread(target=_watch_and_kill, args=(out, "camA", killed, stop))
-    watcher.start()
-    try:
-        report = _run(pipe_kwargs, pipe, cams4, out)
-    finally:
-        stop.set()
-        watcher.join()
+    report, killed = _run_killing_a_worker(pipe_kwargs, pipe, cams4, out, "camA")
     assert killed, "the worker was never caught mid-task: the test proved nothing"
     assert report["status"] == "complete" and report["errors"] == 0, report
     got = _snapshot(out)

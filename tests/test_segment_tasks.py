@@ -12,6 +12,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
+from conftest import copy_frames as _copy_frames
+from conftest import youtube_clip as _clip
 
 from jaxface.segment_tasks import WHOLE, plan_tasks, run_task
 from jaxface.segments import (
@@ -124,20 +126,6 @@ def test_a_bad_cap_is_refused(bad):
 
 # ---- the engines on real footage ----------------------------------------------------------------------------
 SEGMENT_FRAMES, OVERLAP = 10, 5
-
-
-def _copy_frames(src: Path, dst: Path, n: int) -> str:
-    dst.mkdir(parents=True)
-    for f in sorted(src.iterdir())[:n]:
-        shutil.copyfile(f, dst / f.name)
-    return str(dst)
-
-
-def _clip(person: str) -> Path:
-    from conftest import require_shared
-
-    root = require_shared("data", "youtube_faces", person)
-    return next(p for p in sorted(root.iterdir()) if p.is_dir())
 
 
 def _snapshot(out: Path) -> dict:
