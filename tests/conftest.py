@@ -101,3 +101,17 @@ def youtube_clip(person: str):
     """The first clip folder of ``person`` in the shared YouTube Faces sample (skips when absent)."""
     root = require_shared("data", "youtube_faces", person)
     return next(p for p in sorted(root.iterdir()) if p.is_dir())
+
+
+def job_outputs(out) -> dict:
+    """What two runs of a job into ``out`` must agree on: every CSV's bytes and summary.json's identities, groups,
+    errors and cameras (the engines' equality tests add the store tables they compare)."""
+    import json
+    from pathlib import Path
+
+    out = Path(out)
+    summary = json.loads((out / "summary.json").read_text())
+    return {
+        "csv": {p.name: p.read_bytes() for p in sorted(out.glob("*.csv"))},
+        **{k: summary.get(k) for k in ("identities", "groups", "errors", "cameras")},
+    }

@@ -24,6 +24,7 @@ import pytest
 ray = pytest.importorskip("ray", reason="ray is an optional extra (pip install 'jaxface[ray]')")
 
 from conftest import copy_frames as _copy_frames  # noqa: E402
+from conftest import job_outputs  # noqa: E402
 from conftest import youtube_clip as _clip  # noqa: E402
 
 from jaxface import distributed  # noqa: E402
@@ -219,18 +220,13 @@ def _sequential(pipe, inputs, out: Path, segment_frames, overlap):
 
 
 def _snapshot(out: Path) -> dict:
-    summary = json.loads((out / "summary.json").read_text())
     db = sqlite3.connect(out / "tracks.db")
     try:
         tracks = db.execute("SELECT * FROM tracks ORDER BY camera, track_id").fetchall()
     finally:
         db.close()
     return {
-        "csv": {p.name: p.read_bytes() for p in sorted(out.glob("*.csv"))},
-        "identities": summary.get("identities"),
-        "groups": summary.get("groups"),
-        "errors": summary.get("errors"),
-        "cameras": summary.get("cameras"),
+        **job_outputs(out),
         "tracks": tracks,
     }
 

@@ -13,6 +13,7 @@ import cv2
 import numpy as np
 import pytest
 from conftest import copy_frames as _copy_frames
+from conftest import job_outputs
 from conftest import youtube_clip as _clip
 
 from jaxface.segment_tasks import WHOLE, plan_tasks, run_task
@@ -129,7 +130,6 @@ SEGMENT_FRAMES, OVERLAP = 10, 5
 
 
 def _snapshot(out: Path) -> dict:
-    summary = json.loads((out / "summary.json").read_text())
     db = sqlite3.connect(out / "tracks.db")
     try:
         tables = {
@@ -142,11 +142,7 @@ def _snapshot(out: Path) -> dict:
     # embedding by float rounding (up to 3e-5 measured; a plain multi-camera run does the same)
     recs = tables.pop("recognitions")
     return {
-        "csv": {p.name: p.read_bytes() for p in sorted(out.glob("*.csv"))},
-        "identities": summary.get("identities"),
-        "groups": summary.get("groups"),
-        "errors": summary.get("errors"),
-        "cameras": summary.get("cameras"),
+        **job_outputs(out),
         **tables,
         "recognitions": [r[:-1] for r in recs],
         "embeddings": _Close(
