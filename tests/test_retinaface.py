@@ -15,9 +15,12 @@ from weights_convert.retinaface import convert_state_dict
 from weights_convert.torch_reader import extract_state_dict, load_checkpoint
 
 FIXTURES = RETINAFACE_FIXTURES
-# Raw-head tolerance. The float32 upstream run itself is only good to about 1e-4 on the landmark head, whose values
-# reach 12 (measured: upstream float32 vs our float64 forward, max 7.2e-5); we allow 1e-4 absolute plus 1e-5 relative.
-ATOL, RTOL = 1e-4, 1e-5
+# Raw-head tolerance. Each float32 run is only good to about 7e-5 on the landmark head, whose values reach 12:
+# measured against our float64 forward of the same weights, hamilton landms: the upstream's float32 6.5e-5, ours
+# 6.8e-5 (an AVX2 EPYC; on the AVX-512 Xeon of earlier rounds ours was closer to the upstream's). Two runs that are
+# each that accurate can differ by the sum where their roundings point apart (1.19e-4 measured on the EPYC), so we
+# allow 1.5e-4 absolute plus 1e-5 relative, and 2e-4 at most anywhere.
+ATOL, RTOL = 1.5e-4, 1e-5
 
 
 _fixture = retinaface_fixture
