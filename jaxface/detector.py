@@ -16,6 +16,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxface.exported import cached_jit
 from jaxface.models.retinaface import RetinaFace, RetinaFaceConfig, prior_boxes, valid_prior_mask
 from jaxface.ops.boxes import decode_boxes, decode_landmarks
 from jaxface.ops.conv import ConvImpl
@@ -114,7 +115,7 @@ def _postprocess_one(
     )
 
 
-@partial(jax.jit, static_argnames=("model_config", "pre_nms_topk", "max_faces", "impl"))
+@cached_jit(static_argnames=("model_config", "pre_nms_topk", "max_faces", "impl"))
 def detect_faces(
     params,
     frames_uint8,

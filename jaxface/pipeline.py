@@ -26,6 +26,7 @@ import numpy as np
 
 import tracking
 from jaxface.detector import DetectorConfig, FaceDetections, FaceDetector, detect_faces
+from jaxface.exported import cached_jit
 from jaxface.recognizer import Recognizer, bucket_size
 
 UNKNOWN = "unknown"
@@ -154,7 +155,7 @@ class StepOutputs(NamedTuple):
     tracks: tracking.TrackOutputs  # (C, T)
 
 
-@partial(jax.jit, static_argnames=("model_config", "sort_config", "pre_nms_topk", "max_faces"))
+@cached_jit(static_argnames=("model_config", "sort_config", "pre_nms_topk", "max_faces"))
 def detect_track_step(
     det_params,
     frames_uint8,
@@ -190,13 +191,12 @@ def detect_track_step(
     return sort_state, StepOutputs(det, tracks)
 
 
-@partial(jax.jit, static_argnames=("sort_config",))
+@cached_jit(static_argnames=("sort_config",))
 def predict_track_step(sort_state, *, sort_config):
     return tracking.predict_step(sort_config, sort_state)
 
 
-@partial(
-    jax.jit,
+@cached_jit(
     static_argnames=("canvas_hw", "model_config", "sort_config", "pre_nms_topk", "max_faces"),
 )
 def heads_track_step(
@@ -236,7 +236,7 @@ def heads_track_step(
     return sort_state, StepOutputs(det, tracks)
 
 
-@partial(jax.jit, static_argnames=("crop_hw",))
+@cached_jit(static_argnames=("crop_hw",))
 def _align_gathered(frames_uint8, cams, landmarks5, valid, *, crop_hw):
     """The aligned crops (N, 1, h, w, 3) float32 and their mask (N, 1) of N faces, each from its camera's frame
     (embed_faces' alignment; the onnxruntime backend embeds them)."""
@@ -248,7 +248,7 @@ def _align_gathered(frames_uint8, cams, landmarks5, valid, *, crop_hw):
     return crops, ok
 
 
-@partial(jax.jit, static_argnames=("config", "chunk_size"))
+@cached_jit(static_argnames=("config", "chunk_size"))
 def _embed_gathered(rec_params, frames_uint8, cams, landmarks5, valid, *, config, chunk_size):
     """Align and embed N faces, each from its own camera's frame (frames gathered on the device)."""
     from jaxface.recognizer import embed_faces

@@ -127,11 +127,15 @@ def embed_faces(
 @functools.cache
 def compiled_functions(config: MobileFaceNetConfig, chunk_size: int | None):
     """(embed_aligned, embed_faces, align) jitted for one config; shared by every Recognizer of that config, so a
-    second instance (or a second CLI command in one process) reuses the compiled code."""
+    second instance (or a second CLI command in one process) reuses the compiled code. The two embeddings keep
+    their traced programs between processes (jaxface.exported) while the compilation cache is on."""
+    from jaxface.exported import cached_jit
+
     crop_hw = tuple(config.input_size)
+    static = {"config": config, "chunk_size": chunk_size}
     return (
-        jax.jit(functools.partial(embed_aligned, config=config, chunk_size=chunk_size)),
-        jax.jit(functools.partial(embed_faces, config=config, chunk_size=chunk_size)),
+        cached_jit(embed_aligned, static_argnames=tuple(static)).bind(**static),
+        cached_jit(embed_faces, static_argnames=tuple(static)).bind(**static),
         jax.jit(functools.partial(align_faces, crop_hw=crop_hw, template=template_for(crop_hw))),
     )
 

@@ -37,11 +37,13 @@ _RUNNER = textwrap.dedent(
         from jaxface.cli import main
     status = main(sys.argv[2:])
     from jaxface.compile_cache import cache_stats
+    from jaxface.exported import stats
     report = {
         "status": status,
         "hits": events.get("/jax/compilation_cache/cache_hits", 0),
         "writes": events.get("/jax/compilation_cache/cache_misses", 0),
         "ours": cache_stats(),
+        "exported": stats(),
     }
     print("@@REPORT" + json.dumps(report))
     """
@@ -308,9 +310,48 @@ def test_jaxface_detect_second_run_is_served_from_the_cache(tmp_path, detector_w
     # from the cache folder too (jaxface.weights), so the PRNG key of the first run's shape trace is not compiled
     assert 0 < second["hits"] <= first["writes"]
     assert list((cache / "param_shapes").glob("retinaface-*.json"))
+    # the detector's traced program is saved by the first run and read back by the second (jaxface.exported)
+    assert first["exported"]["written"] >= 1 and first["exported"]["loaded"] == 0
+    assert second["exported"]["loaded"] >= 1 and second["exported"]["exported"] == 0
+    assert list((cache / "exported").glob("detect_faces-*.jaxexp"))
     assert (tmp_path / "a.json").read_text() == (tmp_path / "b.json").read_text()
     off = _run(tmp_path, "jaxface", ["--no-cache", *args, tmp_path / "c.json"], cache)
     assert off["status"] == 0 and off["hits"] == 0 and off["writes"] == 0
+    assert off["exported"]["loaded"] == 0 and off["exported"]["exported"] == 0
+    # the plain jit (cache off) and the saved program give the same detections
+    assert (tmp_path / "c.json").read_text() == (tmp_path / "b.json").read_text()
+
+
+@pytest.mark.slow
+def test_track_second_run_reads_the_saved_programs_and_writes_the_same_rows(tmp_path, weights_dir):
+    """The job's step and embedding programs, on two host devices (the camera axis sharded), are saved by the
+    first run and read back by the second; the rows equal those of the plain jit (cache off)."""
+    import shutil
+
+    from conftest import job_outputs, require_shared
+
+    clip = require_shared("data", "videos", "fr_short_hamilton_clip.mp4")
+    cams = [tmp_path / "camA.mp4", tmp_path / "camB.mp4"]
+    for cam in cams:
+        shutil.copyfile(clip, cam)
+    cache = tmp_path / "cache"
+
+    def track(out, *extra):
+        args = ["track", *cams, "--weights", weights_dir, "--out", tmp_path / out]
+        return _run(tmp_path, "jaxface", [*extra, *args, "--max-frames", "12", "--quiet"], cache)
+
+    first = track("a")
+    assert first["status"] == 0 and first["exported"]["written"] >= 2
+    names = {p.name.split("-")[0] for p in (cache / "exported").glob("*.jaxexp")}
+    assert {"detect_track_step", "_embed_gathered"} <= names
+    second = track("b")
+    assert second["status"] == 0 and second["exported"]["exported"] == 0
+    assert second["exported"]["loaded"] >= 2 and second["writes"] == 0
+    off = track("c", "--no-cache")
+    assert off["status"] == 0 and off["exported"]["loaded"] == off["exported"]["exported"] == 0
+    reference = job_outputs(tmp_path / "c")
+    assert reference["csv"] and job_outputs(tmp_path / "a") == reference
+    assert job_outputs(tmp_path / "b") == reference
 
 
 # ---------------------------------------------------------------------------------------------
