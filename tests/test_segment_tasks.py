@@ -414,3 +414,38 @@ def test_cameras_of_one_task_keep_their_own_automatic_scale(footage, tmp_path):
                 rows.append(db.execute(f"SELECT * FROM {table} ORDER BY 1, 2, 3").fetchall())
                 db.close()
             assert rows[0] == rows[1], (seg.camera, table)
+
+
+def test_the_command_refuses_cameras_per_task_without_segments_or_ray(tmp_path, capsys):
+    from jaxface.cli import main
+
+    out = tmp_path / "o"
+    base = ["track", str(tmp_path), "--out", str(out), "--weights", str(tmp_path / "no_weights")]
+    assert main([*base, "--cameras-per-task", "2"]) == 2
+    assert "--cameras-per-task needs --segment-frames or --ray/--workers" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as exit_info:  # argparse: not an integer >= 1
+        main([*base, "--segment-frames", "30", "--cameras-per-task", "0"])
+    assert exit_info.value.code == 2
+    assert not out.exists()
+
+
+@pytest.mark.slow
+def test_the_command_passes_cameras_per_task_to_the_plan(footage, weights_dir, tmp_path):
+    """`jaxface track --segment-frames N --cameras-per-task 1`: every task holds one camera's segment; without the
+    option the segments of one frame range share a task; the rows are the same."""
+    import subprocess
+    import sys
+
+    weights, cams = weights_dir, footage["cams"][:2]
+
+    def track(out, *extra):
+        cmd = [sys.executable, "-m", "jaxface", "track", *cams, "--weights", str(weights)]
+        cmd += ["--out", str(tmp_path / out), "--segment-frames", "20", "--overlap", "5", "--quiet"]
+        done = subprocess.run([*cmd, *extra], capture_output=True, text=True, timeout=600)
+        assert done.returncode == 0, done.stderr[-2000:]
+        summary = json.loads((tmp_path / out / "summary.json").read_text())
+        return summary["run"]["tasks"]
+
+    assert all(len(t) == 1 for t in track("one", "--cameras-per-task", "1"))
+    assert max(len(t) for t in track("all")) == 2
+    assert job_outputs(tmp_path / "one")["csv"] == job_outputs(tmp_path / "all")["csv"]

@@ -215,6 +215,15 @@ def add_parser(sub) -> None:
         "before it (default: 25; must be less than --segment-frames)",
     )
     p.add_argument(
+        "--cameras-per-task",
+        type=_int_at_least(1),
+        default=None,
+        metavar="M",
+        help="with --segment-frames or --ray/--workers: at most M cameras' segments of one frame range run "
+        "together in one task, batched through one compiled step (default: all of them, or whole cameras "
+        "split evenly over the workers; 1: one camera per task; docs/scale.md)",
+    )
+    p.add_argument(
         "--cpu-devices",
         type=_cpu_devices_value,
         default=None,
@@ -368,6 +377,7 @@ def _run_ray(args, pipe, config) -> int:
             address=address,
             segment_frames=getattr(args, "segment_frames", None),
             overlap=getattr(args, "overlap", None),
+            cameras_per_task=getattr(args, "cameras_per_task", None),
             resume=args.resume,
             force=args.force,
             fps=args.fps,
@@ -421,6 +431,7 @@ def _run_segmented(args, pipe) -> int:
             fps=args.fps,
             segment_frames=args.segment_frames,
             overlap=DEFAULT_OVERLAP if args.overlap is None else args.overlap,
+            cameras_per_task=args.cameras_per_task,
             resume=args.resume,
             force=args.force,
             online=args.online,
@@ -452,6 +463,14 @@ def run(args) -> int:
         print("error: --resume and --force exclude each other", file=sys.stderr)
         return 2
     # segment options are refused before any model loads
+    uses_ray = args.ray is not None or args.workers is not None
+    if args.cameras_per_task is not None and args.segment_frames is None and not uses_ray:
+        print(
+            "error: --cameras-per-task needs --segment-frames or --ray/--workers (a plain run batches all "
+            "cameras in one step)",
+            file=sys.stderr,
+        )
+        return 2
     if args.segment_frames is not None or args.overlap is not None:
         from jaxface.segments import DEFAULT_OVERLAP
 
