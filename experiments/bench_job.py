@@ -71,6 +71,13 @@ def main(argv=None) -> int:
         help="source trees to compare side by side (each run as `python -m jaxface` with that tree first on "
         "sys.path; e.g. a `git worktree` of an earlier commit); default: the installed jaxface",
     )
+    ap.add_argument(
+        "--backends",
+        nargs="+",
+        default=[None],
+        help="network backends per variant (`--backend` of the command: jax, onnxruntime); default: the "
+        "command's own default",
+    )
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--max-frames", type=int, default=None)
     ap.add_argument("--extra", default="", help="more `jaxface track` options for every variant")
@@ -105,32 +112,36 @@ def main(argv=None) -> int:
 
     trees = [str(Path(t).resolve()) for t in args.trees] if args.trees else [None]
     variants = [
-        (n, k, dev, tree)
+        (n, k, dev, tree, backend)
         for n in args.cameras
         for k in args.detect_every
         for dev in args.devices
         for tree in trees
+        for backend in args.backends
     ]
 
-    def command(n, k, out_dir, tree):
+    def command(n, k, out_dir, tree, backend):
         head = ["jaxface"] if tree is None else [sys.executable, "-m", "jaxface"]
         cmd = [*head, "track", *cams[:n], "--gallery", gallery, "--out", str(out_dir)]
         cmd += ["--force", "--quiet", "--detect-every", str(k)]
         if args.max_frames:
             cmd += ["--max-frames", str(args.max_frames)]
+        if backend:
+            cmd += ["--backend", backend]
         return cmd + args.extra.split()
 
-    def run_variant(n, k, dev, tree, tag):
-        out_dir = work / f"out_{n}_{k}_{dev}_{trees.index(tree)}_{tag}"
+    def run_variant(n, k, dev, tree, backend, tag):
+        out_dir = work / f"out_{n}_{k}_{dev}_{trees.index(tree)}_{backend}_{tag}"
         run_env = {k_: v for k_, v in env.items() if k_ != "JAX_NUM_CPU_DEVICES"}
         if dev != "auto":
             run_env["JAX_NUM_CPU_DEVICES"] = str(int(dev))
         if tree is not None:
             run_env["PYTHONPATH"] = tree
-        wall, rc, err = _run(command(n, k, out_dir, tree), run_env, cwd=tree)
+        wall, rc, err = _run(command(n, k, out_dir, tree, backend), run_env, cwd=tree)
         if rc != 0:
             raise RuntimeError(
-                f"cameras={n} detect_every={k} devices={dev} tree={tree} failed ({rc}):\n{err}"
+                f"cameras={n} detect_every={k} devices={dev} tree={tree} backend={backend} "
+                f"failed ({rc}):\n{err}"
             )
         summary = json.loads((out_dir / "summary.json").read_text())
         csvs = {p.name: p.read_bytes() for p in sorted(out_dir.glob("*.csv"))}
@@ -149,9 +160,8 @@ def main(argv=None) -> int:
         for v in variants:
             wall, summary, csvs, _ = run_variant(*v, f"r{r}")
             results[v].append((wall, summary))
-            key = v[
-                :2
-            ]  # cameras, detect_every: every device count and tree must give the same CSVs
+            # cameras, detect_every, backend: every device count and tree must give the same CSVs
+            key = (v[0], v[1], v[4])
             first_csvs.setdefault(key, csvs)
             if csvs != first_csvs[key]:
                 differ.add(key)
@@ -160,7 +170,7 @@ def main(argv=None) -> int:
         loads.append(os.getloadavg()[0])
 
     rows = []
-    for (n, k, dev, tree), runs in results.items():
+    for (n, k, dev, tree, backend), runs in results.items():
         walls = [w for w, _ in runs]
         med = statistics.median(walls)
         mid = sorted(runs, key=lambda x: x[0])[len(runs) // 2][1]
@@ -175,6 +185,7 @@ def main(argv=None) -> int:
                 "host_devices": dev,
                 "devices_used": _find(mid, "devices"),
                 "tree": tree,
+                "backend": backend or _find(mid, "backend"),
                 "wall_s": walls,
                 "median_wall_s": round(med, 2),
                 "upstream_s": round(upstream, 1),
@@ -185,16 +196,20 @@ def main(argv=None) -> int:
                 "camera_frames": _find(mid, "camera_frames"),
             }
         )
-    same = {f"{n} cameras, detect every {k}": (n, k) not in differ for n, k in first_csvs}
+    same = {
+        f"{n} cameras, detect every {k}, backend {b or 'default'}": (n, k, b) not in differ
+        for n, k, b in first_csvs
+    }
     print(
-        "| cameras | --detect-every | host devices | tree | median wall s | upstream s | speed-up | detect+SORT s | embed s |"
+        "| cameras | --detect-every | host devices | backend | tree | median wall s | upstream s | speed-up "
+        "| detect+SORT s | embed s |"
     )
-    print("|---|---|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|---|")
     for row in rows:
         t = row["timings_s"]
         print(
             f"| {row['cameras']} | {row['detect_every']} | {row['host_devices']} "
-            f"({row['devices_used']}) | {row['tree'] or 'installed'} | {row['median_wall_s']} "
+            f"({row['devices_used']}) | {row['backend']} | {row['tree'] or 'installed'} | {row['median_wall_s']} "
             f"| {row['upstream_s']} | {row['speedup_vs_upstream']}x | {t.get('detect_track_s')} "
             f"| {t.get('embed_s')} |"
         )
