@@ -138,6 +138,25 @@ def _register_named(names) -> None:
         _register(obj)
 
 
+def _quick(leaf):
+    """What tells one argument leaf's program apart within this process: shape, dtype, weak type and sharding of an
+    array; the type alone of a Python scalar (jit traces it as a weakly typed value)."""
+    shape = getattr(leaf, "shape", None)
+    if shape is None:
+        return (type(leaf),)
+    return (shape, leaf.dtype, getattr(leaf, "weak_type", False), getattr(leaf, "sharding", None))
+
+
+def _device_of(leaves):
+    """The device of a one-device call: that of the first array argument (committed or not), else the default."""
+    for leaf in leaves:
+        sharding = getattr(leaf, "sharding", None)
+        if sharding is not None:
+            devices = sharding.device_set
+            return next(iter(devices)) if len(devices) == 1 else None
+    return jax.devices()[0]
+
+
 def _spec(leaf):
     """(ShapeDtypeStruct for jax.export, hashable description) of one argument leaf."""
     aval = jax.typeof(leaf)
@@ -188,7 +207,8 @@ class CachedJit:
         self._fun = fun
         self._static = tuple(static_argnames)
         self._jitted = jax.jit(fun, static_argnames=self._static)
-        self._calls: dict = {}
+        self._calls: dict = {}  # quick key -> callable
+        self._by_file: dict = {}  # saved program's file -> callable
         self._plain_used = False
         functools.update_wrapper(self, fun)
 
@@ -198,7 +218,7 @@ class CachedJit:
     def _cache_size(self) -> int:
         """Programs this function holds in this process: the saved ones in use, plus the plain jit's when it ran
         (jax.jit's count covers every jit of the same Python function)."""
-        saved = sum(c is not self._jitted for c in self._calls.values())
+        saved = sum(c is not self._jitted for c in self._by_file.values())
         return saved + (self._jitted._cache_size() if self._plain_used else 0)
 
     def bind(self, **static) -> BoundCachedJit:
@@ -211,19 +231,27 @@ class CachedJit:
         folder = active_cache_dir()
         if folder is None or set(kwargs) - set(self._static):
             return self._plain(*args, **kwargs)
-        static = tuple(sorted(kwargs.items()))
+        leaves, treedef = jax.tree.flatten(args)
+        if any(isinstance(leaf, jax.core.Tracer) for leaf in leaves):
+            return self._plain(*args, **kwargs)  # called inside another trace: inlined there
         try:
-            leaves, treedef = jax.tree.flatten(args)
-            specs = [_spec(leaf) for leaf in leaves]
-            key = (static, treedef, tuple(d for _, d in specs))
-            hash(key)
+            # what this process has seen already is found by a cheap key (the sharding object itself)
+            quick = (tuple(sorted(kwargs.items())), treedef, tuple(map(_quick, leaves)))
+            call = self._calls.get(quick)
         except TypeError:
             _count("fallbacks")
             return self._plain(*args, **kwargs)
-        call = self._calls.get(key)
         if call is None:
-            call = self._program(Path(folder), kwargs, treedef, specs)
-            self._calls[key] = call
+            try:
+                specs = [_spec(leaf) for leaf in leaves]
+            except TypeError:
+                specs = None
+            if specs is None:
+                _count("fallbacks")
+                call = self._jitted
+            else:
+                call = self._program(Path(folder), kwargs, treedef, specs, _device_of(leaves))
+            self._calls[quick] = call
         return self._plain(*args, **kwargs) if call is self._jitted else call(*args)
 
     def _plain(self, *args, **kwargs):
@@ -244,20 +272,31 @@ class CachedJit:
             h.update(b"\0")
         return folder / _SUBDIR / f"{self._fun.__name__}-{h.hexdigest()}{_SUFFIX}"
 
-    def _program(self, folder: Path, kwargs, treedef, specs):
-        """The callable for one key: the saved program, else a new export (saved), else the plain jit."""
+    def _program(self, folder: Path, kwargs, treedef, specs, device):
+        """The callable for one key: the saved program, else a new export (saved), else the plain jit.
+
+        A one-device program is pinned to the device its arguments are on (``device``): the exported call is
+        lowered with the arguments' shardings, so arguments that are committed on one call and not on another
+        would otherwise compile it twice."""
         try:
             path = self._file(folder, kwargs, treedef, specs)
         except Exception:  # no key, no file: the plain jit
             _count("fallbacks")
             return self._jitted
+        if (path, device) in self._by_file:  # another quick key of the same program: one jit
+            return self._by_file[(path, device)]
         exported = self._load(path)
         if exported is None:
             exported = self._export(path, kwargs, treedef, specs)
         if exported is None:
             _count("fallbacks")
-            return self._jitted
-        return jax.jit(exported.call)
+            call = self._jitted
+        elif exported.nr_devices == 1 and device is not None:
+            call = jax.jit(exported.call, in_shardings=jax.sharding.SingleDeviceSharding(device))
+        else:
+            call = jax.jit(exported.call)
+        self._by_file[(path, device)] = call
+        return call
 
     def _load(self, path: Path):
         try:
