@@ -244,9 +244,7 @@ class CachedJit:
         if call is None:
             try:
                 specs = [_spec(leaf) for leaf in leaves]
-            except TypeError:
-                specs = None
-            if specs is None:
+            except TypeError:  # an argument jax.export cannot describe: the plain jit
                 _count("fallbacks")
                 call = self._jitted
             else:
