@@ -112,6 +112,22 @@ def _digest(payload: bytes) -> bytes:
     return hashlib.blake2b(payload, digest_size=_DIGEST_SIZE).digest()
 
 
+def seal(payload: bytes, magic: bytes = _MAGIC) -> bytes:
+    """A checksummed entry: ``magic``, the 16-byte BLAKE2b digest of the payload, the payload (the layout of this
+    cache's entries and of jaxface.exported's files)."""
+    return magic + _digest(payload) + payload
+
+
+def unseal(data: bytes, magic: bytes = _MAGIC) -> "tuple[bytes | None, str | None]":
+    """(payload, None) of an intact :func:`seal` entry, else (None, what is wrong with it)."""
+    head = len(magic) + _DIGEST_SIZE
+    if not data.startswith(magic):
+        return None, f"no {magic[:-1].decode()} header in its {len(data)} bytes"
+    if len(data) <= head or data[len(magic) : head] != _digest(data[head:]):
+        return None, f"checksum mismatch over its {len(data)} bytes (truncated or altered)"
+    return data[head:], None
+
+
 def _make_cache_class():
     from jax._src.compilation_cache_interface import CacheInterface
 
@@ -136,13 +152,7 @@ def _make_cache_class():
                     "compiling instead",
                 )
                 return None
-            head = len(_MAGIC) + _DIGEST_SIZE
-            payload = data[head:]
-            problem = None
-            if not data.startswith(_MAGIC):
-                problem = f"no {_MAGIC[:-1].decode()} header in its {len(data)} bytes"
-            elif len(data) <= head or data[len(_MAGIC) : head] != _digest(payload):
-                problem = f"checksum mismatch over its {len(data)} bytes (truncated or altered)"
+            payload, problem = unseal(data)
             if problem is not None:
                 _count("damaged")
                 _warn_once(
@@ -161,9 +171,7 @@ def _make_cache_class():
                 handle, temporary = tempfile.mkstemp(dir=self._path, prefix=".tmp-")
                 os.chmod(temporary, 0o644)  # mkstemp makes 0600; an ordinary cache file instead
                 with os.fdopen(handle, "wb") as out:
-                    out.write(_MAGIC)
-                    out.write(_digest(value))
-                    out.write(value)
+                    out.write(seal(value))
                 os.replace(temporary, file)
                 temporary = None
                 _count("writes")

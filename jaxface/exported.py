@@ -36,7 +36,6 @@ import jax
 
 _SUBDIR = "exported"
 _MAGIC = b"JAXFACE-EXPORT-1\n"
-_DIGEST_SIZE = 16
 _SUFFIX = ".jaxexp"
 
 _lock = threading.Lock()
@@ -177,18 +176,20 @@ def _spec(leaf):
 
 
 def _pack(header: dict, blob: bytes) -> bytes:
+    """A file's bytes: a checksummed entry (jaxface.compile_cache.seal) of the header's length, the header (JSON)
+    and the serialized program."""
+    from jaxface.compile_cache import seal
+
     head = json.dumps(header, sort_keys=True).encode()
-    payload = struct.pack("<I", len(head)) + head + blob
-    return _MAGIC + hashlib.blake2b(payload, digest_size=_DIGEST_SIZE).digest() + payload
+    return seal(struct.pack("<I", len(head)) + head + blob, _MAGIC)
 
 
 def _unpack(data: bytes) -> tuple[dict, bytes] | None:
     """(header, serialized program) of a file's bytes, or None when they are not an intact file of ours."""
-    if not data.startswith(_MAGIC):
-        return None
-    digest = data[len(_MAGIC) : len(_MAGIC) + _DIGEST_SIZE]
-    payload = data[len(_MAGIC) + _DIGEST_SIZE :]
-    if len(payload) < 4 or hashlib.blake2b(payload, digest_size=_DIGEST_SIZE).digest() != digest:
+    from jaxface.compile_cache import unseal
+
+    payload, _ = unseal(data, _MAGIC)
+    if payload is None or len(payload) < 4:
         return None
     (n,) = struct.unpack("<I", payload[:4])
     try:
