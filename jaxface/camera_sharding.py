@@ -84,20 +84,37 @@ class CameraSharding:
             self._params = {id(params): hit}
         return hit[1]
 
-    def frames(self, frames, sizes, camera_valid):
-        """Frames (C, H, W, 3), sizes (C, 2), mask (C,) padded and split over the mesh."""
+    def put_frames(self, frames):
+        """Frames (C, H, W, 3) padded and split over the mesh: each device holds its own cameras' frames."""
         frames = np.asarray(frames)
-        sizes = np.asarray(sizes, np.int32)
-        camera_valid = np.asarray(camera_valid, bool)
         if self.pad:
             frames = np.concatenate([frames, np.zeros((self.pad, *frames.shape[1:]), frames.dtype)])
-            sizes = np.concatenate([sizes, np.ones((self.pad, 2), np.int32)])
-            camera_valid = np.concatenate([camera_valid, np.zeros((self.pad,), bool)])
+        return jax.device_put(frames, self.split)
+
+    def placed(self, frames) -> bool:
+        """Whether ``frames`` already are what :meth:`put_frames` gives (padded and split over this mesh)."""
         return (
-            jax.device_put(frames, self.split),
-            jax.device_put(sizes, self.split),
-            jax.device_put(camera_valid, self.split),
+            isinstance(frames, jax.Array)
+            and frames.shape[0] == self.padded
+            and frames.sharding == self.split
         )
+
+    def frames(self, frames, sizes, camera_valid):
+        """Frames (C, H, W, 3) (or frames already placed by :meth:`put_frames`), sizes (C, 2), mask (C,) padded
+        and split over the mesh."""
+        if not self.placed(frames):
+            frames = self.put_frames(frames)
+        sizes = np.asarray(sizes, np.int32)
+        if self.pad:
+            sizes = np.concatenate([sizes, np.ones((self.pad, 2), np.int32)])
+        return frames, jax.device_put(sizes, self.split), self.camera_mask(camera_valid)
+
+    def camera_mask(self, camera_valid):
+        """The camera mask (C,) padded with invalid cameras and split over the mesh."""
+        camera_valid = np.asarray(camera_valid, bool)
+        if self.pad:
+            camera_valid = np.concatenate([camera_valid, np.zeros((self.pad,), bool)])
+        return jax.device_put(camera_valid, self.split)
 
     def state_in(self, state, empty_state):
         """The tracker state of the padded cameras on the mesh. ``empty_state(n)`` makes n fresh camera states

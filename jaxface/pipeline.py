@@ -187,13 +187,16 @@ def detect_track_step(
         max_faces=max_faces,
     )
     det = det._replace(valid=det.valid & camera_valid[:, None])
-    sort_state, tracks = tracking.step(sort_config, sort_state, det.boxes, det.scores, det.valid)
-    return sort_state, StepOutputs(det, tracks)
+    stepped, tracks = tracking.step(sort_config, sort_state, det.boxes, det.scores, det.valid)
+    # a camera without a frame keeps its tracker as if it ran alone (the step is skipped there)
+    return tracking.hold_streams(stepped, sort_state, camera_valid), StepOutputs(det, tracks)
 
 
 @cached_jit(static_argnames=("sort_config",))
-def predict_track_step(sort_state, *, sort_config):
-    return tracking.predict_step(sort_config, sort_state)
+def predict_track_step(sort_state, camera_valid, *, sort_config):
+    """Kalman prediction of every camera with a frame (``detect_every > 1``); the others keep their state."""
+    stepped, tracks = tracking.predict_step(sort_config, sort_state)
+    return tracking.hold_streams(stepped, sort_state, camera_valid), tracks
 
 
 @cached_jit(
@@ -232,8 +235,9 @@ def heads_track_step(
         max_faces=max_faces,
     )
     det = det._replace(valid=det.valid & camera_valid[:, None])
-    sort_state, tracks = tracking.step(sort_config, sort_state, det.boxes, det.scores, det.valid)
-    return sort_state, StepOutputs(det, tracks)
+    stepped, tracks = tracking.step(sort_config, sort_state, det.boxes, det.scores, det.valid)
+    # a camera without a frame keeps its tracker as if it ran alone (the step is skipped there)
+    return tracking.hold_streams(stepped, sort_state, camera_valid), StepOutputs(det, tracks)
 
 
 @cached_jit(static_argnames=("crop_hw",))
@@ -467,7 +471,8 @@ class FacePipeline:
         dc = self.detector.config
         params = self.detector.params
         # several local devices (JAX_NUM_CPU_DEVICES=2): the camera axis split over a mesh (jaxface.camera_sharding)
-        shard = self._camera_sharding(int(frames.shape[0]))
+        # the real camera count: frames placed by frames_to_device may carry the mesh's padding cameras
+        shard = self._camera_sharding(int(sizes.shape[0]))
         if shard is not None:
             params = shard.params(params)
             frames, sizes, cam_valid = shard.frames(frames, sizes, cam_valid)
@@ -488,6 +493,15 @@ class FacePipeline:
         if shard is not None:
             state, out = shard.state_out(state), shard.outputs(out)
         return state, out
+
+    def frames_to_device(self, frames):
+        """A step's frames (C, H, W, 3) where its compiled step runs, in one host-to-device copy: split over the
+        camera mesh when there is one (with the mesh's padding cameras after the real ones, see
+        jaxface.camera_sharding), else on the default device."""
+        shard = (
+            None if getattr(self, "ort", None) is not None else self._camera_sharding(len(frames))
+        )
+        return jnp.asarray(frames) if shard is None else shard.put_frames(frames)
 
     def _camera_sharding(self, num_cameras: int):
         """The job's camera mesh for this camera count (None: one device, or ``shard_cameras`` off)."""
@@ -579,13 +593,16 @@ class FacePipeline:
     def init_state(self, num_cameras: int):
         return tracking.init_state(self.sort_config, num_cameras)
 
-    def _predict_track(self, state):
-        """Kalman prediction only (the steps without detection, ``detect_every > 1``)."""
+    def _predict_track(self, state, cam_valid):
+        """Kalman prediction only (the steps without detection, ``detect_every > 1``) of the cameras with a frame
+        (``cam_valid`` (C,) bool)."""
         shard = self._camera_sharding(int(state.next_id.shape[0]))
         if shard is None:
-            return predict_track_step(state, sort_config=self.sort_config)
+            return predict_track_step(state, jnp.asarray(cam_valid), sort_config=self.sort_config)
         state = shard.state_in(state, partial(tracking.init_state, self.sort_config))
-        state, tracks = predict_track_step(state, sort_config=self.sort_config)
+        state, tracks = predict_track_step(
+            state, shard.camera_mask(cam_valid), sort_config=self.sort_config
+        )
         return shard.state_out(state), shard.outputs(tracks)
 
     # ---- one step on the host ------------------------------------------------------------------------------------
@@ -676,6 +693,7 @@ class FacePipeline:
                     True,
                 )
         params, config = self.idnet
+        frames_device = frames_device[:num_cams]  # without the camera mesh's padding, if any
         t0 = time.perf_counter()
         app = np.asarray(
             idnet_embed(
@@ -724,7 +742,10 @@ class FacePipeline:
                     )
                     rows.append(TrackRow(int(frame_numbers[c]), tid, box, score, name, sim, lmk))
             out.append(rows)
-            identities.forget_dead(c, {int(i) for i in tracks.ids[c][tracks.alive[c]]})
+            if camera_valid[
+                c
+            ]:  # a camera without a frame kept its tracker: none of its tracks ended
+                identities.forget_dead(c, {int(i) for i in tracks.ids[c][tracks.alive[c]]})
         # the track store's hook (jaxface.trackstore.StoreSink.add_tentative)
         hook = getattr(self, "on_tentative", None)
         if hook is not None and detections is not None:

@@ -1400,14 +1400,14 @@ def run_job(
                     group_valid = valid[cams]
                     if not group_valid.any():
                         continue  # a group whose cameras all ended or all lost this frame costs nothing
-                    frames_device = jnp.asarray(canvas)
+                    frames_device = pipe.frames_to_device(canvas)
                     if at_step % cfg.detect_every == 0:
                         states[g], o = pipe._detect_track(
                             frames_device, jnp.asarray(sizes), jnp.asarray(group_valid), states[g]
                         )
                         out.append((g, frames_device, o.tracks, o.detections))
                     else:
-                        states[g], tracks_dev = pipe._predict_track(states[g])
+                        states[g], tracks_dev = pipe._predict_track(states[g], group_valid)
                         out.append((g, frames_device, tracks_dev, None))
                 return out
 

@@ -295,6 +295,29 @@ def test_one_cameras_bad_frames_do_not_stop_the_others(
     assert kinds
 
 
+@pytest.mark.parametrize("detect_every", [1, 2])
+def test_a_camera_with_missing_frames_gets_the_rows_it_gets_alone(
+    gallery_path, weights_dir, cams, tmp_path, detect_every
+):
+    """A camera whose frames go missing now and then (unreadable, another size: skipped) is tracked as when it runs
+    alone, where such a step does not exist for it: its tracker waits for its next frame while the companion in
+    its batch is stepped (tracking.hold_streams). So its CSV is byte-identical with and without the companion, on
+    detection steps and on Kalman-only ones (--detect-every 2)."""
+    odd = tmp_path / "odd"
+    _odd_camera(Path(cams[0]), odd)
+    csvs = {}
+    for label, inputs in (("alone", [str(odd)]), ("pair", [str(odd), cams[1]])):
+        out = tmp_path / label
+        extra = ("--detect-every", str(detect_every), "--scale", "1")
+        assert (
+            main(_cli(inputs, gallery_path, weights_dir, out, *extra)) == 1
+        )  # bad frames reported
+        csvs[label] = (out / "odd.csv").read_bytes()
+    frames = {int(r[0]) for r in csv.reader(io.StringIO(csvs["alone"].decode()))}
+    assert len(frames) > 5 and not frames & {4, 8, 9, 10}
+    assert csvs["pair"] == csvs["alone"]
+
+
 @pytest.mark.parametrize("scale", [None, 0.5])
 def test_reader_skips_a_frame_of_another_size_even_when_resizing(cams, tmp_path, scale):
     odd = tmp_path / "odd"

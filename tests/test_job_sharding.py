@@ -70,7 +70,7 @@ STEP_SCRIPT = textwrap.dedent(
                 valid = np.ones(cams, bool)
                 valid[t % cams] = t != 5  # a camera without a frame now and then
                 if t % 3 == 2:  # a Kalman-only step (--detect-every)
-                    state, tracks = pipe._predict_track(state)
+                    state, tracks = pipe._predict_track(state, valid)
                     res = (tracks,)
                 else:
                     state, res = pipe._detect_track(canvas, sizes, valid, state)

@@ -323,21 +323,11 @@ def test_a_corrupt_frame_in_one_camera_of_a_task_is_reported_with_the_rest_merge
     # the other cameras of the task are untouched
     for cam in ("camA.csv", "camC.csv"):
         assert got["csv"][cam] == want["csv"][cam] == one_per_segment["seg"]["csv"][cam]
-    # camB: the same rows (frames, ids, names), none on the bad frame, rows after it. Its Kalman boxes after the
-    # bad frame move by under a pixel: run_job steps a camera without a frame with no detections when other
-    # cameras of its batch have one, and skips the step when it runs alone (docs/scale.md, "Tasks")
-    rows = [
-        [line.split(",") for line in snap["csv"]["camB.csv"].decode().splitlines()]
-        for snap in (got, want)
-    ]
-    assert [(r[0], r[1], r[10]) for r in rows[0]] == [(r[0], r[1], r[10]) for r in rows[1]]
-    frames = [int(r[0]) for r in rows[0]]
+    # camB: the rows it gets in a segment of its own, byte for byte, none on the bad frame, rows after it (its
+    # tracker waits for its next frame while the task's other cameras are stepped: tracking.hold_streams)
+    assert got["csv"]["camB.csv"] == want["csv"]["camB.csv"]
+    frames = [int(line.split(",")[0]) for line in got["csv"]["camB.csv"].decode().splitlines()]
     assert 13 not in frames and max(frames) == 40
-    for a, b in zip(*rows):
-        if int(a[0]) < 13:
-            assert a == b
-        else:
-            assert max(abs(float(x) - float(y)) for x, y in zip(a[2:6], b[2:6])) < 2.0, (a, b)
     # whole cameras in one task are the plain job, bad frame included: byte-identical CSVs
     from jaxface.runner import run_to_directory
 

@@ -145,6 +145,35 @@ def test_streams_are_independent():
         np.testing.assert_array_equal(getattr(alone, field)[:, 0], getattr(together, field)[:, 0])
 
 
+def test_a_stream_without_a_frame_is_held_as_if_tracked_alone():
+    """Stream 0 misses frames 4-5 (no frame at all, not just no detections) while stream 1 is stepped: with
+    hold_streams its state and outputs after its next frames equal a run of stream 0 alone on the frames it had,
+    and differ from stepping it with no detections (which ages its track)."""
+    frames = [[moving_box(f)] for f in range(NUM_FRAMES)]
+    boxes, scores, valid = make_batch([frames, frames])
+    missing = {3, 4}
+    state = held = tracking.init_state(CONFIG, NUM_STREAMS)
+    for f in range(NUM_FRAMES):
+        has_frame = np.array([f not in missing, True])
+        stepped, _ = tracking.step(CONFIG, held, boxes[f], scores[f], valid[f] & has_frame[:, None])
+        held = tracking.hold_streams(stepped, held, has_frame)
+        state, _ = tracking.step(CONFIG, state, boxes[f], scores[f], valid[f] & has_frame[:, None])
+    alone = tracking.init_state(CONFIG, 1)
+    for f in (f for f in range(NUM_FRAMES) if f not in missing):
+        alone, _ = tracking.step(CONFIG, alone, boxes[f, :1], scores[f, :1], valid[f, :1])
+    for field in tracking.SortState._fields:
+        np.testing.assert_array_equal(
+            getattr(held, field)[:1], getattr(alone, field), err_msg=field
+        )
+    # stream 1 had every frame: holding never touched it
+    for field in tracking.SortState._fields:
+        np.testing.assert_array_equal(
+            getattr(held, field)[1], getattr(state, field)[1], err_msg=field
+        )
+    # stepped without detections, stream 0 lost its track on the missed frames (max_age 1) and got a new id
+    assert int(state.next_id[0]) > int(alone.next_id[0])
+
+
 def test_run_sequence_equals_repeated_steps_and_no_retracing():
     streams = [
         [[moving_box(f), moving_box(f, x0=300.0)] for f in range(NUM_FRAMES)],

@@ -9,6 +9,8 @@ Public API::
     state, out = tracking.step(config, state, boxes_xyxy, scores, valid)
     # a frame where the detector was skipped:
     state, out = tracking.predict_step(config, state)
+    # streams without a frame this step keep their state (mask (S,) bool: the streams that had one):
+    state = tracking.hold_streams(state, previous_state, mask)
     # F frames at once, inputs (F, S, D, ...), one lax.scan:
     outs = tracking.run_sequence(config, boxes_xyxy, scores, valid)
 
@@ -21,6 +23,7 @@ _SORT_NAMES = (
     "SortConfig",
     "SortState",
     "TrackOutputs",
+    "hold_streams",
     "init_state",
     "predict_step",
     "run_sequence",

@@ -431,6 +431,21 @@ def predict_step(config: SortConfig, state: SortState) -> tuple[SortState, Track
     return jax.vmap(functools.partial(_predict_one, config))(state)
 
 
+def hold_streams(stepped: SortState, previous: SortState, stream_mask: jnp.ndarray) -> SortState:
+    """``stepped`` for the streams of ``stream_mask`` (S,) and ``previous`` for the others (pure, jittable).
+
+    For a batch of streams that do not all have a frame at this step: a stream without one keeps its state, as
+    when it is tracked alone and the frame is simply not there (the reference is called on the frames that
+    exist), so its tracks neither age nor move while its companions are stepped.
+    """
+    mask = jnp.asarray(stream_mask, bool)
+
+    def pick(new, old):
+        return jnp.where(mask.reshape(mask.shape + (1,) * (new.ndim - 1)), new, old)
+
+    return jax.tree.map(pick, stepped, previous)
+
+
 def _run(config, state, boxes_xyxy, scores, valid):
     def body(carry, frame):
         return _step_batch(config, carry, *frame)
