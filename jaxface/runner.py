@@ -1168,25 +1168,6 @@ class _GroupHooks:
         return False
 
 
-def _begin_sink(sink, pipe: "FacePipeline", infos, meta, resume: bool, proc_hw):
-    """``sink.begin`` with each camera's processing size made known to the track store: its StoreSink sizes boxes
-    from ``pipe.config.scale`` (one number for all cameras, None when automatic), so it begins with scale 1 and then
-    gets each camera's factor. (Until jaxface.trackstore reads ``meta["processing"]`` itself.)"""
-    from dataclasses import replace
-
-    cfg = pipe.config
-    if cfg.scale is None:
-        pipe.config = replace(cfg, scale=1.0)
-    try:
-        restored = sink.begin(infos, meta, resume)
-    finally:
-        pipe.config = cfg
-    back = getattr(sink, "scale_back", None)
-    if isinstance(back, list) and len(back) == len(infos):
-        back[:] = [(i.width / w, i.height / h) for i, (h, w) in zip(infos, proc_hw)]
-    return restored
-
-
 def run_job(
     pipe: "FacePipeline",
     inputs: list,
@@ -1272,7 +1253,7 @@ def run_job(
     }
     guard = _InterruptGuard().__enter__()  # from here on, Ctrl-C only sets the flag
     try:
-        restored = _begin_sink(sink, pipe, infos, meta, resume, proc_hw)
+        restored = sink.begin(infos, meta, resume)  # meta: each camera's processing size
     except BaseException:
         guard.__exit__(None, None, None)
         raise

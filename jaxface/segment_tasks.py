@@ -134,22 +134,6 @@ def _camera_identities(identities, c: int):
     return view
 
 
-class _ScaleBack(list):
-    """The task sink's ``scale_back``: ``jaxface.runner._begin_sink`` sets each camera's factor after ``begin``;
-    this passes it on to the camera's own track store."""
-
-    def __init__(self, values, sink):
-        super().__init__(values)
-        self.sink = sink
-
-    def __setitem__(self, key, value):
-        super().__setitem__(key, value)
-        for c, back in enumerate(self):
-            store = self.sink.opened[c]
-            if isinstance(getattr(store, "scale_back", None), list) and store.scale_back:
-                store.scale_back[0] = back
-
-
 class TaskSink:
     """run_job's sink for a task: camera ``k`` of the task goes to ``stores[k]`` (a StoreSink around the camera's
     own DirectorySink, in the camera's segment folder), as if it ran alone."""
@@ -235,13 +219,10 @@ class TaskSink:
                     self.began[k] = True
         finally:
             self.pipe.config = saved
-        self.scale_back = _ScaleBack(
-            [
-                tuple(s.scale_back[0]) if getattr(s, "scale_back", None) else (1.0, 1.0)
-                for s in self.opened
-            ],
-            self,
-        )
+        self.scale_back = [
+            tuple(s.scale_back[0]) if getattr(s, "scale_back", None) else (1.0, 1.0)
+            for s in self.opened
+        ]
         self.pipe.on_recognition = self._on_recognition if hooks.get("on_recognition") else None
         self.pipe.on_tentative = self._on_tentative if hooks.get("on_tentative") else None
         return None

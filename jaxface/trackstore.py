@@ -229,10 +229,18 @@ class StoreSink:
             swap[1]()
         self.infos = infos
         self.names = [i.name for i in infos]
+        # boxes are found at each camera's processing size (meta["processing"], the job's automatic or given
+        # scale), and the store keeps them in input pixels; without that record, the config's one scale
         cfg = self.pipe.config
+        processed = ((meta or {}).get("processing") or {}).get("cameras") or {}
         self.scale_back = []
         for i in infos:
-            h, w = max(1, round(i.height * cfg.scale)), max(1, round(i.width * cfg.scale))
+            size = (processed.get(i.name) or {}).get("processed_size")
+            if size:
+                w, h = int(size[0]), int(size[1])
+            else:
+                scale = 1.0 if cfg.scale is None else cfg.scale
+                h, w = max(1, round(i.height * scale)), max(1, round(i.width * scale))
             self.scale_back.append((i.width / w, i.height / h))
         if restored is not None and self.path.is_file():
             try:

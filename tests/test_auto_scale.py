@@ -2,6 +2,7 @@
 default): the documented rule, its record in summary.json, the override, and native footage left alone."""
 
 import json
+import sqlite3
 from pathlib import Path
 
 import cv2
@@ -95,6 +96,10 @@ def test_small_faces_are_enlarged_and_native_ones_are_not(weights_dir, clip, tmp
     assert run["fingerprint"]["scales"] == {"small": 3.0, "native": 1.0}
     rows = (tmp_path / "auto" / "small.csv").read_text().splitlines()
     assert len(rows) >= FRAMES // 2, "the enlarged camera should track its face"
+    # the track store records each camera's own factor from processing to input pixels
+    with sqlite3.connect(tmp_path / "auto" / "tracks.db") as db:
+        factors = {r[0]: r[1:] for r in db.execute("SELECT camera, scale_x, scale_y FROM cameras")}
+    assert factors == {"small": (107 / 321, 80 / 240), "native": (1.0, 1.0)}, factors
     for r in rows:
         left, top, w, h = (float(v) for v in r.split(",")[2:6])
         assert -5 < left and left + w < 112 and -5 < top and top + h < 85 and w < 40, r
