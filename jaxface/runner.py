@@ -174,6 +174,9 @@ class SummaryBuilder:
     def __init__(self, gap_s: float = 1.0):
         self.gap_s = gap_s
         self.data: dict = {}
+        # (identity, camera) -> the set of its "tracks" list: a lookup per row, not a scan of every track so far
+        # (hours of an unenrolled crowd make thousands of tracks per camera); rebuilt from the lists when needed
+        self._track_sets: dict = {}
 
     def add(self, camera: str, fps: float, row: "TrackRow") -> None:
         ident = self.data.setdefault(row.identity, {})
@@ -199,7 +202,11 @@ class SummaryBuilder:
             segs[-1][1] = t
         else:
             segs.append([t, t])
-        if row.track_id not in cam["tracks"]:
+        seen = self._track_sets.get((row.identity, camera))
+        if seen is None:
+            seen = self._track_sets[(row.identity, camera)] = set(cam["tracks"])
+        if row.track_id not in seen:
+            seen.add(row.track_id)
             cam["tracks"].append(row.track_id)
 
     def to_json(self, fps_by_camera: dict[str, float]) -> dict:
@@ -228,6 +235,7 @@ class SummaryBuilder:
 
     def restore(self, data: dict) -> None:
         self.data = data
+        self._track_sets = {}
 
 
 class MemorySink:
