@@ -155,8 +155,15 @@ def compiled_detect(config: PFLDConfig):
     return jax.jit(functools.partial(detect_landmarks, config=config))
 
 
+# the one trained PFLD among the converted weights (../shared/README.md): the 98-point "pfld" checkpoints hold random
+# weights (kept for conversion parity), so they are used only when asked for by name
+DEFAULT_LANDMARK_MODEL = "pfld17"
+
+
 class LandmarkDetector:
-    """Converted PFLD loaded from ``weights_dir/name``; compiled once per (C, H, W, K).
+    """Converted PFLD loaded from ``weights_dir/name``; compiled once per (C, H, W, K). The default model is the
+    trained 17-point one (:data:`DEFAULT_LANDMARK_MODEL`; ``landmarks98`` then holds its 17 points); ``"pfld"`` is
+    the 98-point layout, whose shared checkpoints are random weights.
 
     >>> lmk = LandmarkDetector("~/.cache/jaxface/weights")           # doctest: +SKIP
     >>> res = lmk.detect_image(image_bgr, detections.boxes)           # doctest: +SKIP
@@ -164,7 +171,7 @@ class LandmarkDetector:
     (3, 5, 2)
     """
 
-    def __init__(self, weights_dir: str | Path | None = None, name: str = "pfld"):
+    def __init__(self, weights_dir: str | Path | None = None, name: str = DEFAULT_LANDMARK_MODEL):
         from jaxface.weights import default_weights_dir, load_model
 
         weights_dir = (

@@ -195,7 +195,10 @@ def test_landmark_detector_pfld17_in_frame_pixels(weights_dir, real_faces):
     alignment points the WFLW 96/97/54/76/82 ones, pose of these frontal faces within 25 degrees of yaw."""
     from jaxface.landmarks import LandmarkDetector, crop_boxes
 
-    lmk = LandmarkDetector(weights_dir, "pfld17")
+    lmk = LandmarkDetector(
+        weights_dir
+    )  # the default: the trained model, not the random-weight 98-point one
+    assert lmk.name == "pfld17" and lmk.meta["source_checkpoint"].startswith("pfld17_")
     assert lmk.config.num_landmarks == 17 and len(WFLW17) == 17
     for image, box, _ in real_faces:
         r = lmk.detect_image(image, box[None])
