@@ -742,9 +742,8 @@ class FacePipeline:
                     )
                     rows.append(TrackRow(int(frame_numbers[c]), tid, box, score, name, sim, lmk))
             out.append(rows)
-            if camera_valid[
-                c
-            ]:  # a camera without a frame kept its tracker: none of its tracks ended
+            # a camera without a frame kept its tracker state: none of its tracks ended
+            if camera_valid[c]:
                 identities.forget_dead(c, {int(i) for i in tracks.ids[c][tracks.alive[c]]})
         # the track store's hook (jaxface.trackstore.StoreSink.add_tentative)
         hook = getattr(self, "on_tentative", None)
