@@ -150,7 +150,6 @@ class TaskSink:
         self.opened_k: list[int] = []  # per job camera: its task index
         self.frames: list[int] = [0] * len(self.segments)
         self.began = [False] * len(self.segments)
-        self.scale_back: list = []
         self.meta: dict = {}
 
     @property
@@ -194,35 +193,22 @@ class TaskSink:
         if resume:
             raise ValueError("a task's segments are run afresh (resume is per segment)")
         self.meta = meta
-        saved = self.pipe.config
         hooks = {}
-        try:
-            for info in infos:
-                k = self.by_name[info.name]
-                pin = None if self.scales is None else self.scales[k]
-                # the camera's store sizes its boxes from the config's scale, as in a one-camera segment
-                if pin is not None:
-                    self.pipe.config = replace(saved, scale=pin)
-                self.stores[k].begin([info], self._meta_for(meta, k), False)
-                self.pipe.config = saved
+        for info in infos:
+            k = self.by_name[info.name]
+            # the camera's store sizes its boxes from its processing size in the metadata, as in a one-camera
+            # segment
+            self.stores[k].begin([info], self._meta_for(meta, k), False)
+            self.began[k] = True
+            self.opened.append(self.stores[k])
+            self.opened_k.append(k)
+            for hook in ("on_recognition", "on_tentative"):
+                if getattr(self.pipe, hook, None) is not None:
+                    hooks[hook] = True
+        for k, store in enumerate(self.stores):
+            if not self.began[k]:  # could not be opened: run_job reports it (error, then finish)
+                store.begin([], self._meta_for(meta, k), False)
                 self.began[k] = True
-                self.opened.append(self.stores[k])
-                self.opened_k.append(k)
-                for hook in ("on_recognition", "on_tentative"):
-                    if getattr(self.pipe, hook, None) is not None:
-                        hooks[hook] = True
-            for k, store in enumerate(self.stores):
-                if not self.began[
-                    k
-                ]:  # could not be opened: run_job reports it (error, then finish)
-                    store.begin([], self._meta_for(meta, k), False)
-                    self.began[k] = True
-        finally:
-            self.pipe.config = saved
-        self.scale_back = [
-            tuple(s.scale_back[0]) if getattr(s, "scale_back", None) else (1.0, 1.0)
-            for s in self.opened
-        ]
         self.pipe.on_recognition = self._on_recognition if hooks.get("on_recognition") else None
         self.pipe.on_tentative = self._on_tentative if hooks.get("on_tentative") else None
         return None

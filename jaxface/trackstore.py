@@ -231,6 +231,8 @@ class StoreSink:
         self.names = [i.name for i in infos]
         # boxes are found at each camera's processing size (meta["processing"], the job's automatic or given
         # scale), and the store keeps them in input pixels; without that record, the config's one scale
+        from jaxface.runner import processed_hw
+
         cfg = self.pipe.config
         processed = ((meta or {}).get("processing") or {}).get("cameras") or {}
         self.scale_back = []
@@ -239,8 +241,7 @@ class StoreSink:
             if size:
                 w, h = int(size[0]), int(size[1])
             else:
-                scale = 1.0 if cfg.scale is None else cfg.scale
-                h, w = max(1, round(i.height * scale)), max(1, round(i.width * scale))
+                h, w = processed_hw(i.height, i.width, 1.0 if cfg.scale is None else cfg.scale)
             self.scale_back.append((i.width / w, i.height / h))
         if restored is not None and self.path.is_file():
             try:
