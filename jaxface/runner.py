@@ -1389,15 +1389,16 @@ def run_job(
                     group_valid = valid[cams]
                     if not group_valid.any():
                         continue  # a group whose cameras all ended or all lost this frame costs nothing
-                    frames_device = pipe.frames_to_device(canvas)
                     if at_step % cfg.detect_every == 0:
+                        frames_device = pipe.frames_to_device(canvas)
                         states[g], o = pipe._detect_track(
                             frames_device, jnp.asarray(sizes), jnp.asarray(group_valid), states[g]
                         )
                         out.append((g, frames_device, o.tracks, o.detections))
                     else:
+                        # prediction only: nothing reads the frames (recognise needs a detection step)
                         states[g], tracks_dev = pipe._predict_track(states[g], group_valid)
-                        out.append((g, frames_device, tracks_dev, None))
+                        out.append((g, None, tracks_dev, None))
                 return out
 
             # the tracker states after the last step processed to the end (``states`` may be one step ahead: the
