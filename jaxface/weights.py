@@ -154,9 +154,10 @@ def _module_and_input(kind: str, cfg) -> tuple[Any, tuple[int, ...]]:
 
 def _shapes_cache_file(kind: str, cfg) -> "Path | None":
     """Where the expected shapes of (kind, cfg) are kept between processes: a file in the active compilation cache
-    folder (jaxface.compile_cache), named by a digest of the kind, the config, the jaxface version and the model
-    code; None when no cache is active."""
+    folder (jaxface.compile_cache), named by a digest of the kind, the config, the jaxface, flax and jax versions
+    and the model code; None when no cache is active."""
     import hashlib
+    from importlib import metadata
 
     from jaxface import __version__
     from jaxface.compile_cache import active_cache_dir
@@ -166,6 +167,11 @@ def _shapes_cache_file(kind: str, cfg) -> "Path | None":
         return None
     h = hashlib.blake2b(digest_size=16)
     h.update(f"{kind}\n{cfg!r}\n{__version__}\n".encode())
+    for package in ("flax", "jax"):  # parameter names and shapes come from the module system too
+        try:
+            h.update(f"{package} {metadata.version(package)}\n".encode())
+        except metadata.PackageNotFoundError:
+            h.update(f"{package} ?\n".encode())
     for source in sorted((Path(__file__).parent / "models").glob("*.py")):
         h.update(source.read_bytes())
     return Path(folder) / "param_shapes" / f"{kind}-{h.hexdigest()}.json"

@@ -58,3 +58,22 @@ def test_no_active_cache_writes_nothing(tmp_path, monkeypatch):
     )
     assert weights.expected_param_shapes("mobilefacenet", MobileFaceNetConfig(variant="foamliu"))
     weights._expected_shapes_cached.cache_clear()
+
+
+def test_another_flax_or_jax_version_is_another_shapes_file(active_cache, monkeypatch):
+    """Parameter names and shapes come from flax's module system as well as the model code: a cache folder kept
+    across an upgrade must not hand the old version's shapes to the new one."""
+    from importlib import metadata
+
+    cfg = MobileFaceNetConfig(variant="foamliu")
+    installed = weights._shapes_cache_file("mobilefacenet", cfg)
+    real_version = metadata.version
+    for package in ("flax", "jax"):
+        monkeypatch.setattr(
+            metadata,
+            "version",
+            lambda name, p=package: "0.0.0-other" if name == p else real_version(name),
+        )
+        assert weights._shapes_cache_file("mobilefacenet", cfg) != installed, package
+    monkeypatch.setattr(metadata, "version", real_version)
+    assert weights._shapes_cache_file("mobilefacenet", cfg) == installed
