@@ -301,3 +301,23 @@ def test_recognizer_buckets_do_not_recompile(recognizer):
     identity = rec.identity
     assert identity["variant"] == "xiaoccer-112x96-128d" and identity["embedding_size"] == 128
     assert identity["weights_sha256"].startswith("e839247c")
+
+
+def test_a_known_release_keeps_its_own_preprocessing(tmp_path):
+    """The y1 file is in the TreB1eN layout (whose code feeds (x - 127.5) / 127.5) but holds InsightFace's MXNet
+    model-y1-test2, whose graph feeds (x - 127.5) / 128 (../shared/README.md): the converter recognises the release
+    by its sha256 and writes that into model.json; a file of the same layout that is not that release keeps the
+    layout's preset."""
+    from weights_convert.__main__ import convert_file
+
+    y1 = require_shared("weights", "mobilefacenet_insightface_y1_128d.pth")
+    target = convert_file("mobilefacenet", y1, tmp_path, "y1")
+    record = json.loads((target / "model.json").read_text())
+    assert record["config"]["std_bgr"] == [128.0, 128.0, 128.0]
+    assert record["config"]["mean_bgr"] == [127.5, 127.5, 127.5]
+    assert "1/128" in record["preprocessing"]
+    state = extract_state_dict(load_checkpoint(y1))
+    preset = convert_mfn.infer_config(state, "insightface")
+    assert preset.std_bgr == (127.5, 127.5, 127.5)  # what the layout alone would give
+    other = convert_mfn.for_release("0" * 64, preset.to_dict(), {})
+    assert other == (preset.to_dict(), {})

@@ -54,7 +54,11 @@ def convert_file(
     check_checkpoint_values(obj, str(checkpoint))
     params, config, meta = module.convert(obj, str(checkpoint))
     check_converted_values(params, str(checkpoint), kind)
-    meta = {"source_checkpoint": checkpoint.name, "source_sha256": sha256_of(checkpoint), **meta}
+    digest = sha256_of(checkpoint)
+    # a known release's own preprocessing, where it differs from its layout's
+    if hasattr(module, "for_release"):
+        config, meta = module.for_release(digest, config, meta)
+    meta = {"source_checkpoint": checkpoint.name, "source_sha256": digest, **meta}
     from jaxface import __version__
 
     meta["converted_by"] = f"jaxface {__version__}"

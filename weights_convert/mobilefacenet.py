@@ -16,6 +16,7 @@ convolution or linear layer. All missing keys, unused keys and shape mismatches 
 :class:`~weights_convert.common.ConversionError`.
 """
 
+import dataclasses
 from dataclasses import dataclass
 
 import jax
@@ -46,6 +47,15 @@ SIGNATURES = {
         "conv_23.conv.conv.weight",
         "conv_6_sep.conv.weight",
         "linear.weight",
+    ),
+}
+# Published checkpoints whose input preprocessing differs from their layout's preset, by the sha256 of the file:
+# the layout tells the architecture, not how the weights were trained. (note, config fields to override)
+KNOWN_RELEASES = {
+    "28295199db4ef2a2f3d8451bdbe7b4d859e75642af9fdae45fe81556ac41de95": (
+        "InsightFace model-y1-test2 (MXNet release, in the TreB1eN layout): its graph subtracts 127.5 and "
+        "multiplies by 1/128",
+        {"std_bgr": (128.0, 128.0, 128.0)},
     ),
 }
 DEFAULT_NAMES = {
@@ -375,3 +385,15 @@ def convert(obj, source: str, *, verify_forward: bool = True):
         "input_size": list(cfg.input_size),
     }
     return params, cfg.to_dict(), meta
+
+
+def for_release(sha256: str, config: dict, meta: dict) -> tuple[dict, dict]:
+    """The converted (config, meta) of a checkpoint file with this sha256: a known release's own preprocessing
+    (``KNOWN_RELEASES``) replaces its layout's preset, and the metadata says so; other files are unchanged."""
+    known = KNOWN_RELEASES.get(sha256)
+    if known is None:
+        return config, meta
+    note, override = known
+    config = MobileFaceNetConfig.from_dict(config)
+    config = dataclasses.replace(config, **override).to_dict()
+    return config, {**meta, "preprocessing": note}
