@@ -157,7 +157,9 @@ def _shapes_cache_file(kind: str, cfg) -> "Path | None":
     folder (jaxface.compile_cache), named by a digest of the kind, the config, the jaxface, flax and jax versions
     and the model code; None when no cache is active."""
     import hashlib
-    from importlib import metadata
+
+    import flax
+    import jax
 
     from jaxface import __version__
     from jaxface.compile_cache import active_cache_dir
@@ -167,11 +169,8 @@ def _shapes_cache_file(kind: str, cfg) -> "Path | None":
         return None
     h = hashlib.blake2b(digest_size=16)
     h.update(f"{kind}\n{cfg!r}\n{__version__}\n".encode())
-    for package in ("flax", "jax"):  # parameter names and shapes come from the module system too
-        try:
-            h.update(f"{package} {metadata.version(package)}\n".encode())
-        except metadata.PackageNotFoundError:
-            h.update(f"{package} ?\n".encode())
+    # parameter names and shapes come from the module system too (both are imported by now: the configs' modules)
+    h.update(f"flax {flax.__version__}\njax {jax.__version__}\n".encode())
     for source in sorted((Path(__file__).parent / "models").glob("*.py")):
         h.update(source.read_bytes())
     return Path(folder) / "param_shapes" / f"{kind}-{h.hexdigest()}.json"

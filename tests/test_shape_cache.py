@@ -63,17 +63,13 @@ def test_no_active_cache_writes_nothing(tmp_path, monkeypatch):
 def test_another_flax_or_jax_version_is_another_shapes_file(active_cache, monkeypatch):
     """Parameter names and shapes come from flax's module system as well as the model code: a cache folder kept
     across an upgrade must not hand the old version's shapes to the new one."""
-    from importlib import metadata
+    import flax
+    import jax
 
     cfg = MobileFaceNetConfig(variant="foamliu")
     installed = weights._shapes_cache_file("mobilefacenet", cfg)
-    real_version = metadata.version
-    for package in ("flax", "jax"):
-        monkeypatch.setattr(
-            metadata,
-            "version",
-            lambda name, p=package: "0.0.0-other" if name == p else real_version(name),
-        )
-        assert weights._shapes_cache_file("mobilefacenet", cfg) != installed, package
-    monkeypatch.setattr(metadata, "version", real_version)
+    for package in (flax, jax):
+        with monkeypatch.context() as patch:
+            patch.setattr(package, "__version__", "0.0.0-other")
+            assert weights._shapes_cache_file("mobilefacenet", cfg) != installed, package.__name__
     assert weights._shapes_cache_file("mobilefacenet", cfg) == installed
