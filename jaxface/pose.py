@@ -304,9 +304,11 @@ def head_pose_batch(
     act = everyone  # the faces still improving: each step works on those only
     for _ in range(iterations):
         p, ra, la = params[act], r[act], lam[act]
-        jac = np.stack(
-            [(residual(p + eps[i] * np.eye(6)[i], act) - ra) / eps[i] for i in range(6)], axis=2
-        )
+        # the six forward differences in one projection of the six perturbed copies (NumPy's cost per call,
+        # not per face, dominates at a step's few faces); the same values as one projection per parameter
+        perturbed = p[None] + (eps[:, None] * np.eye(6))[:, None, :]  # (6, n, 6)
+        projected = residual(perturbed.reshape(-1, 6), np.tile(act, 6)).reshape(6, len(act), -1)
+        jac = np.stack([(projected[i] - ra) / eps[i] for i in range(6)], axis=2)
         jtj = np.swapaxes(jac, 1, 2) @ jac
         g = np.einsum("nki,nk->ni", jac, ra)
         diag = np.einsum("nii->ni", jtj)
