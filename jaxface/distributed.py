@@ -576,7 +576,7 @@ def run_with_ray(
     # process are the same job, and either can --resume the other's segments
     names = [str(n) for n in names] if names is not None else camera_names([str(i) for i in inputs])
     record = job_record(pipe, inputs, names, fps, segment_frames, overlap)
-    _prepare_folder(out, names, record, resume, force)
+    _prepare_folder(out, names, record, resume, force, inputs=inputs)
     if not resume:
         shutil.rmtree(out / RAY_STATE_DIR, ignore_errors=True)  # status files of an interrupted run
     (out / SEGMENTS_DIR).mkdir(exist_ok=True)

@@ -49,6 +49,7 @@ import numpy as np
 
 from jaxface._fs import fsync_dir
 from jaxface._text import spreadsheet_safe
+from jaxface.rundir import InputGuard
 from jaxface.video import (
     IMAGE_SUFFIXES,
     CameraReader,
@@ -87,6 +88,9 @@ _FIXED_OUTPUTS = (
     "tracks.db",  # the track store (jaxface.trackstore) and its SQLite journal
     "tracks.db-journal",
 )
+
+# the folders a job (its batch pass, segments, Ray) writes inside OUTDIR besides the checkpoint's
+_JOB_DIRS = (".jaxface_batch", ".jaxface_online", ".jaxface_online.final", ".jaxface_segments")
 
 
 class OutputError(OSError):
@@ -325,6 +329,7 @@ class DirectorySink:
         self._hashers = []
         self._writers = []
         self._resumed_step = None
+        self._guard = InputGuard()
         if self.out_dir.exists() and not self.out_dir.is_dir():
             raise OutputError(f"output folder {self.out_dir} exists and is a file")
         try:
@@ -466,7 +471,7 @@ class DirectorySink:
         ]
         removed = []
         for v in victims:
-            if v.is_file() or v.is_symlink():
+            if (v.is_file() or v.is_symlink()) and not self._guard.protects(v):
                 v.unlink()
                 removed.append(v.name)
         if self.ckpt_dir.is_dir():
@@ -488,6 +493,10 @@ class DirectorySink:
         fingerprint = meta.get("fingerprint")
         restored = None
         # everything that can refuse the folder happens before the first byte is written
+        self._guard = InputGuard(i.path for i in infos)
+        problem = self._guard.problem(self._planned_outputs(infos))
+        if problem is not None:
+            raise OutputError(problem)
         if resume:
             restored = self._verify_resume(infos, fingerprint)
         elif self._folder_entries():
@@ -524,6 +533,16 @@ class DirectorySink:
         self._write_summary("running")
         return restored
 
+    def _planned_outputs(self, infos) -> list[Path]:
+        """Every path this job may write or replace in the folder (one stands for each folder it writes in)."""
+        paths = [self.out_dir / n for n in _FIXED_OUTPUTS] + [self.out_dir / "report.html"]
+        paths += [self.ckpt_path] + [self.out_dir / d / "x" for d in _JOB_DIRS]
+        for i in infos:
+            paths.append(self.out_dir / f"{i.name}.csv")
+            if self.video:
+                paths.append(self.out_dir / f"{i.name}.mp4")
+        return paths
+
     def _make_reserve(self) -> None:
         path = self.out_dir / RESERVE_FILE
         try:
@@ -552,6 +571,9 @@ class DirectorySink:
 
         suffix = "" if not self._resumed_step else f".from{self._resumed_step}"
         path = self.out_dir / f"{self.infos[c].name}{suffix}.mp4"
+        problem = self._guard.problem([path])
+        if problem is not None:
+            raise OutputError(problem)
         writer = cv2.VideoWriter(
             str(path), cv2.VideoWriter_fourcc(*"mp4v"), fps, (frame.shape[1], frame.shape[0])
         )

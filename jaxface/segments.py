@@ -37,6 +37,7 @@ from pathlib import Path
 import numpy as np
 
 from jaxface._fs import write_text_atomically
+from jaxface.rundir import InputGuard
 from jaxface.runner import (
     CHECKPOINT_DIR,
     SUMMARY_FILE,
@@ -654,9 +655,17 @@ def job_record(pipe, inputs, names, fps, segment_frames, overlap) -> dict:
     )
 
 
-def _prepare_folder(out: Path, names: list[str], record: dict, resume: bool, force: bool) -> None:
+def _prepare_folder(
+    out: Path, names: list[str], record: dict, resume: bool, force: bool, inputs=()
+) -> None:
     """Refuse or clear OUTDIR as the job does (a non-empty folder needs --resume or --force; --resume only a
-    segmented run of this same job)."""
+    segmented run of this same job). Nothing that is one of ``inputs`` (or inside an input folder) is written over
+    or deleted: such a job is refused before anything changes."""
+    guard = InputGuard(inputs)
+    planned = [out / n for n in _TOP_OUTPUTS] + [out / d / "x" for d in _TOP_DIRS]
+    problem = guard.problem(planned + [out / f"{n}.csv" for n in names])
+    if problem is not None:
+        raise OutputError(problem)
     if out.exists() and not out.is_dir():
         raise OutputError(f"output folder {out} exists and is a file")
     try:
@@ -700,11 +709,11 @@ def _prepare_folder(out: Path, names: list[str], record: dict, resume: bool, for
         ]
         removed = 0
         for v in victims:
-            if v.is_file() or v.is_symlink():
+            if (v.is_file() or v.is_symlink()) and not guard.protects(v):
                 v.unlink()
                 removed += 1
         for d in _TOP_DIRS:
-            if (out / d).is_dir():
+            if (out / d).is_dir() and not guard.holds_input(out / d):
                 shutil.rmtree(out / d)
                 removed += 1
         print(f"note: --force: removed {removed} jaxface output(s) from {out}", file=sys.stderr)
@@ -754,7 +763,7 @@ def run_segmented(
         print(f"error: {message}", file=sys.stderr)
     out = Path(out_dir)
     record = job_record(pipe, inputs, names, fps, segment_frames, overlap)
-    _prepare_folder(out, names, record, resume, force)
+    _prepare_folder(out, names, record, resume, force, inputs=inputs)
     (out / SEGMENTS_DIR).mkdir(exist_ok=True)
     write_text_atomically(out / SEGMENTS_DIR / JOB_FILE, json.dumps(record, indent=1))
     fingerprints: dict[str, dict] = {}
