@@ -4,7 +4,7 @@ frame folder made by looping the clip). Every variant is the whole command (``py
 wall time a user waits), run in turns (plain, ray1, ray2, plain, ...) so that they share the machine's load, after
 one untimed warm-up of each that fills the compilation cache; medians over ``--repeats``.
 
-Since tasks (jaxface.segment_tasks) a Ray worker runs several cameras' segments of one frame range in one run_job,
+Since tasks (jaxface.scale.tasks) a Ray worker runs several cameras' segments of one frame range in one run_job,
 batched: 4 whole cameras on 2 workers are 2 tasks of 2 cameras. ``ray2_percam`` is the engine before tasks (one
 camera per task, ``cameras_per_task=1``, through the Python API in a subprocess: ``jaxface track`` has no option
 for it) on the 4-camera job, in the same turns; the long job is one camera, where tasks change nothing.
@@ -75,7 +75,7 @@ _API_DRIVER = """
 import json, sys
 from dataclasses import asdict
 from jaxface.compile_cache import enable_compilation_cache
-from jaxface.distributed import run_with_ray
+from jaxface.scale.ray_engine import run_with_ray
 from jaxface.pipeline import FacePipeline, PipelineConfig
 a = json.loads(sys.argv[1])
 enable_compilation_cache()

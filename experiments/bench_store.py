@@ -156,14 +156,14 @@ def _read(path: Path) -> str:
 def child(folder: str, out: str, store: bool, weights, gallery) -> None:
     """Run the job; print one JSON line: the job's timings and what the store's sink keeps in RAM."""
     import jaxface
-    from jaxface import trackstore
+    from jaxface import run
     from jaxface.pipeline import FacePipeline
+    from jaxface.rundir import STORE_FILE
 
     jaxface.enable_compilation_cache()
-    from jaxface import batch
 
     sinks, whole_pass = [], []
-    finalize = batch.finalize
+    finalize = run.finalize
 
     def timed_finalize(*a, **kw):  # the whole pass: names, groups, rewrite, commit, report page
         t0 = time.perf_counter()
@@ -172,15 +172,15 @@ def child(folder: str, out: str, store: bool, weights, gallery) -> None:
         finally:
             whole_pass.append(time.perf_counter() - t0)
 
-    batch.finalize = timed_finalize
-    original = trackstore.attach_store
+    run.finalize = timed_finalize  # the batch pass as the plain run calls it (jaxface.run)
+    original = run.attach_store
 
-    def attach(pipe, sink, online=False):
-        s = original(pipe, sink, online=online)
+    def attach(pipe, sink, online=False, swap_back=None):
+        s = original(pipe, sink, online=online, swap_back=swap_back)
         sinks.append(s)
         return s
 
-    trackstore.attach_store = attach
+    run.attach_store = attach
     pipe = FacePipeline(gallery, weights)
     t0 = time.perf_counter()
     report = pipe.run([folder], out, force=True, store=store, progress=False)
@@ -207,7 +207,7 @@ def child(folder: str, out: str, store: bool, weights, gallery) -> None:
             k: info.get(k)
             for k in ("tracks", "named_tracks", "groups", "recognitions", "early_rows")
         },
-        "store_bytes": os.path.getsize(Path(out) / trackstore.STORE_FILE) if store else None,
+        "store_bytes": os.path.getsize(Path(out) / STORE_FILE) if store else None,
     }
     if sinks:  # what the sink keeps in RAM while the job runs (per track: best thumbnail qualities)
         s = sinks[0]

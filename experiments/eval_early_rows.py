@@ -81,8 +81,8 @@ def identity(weights, scales, log=print) -> dict:
     from jaxface.batch import finalize
     from jaxface.gallery import Gallery
     from jaxface.pipeline import PipelineConfig
-    from jaxface.runner import DirectorySink, run_job
-    from jaxface.trackstore import attach_store
+    from jaxface.run import run_with_store
+    from jaxface.runner import DirectorySink
 
     clips = load_clips()
     models = Models(weights)
@@ -98,9 +98,11 @@ def identity(weights, scales, log=print) -> dict:
             run = tmp / f"job_{scale:.3f}"
             cfg = PipelineConfig(scale=scale, threshold=THRESHOLDS[0])
             pipe = models.pipeline(gallery, cfg)
-            sink = attach_store(pipe, DirectorySink(run, checkpoint_every=100), online=True)
+            sink = DirectorySink(run, checkpoint_every=100)
             t0 = time.perf_counter()
-            report = run_job(pipe, [str(f) for f in folders], sink, progress=False)
+            report = run_with_store(
+                pipe, [str(f) for f in folders], sink, online=True, progress=False
+            )
             wall = time.perf_counter() - t0
             assert report["status"] == "complete", report
             entry = {

@@ -99,8 +99,8 @@ def make_third_auto(work: Path, weights) -> None:
     :func:`third_auto_cameras`, into ``work/run_third_auto`` (kept: a later call reuses it)."""
     from jaxface.gallery import Gallery
     from jaxface.pipeline import FacePipeline, PipelineConfig
-    from jaxface.runner import DirectorySink, run_job
-    from jaxface.trackstore import attach_store
+    from jaxface.run import run_with_store
+    from jaxface.runner import DirectorySink
 
     run_dir = work / THIRD
     if (run_dir / "report.json").is_file():
@@ -108,9 +108,9 @@ def make_third_auto(work: Path, weights) -> None:
     cams = third_auto_cameras(work, load_clips())
     gallery = Gallery.open(work / "gallery.db")
     pipe = FacePipeline(gallery, weights, config=PipelineConfig())
-    sink = attach_store(pipe, DirectorySink(run_dir, checkpoint_every=100), online=True)
+    sink = DirectorySink(run_dir, checkpoint_every=100)
     t0 = time.perf_counter()
-    report = run_job(pipe, [str(c[0]) for c in cams], sink, progress=False)
+    report = run_with_store(pipe, [str(c[0]) for c in cams], sink, online=True, progress=False)
     report["wall_s"] = time.perf_counter() - t0
     (run_dir / "report.json").write_text(json.dumps(report, default=str))
 

@@ -85,13 +85,13 @@ def run(
     weights, out_dir: Path, inputs, recognizer: str = "mobilefacenet", scale: float = 1.0
 ) -> dict:
     from jaxface.pipeline import FacePipeline, PipelineConfig
-    from jaxface.runner import DirectorySink, run_job
-    from jaxface.trackstore import attach_store
+    from jaxface.run import run_with_store
+    from jaxface.runner import DirectorySink
 
     pipe = FacePipeline(None, weights, recognizer=recognizer, config=PipelineConfig(scale=scale))
-    sink = attach_store(pipe, DirectorySink(out_dir, checkpoint_every=100))
+    sink = DirectorySink(out_dir, checkpoint_every=100)
     t0 = time.perf_counter()
-    report = run_job(pipe, [str(i) for i in inputs], sink, progress=False)
+    report = run_with_store(pipe, [str(i) for i in inputs], sink, progress=False)
     report["wall_s"] = time.perf_counter() - t0
     return report
 
@@ -616,8 +616,8 @@ def csv_labels(out_dir: Path) -> dict:
 def names_eval(weights, tmp: Path, scales, thresholds) -> dict:
     from jaxface.gallery import Gallery
     from jaxface.pipeline import FacePipeline, PipelineConfig
-    from jaxface.runner import DirectorySink, run_job
-    from jaxface.trackstore import attach_store
+    from jaxface.run import run_with_store
+    from jaxface.runner import DirectorySink
 
     clips = load_clips()
     cams = names_cameras(tmp, clips)
@@ -643,9 +643,11 @@ def names_eval(weights, tmp: Path, scales, thresholds) -> dict:
         else:
             pipe = FacePipeline(gallery, weights, config=PipelineConfig(scale=scale))
             # online: the CSVs keep the names the job wrote row by row; the final names are decided below
-            sink = attach_store(pipe, DirectorySink(run_dir, checkpoint_every=100), online=True)
+            sink = DirectorySink(run_dir, checkpoint_every=100)
             t0 = time.perf_counter()
-            report = run_job(pipe, [str(c[0]) for c in cams], sink, progress=False)
+            report = run_with_store(
+                pipe, [str(c[0]) for c in cams], sink, online=True, progress=False
+            )
             report["wall_s"] = time.perf_counter() - t0
             (run_dir / "report.json").write_text(json.dumps(report, default=str))
         wall = report["wall_s"]

@@ -185,8 +185,8 @@ def job_runs(weights, work: Path, scales):
     from experiments.identity_eval.data import load_clips
     from jaxface.gallery import Gallery
     from jaxface.pipeline import FacePipeline, PipelineConfig
-    from jaxface.runner import DirectorySink, run_job
-    from jaxface.trackstore import attach_store
+    from jaxface.run import run_with_store
+    from jaxface.runner import DirectorySink
 
     clips = load_clips()
     cam_root = work / "cams"
@@ -215,9 +215,11 @@ def job_runs(weights, work: Path, scales):
         run_dir = work / f"run_{scale:.3f}"
         if not (run_dir / "report.json").is_file():
             pipe = FacePipeline(gallery, weights, config=PipelineConfig(scale=scale))
-            sink = attach_store(pipe, DirectorySink(run_dir, checkpoint_every=100), online=True)
+            sink = DirectorySink(run_dir, checkpoint_every=100)
             t1 = time.perf_counter()
-            report = run_job(pipe, [str(c[0]) for c in cams], sink, progress=False)
+            report = run_with_store(
+                pipe, [str(c[0]) for c in cams], sink, online=True, progress=False
+            )
             report["wall_s"] = time.perf_counter() - t1
             (run_dir / "report.json").write_text(json.dumps(report, default=str))
         runs[scale] = run_dir

@@ -10,7 +10,7 @@
   independently (as parallel streams of one batch) and stitched by ``tracking.stitch``. MOTA / IDF1 / IDsw against
   the ground truth where there is one (TUD-Campus, TUD-Stadtmitte, MOT17-13), and for every sequence the rows and
   ids that differ from the whole run (``tracking.stitch.compare_tracks``: id switches added per boundary).
-* **Identity** (the job, ``jaxface.segments.run_segmented``): the identity evaluation's footage (the 4 YouTube Faces
+* **Identity** (the job, ``jaxface.scale.segments.run_segmented``): the identity evaluation's footage (the 4 YouTube Faces
   clips after their enrolment tenth, as 4 cameras; gallery: 3 enrolment frames per clip + identities/), native
   size, default settings and final names; P / R / F per labelled frame (``experiments/eval_grouping.py`` rules),
   whole against segmented, and the rows whose names or ids differ.
@@ -146,7 +146,7 @@ def _track(pieces, d: int, max_tracks: int = 64):
 
 
 def _plan(total: int, n: int, k: int) -> list[tuple[int, int, int, int]]:
-    """(start, stop, own_start, own_stop), 0-based, as jaxface.segments.plan_segments plans them (align 1)."""
+    """(start, stop, own_start, own_stop), 0-based, as jaxface.scale.segments.plan_segments plans them (align 1)."""
     bounds = list(range(0, total, n)) + [total]
     if len(bounds) > 2 and bounds[-1] - bounds[-2] <= k:
         del bounds[-2]
@@ -271,8 +271,8 @@ def identity_eval(weights, settings, tmp: Path, log=print) -> dict:
     from experiments.identity_eval.data import load_clips
     from jaxface.gallery import Gallery
     from jaxface.pipeline import FacePipeline
-    from jaxface.runner import run_to_directory
-    from jaxface.segments import run_segmented
+    from jaxface.run import run_to_directory
+    from jaxface.scale.local import run_segmented
 
     clips = load_clips()
     cams = names_cameras(tmp, clips)

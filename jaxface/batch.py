@@ -36,23 +36,36 @@ from pathlib import Path
 
 import numpy as np
 
+from jaxface.gallery import Gallery, default_threshold
+from jaxface.pose import pose_from_5_batch, pose_frontalness
+from jaxface.report import write_report
+from jaxface.rundir import (
+    CSV_COLUMNS,
+    FINAL_MANIFEST,
+    ONLINE_DIR,
+    PENDING_DIR,
+    SUMMARY_FILE,
+    SummaryBuilder,
+    TrackRow,
+    csv_fields,
+    csv_text,
+    format_row,
+    summary_text,
+)
 from jaxface.trackstore import (
     FRONTALNESS,
     STORE_FILE,
     TENTATIVE_TABLE,
     THUMBNAILS_PER_TRACK,
     StoreError,
+    face_quality,
     open_store,
+    size_term,
     store_meta,
 )
 
 UNKNOWN = "unknown"
 GROUP_PREFIX = "unknown-"
-PENDING_DIR = ".jaxface_batch"
-# the job's own CSVs as it wrote them (hard links, no extra space), kept by the job's batch pass so that --resume of
-# the finished run finds the files its checkpoint recorded (jaxface.trackstore.StoreSink.begin puts them back)
-ONLINE_DIR = ".jaxface_online"
-FINAL_MANIFEST = "final_sha256.json"
 # average linkage can never bring a cluster pair holding such a pair under the cut
 CANNOT_LINK_DISTANCE = 1e9
 # A track is grouped only when one of its faces reaches this quality (else it has no usable face and stays
@@ -84,7 +97,6 @@ def default_group_threshold(variant: str) -> float:
     """The grouping cut, as a cosine similarity: the recogniser's gallery threshold (calibrated on the photos of
     ../shared/data/identities by experiments/eval_recognition.py), i.e. two tracks' mean faces must be as similar
     as a photo must be to an enrolled one to be named."""
-    from jaxface.gallery import default_threshold
 
     return float(default_threshold(variant))
 
@@ -149,8 +161,6 @@ def load_evidence(
     jaxface.trackstore.FRONTALNESS_METHODS name, default FRONTALNESS), so that a store written before the
     pose-based frontalness is judged like a new one. A row without usable points (none stored) keeps its stored
     quality and an unknown (NaN) yaw."""
-    from jaxface.pose import pose_from_5_batch, pose_frontalness
-    from jaxface.trackstore import FRONTALNESS, face_quality, size_term
 
     method = FRONTALNESS if frontalness is None else frontalness
     size = int(store_meta(db).get("embedding_size", 0))
@@ -201,22 +211,13 @@ class CsvTracks:
     together: set = field(default_factory=set)  # {((cam, a), (cam, b))} with a < b
 
 
-def _csv_text(value: str) -> str:
-    """The identity column as the job writes it (``jaxface.runner.csv_text`` where it exists)."""
-    try:
-        from jaxface.runner import csv_text
-    except ImportError:
-        return str(value).replace(",", "_")
-    return csv_text(value)
-
-
 def _parse(line: str, path: Path, number: int) -> list[str]:
     """The 12 fields of one CSV line (the identity column may be quoted, RFC 4180)."""
-    fields = next(csv.reader([line.rstrip("\n")]), [])
-    if len(fields) != 12:
+    fields = csv_fields(line)
+    if fields is None:
+        found = len(next(csv.reader([line.rstrip("\n")]), []))
         raise BatchError(
-            f"{path} line {number}: expected 12 comma-separated columns "
-            f"(frame,track_id,left,top,width,height,score,-1,-1,-1,identity,similarity), found {len(fields)}"
+            f"{path} line {number}: expected 12 comma-separated columns ({CSV_COLUMNS}), found {found}"
         )
     return fields
 
@@ -556,8 +557,6 @@ def collect_early_rows(
     them) are not added twice, so relabelling gives what the first pass gave. ``csv_tracks`` is extended with the
     added rows (span, row count, and which tracks share a frame), so names, groups and the ``tracks`` table see the
     tracks as the rewritten CSVs hold them. Tracks never reported get nothing, as in SORT."""
-    from jaxface.pipeline import TrackRow
-    from jaxface.runner import format_row
 
     tentative = load_tentative(db)
     out: dict[str, dict[int, list[str]]] = {}
@@ -638,7 +637,7 @@ def finalize(
     name_groups = NAME_GROUPS if name_groups is None else bool(name_groups)
     out_dir = Path(out_dir)
     recover(out_dir)
-    summary_path = out_dir / "summary.json"
+    summary_path = out_dir / SUMMARY_FILE
     try:
         summary = json.loads(summary_path.read_text())
     except (OSError, ValueError) as exc:
@@ -687,8 +686,6 @@ def finalize(
             _keep_online(out_dir, [info["csv"] for info in cameras.values()])
         if not online:
             pending.mkdir()
-            from jaxface.runner import SummaryBuilder
-
             builder = SummaryBuilder()
             for cam, info in cameras.items():
                 src = out_dir / info["csv"]
@@ -698,7 +695,7 @@ def finalize(
                         fields = _parse(line, src, number)
                         d = decisions[(cam, int(fields[1]))]
                         lines.append(
-                            ",".join(fields[:10] + [_csv_text(d.identity), f"{d.similarity:.4f}"])
+                            ",".join(fields[:10] + [csv_text(d.identity), f"{d.similarity:.4f}"])
                             + "\n"
                         )
                         builder.add(
@@ -757,8 +754,8 @@ def finalize(
         }
         if not online:
             summary.setdefault("run", {})["batch"] = info
-            _fsync_write(pending / "summary.json", json.dumps(summary, indent=2, default=str))
-            files.append("summary.json")
+            _fsync_write(pending / SUMMARY_FILE, summary_text(summary))
+            files.append(SUMMARY_FILE)
             _fsync_write(pending / "batch.json", json.dumps({"id": batch_id, "files": files}))
         # best first by face quality x exposure (a dark crop shows little even of a good face; the names and
         # groups never use exposure)
@@ -886,12 +883,6 @@ def restore_online(out_dir: str | Path):
 
 def _write_report(out_dir: Path) -> None:
     try:
-        from jaxface.report import (
-            write_report,
-        )  # another module's (the report page); optional until it lands
-    except ImportError:
-        return
-    try:
         write_report(out_dir)
     except Exception as exc:  # the report is a view; a failure there must not undo the names
         print(f"warning: writing the report page failed: {exc}", file=sys.stderr)
@@ -899,7 +890,7 @@ def _write_report(out_dir: Path) -> None:
 
 # ---- relabel and enrol from a run ------------------------------------------------------------------------------
 def _check_run(out_dir: Path) -> dict:
-    path = out_dir / "summary.json"
+    path = out_dir / SUMMARY_FILE
     if not out_dir.is_dir():
         raise BatchError(f"{out_dir} is not a run folder (no such folder)")
     try:
@@ -937,7 +928,6 @@ def relabel(
     """Re-match a finished run's stored embeddings against ``gallery`` (default: the run's own gallery), regroup and
     rewrite its outputs; what a fresh run with that gallery would write, without decoding a frame. ``name_groups``
     as :func:`finalize` (default NAME_GROUPS)."""
-    from jaxface.gallery import Gallery
 
     out_dir = Path(out_dir)
     _check_run(out_dir)
@@ -972,7 +962,6 @@ def enroll_from_run(
     """Add the best ``faces`` recognitions (by face quality) of the tracks labelled ``group`` in a finished run to
     ``gallery`` as ``name`` (the gallery is created for the run's recogniser when missing). Returns
     {'added', 'already_enrolled', 'tracks'}. Run ``jaxface relabel OUTDIR --gallery FILE`` afterwards."""
-    from jaxface.gallery import Gallery
 
     out_dir = Path(out_dir)
     _check_run(out_dir)

@@ -25,9 +25,21 @@ import jax.numpy as jnp
 import numpy as np
 
 import tracking
-from jaxface.detector import DetectorConfig, FaceDetections, FaceDetector, detect_faces
+from jaxface.camera_sharding import CameraSharding
+from jaxface.detector import (
+    DetectorConfig,
+    FaceDetections,
+    FaceDetector,
+    detect_faces,
+    detections_from_heads,
+)
 from jaxface.exported import cached_jit
-from jaxface.recognizer import Recognizer, bucket_size
+from jaxface.gallery import Gallery
+from jaxface.models.idnet import idnet_embed, load_idnet
+from jaxface.ops.align import align_faces, template_for
+from jaxface.recognizer import Recognizer, bucket_size, embed_faces
+from jaxface.rundir import TrackRow
+from jaxface.runner import MemorySink, run_job
 
 UNKNOWN = "unknown"
 # the job's face-count buckets: the network runs only the chunks holding faces (embed_faces compute_prefix), so few
@@ -220,8 +232,6 @@ def heads_track_step(
 ):
     """:func:`detect_track_step` after the network: raw heads (the onnxruntime backend's) -> decoding, top-k, NMS
     (``jaxface.detector.detections_from_heads``) -> SORT step of every camera (pure)."""
-    from jaxface.detector import detections_from_heads
-
     det = detections_from_heads(
         loc,
         conf,
@@ -244,8 +254,6 @@ def heads_track_step(
 def _align_gathered(frames_uint8, cams, landmarks5, valid, *, crop_hw):
     """The aligned crops (N, 1, h, w, 3) float32 and their mask (N, 1) of N faces, each from its camera's frame
     (embed_faces' alignment; the onnxruntime backend embeds them)."""
-    from jaxface.ops.align import align_faces, template_for
-
     crops, _, ok = align_faces(
         frames_uint8[cams], landmarks5, valid, crop_hw=crop_hw, template=template_for(crop_hw)
     )
@@ -255,8 +263,6 @@ def _align_gathered(frames_uint8, cams, landmarks5, valid, *, crop_hw):
 @cached_jit(static_argnames=("config", "chunk_size"))
 def _embed_gathered(rec_params, frames_uint8, cams, landmarks5, valid, *, config, chunk_size):
     """Align and embed N faces, each from its own camera's frame (frames gathered on the device)."""
-    from jaxface.recognizer import embed_faces
-
     return embed_faces(
         rec_params,
         frames_uint8[cams],
@@ -387,19 +393,6 @@ class TrackIdentities:
         return out
 
 
-@dataclass
-class TrackRow:
-    """One reported face of one camera on one frame (pixels of the input frames)."""
-
-    frame: int  # 1-based frame number of the camera
-    track_id: int  # per camera, 1-based
-    box_xyxy: tuple[float, float, float, float]
-    score: float  # detection score; -1 on frames where the box is a Kalman prediction only
-    identity: str
-    similarity: float
-    landmarks: np.ndarray | None = None  # (5, 2), when the row came from a detection
-
-
 class FacePipeline:
     """Detector, recogniser, gallery and tracker, loaded once and compiled once for a camera layout.
 
@@ -416,8 +409,6 @@ class FacePipeline:
         detector: str = "retinaface",
         config: PipelineConfig = PipelineConfig(),
     ):
-        from jaxface.gallery import Gallery
-
         self.config = config
         self.detector = FaceDetector(weights, detector, config.detector_config())
         self.recognizer = Recognizer(weights, recognizer)
@@ -450,8 +441,6 @@ class FacePipeline:
         # without a gallery
         self.on_recognition = None
         if config.idnet is not None:
-            from jaxface.models.idnet import load_idnet
-
             try:
                 self.idnet = load_idnet(config.idnet)
             except (FileNotFoundError, ValueError) as exc:
@@ -505,8 +494,6 @@ class FacePipeline:
 
     def _camera_sharding(self, num_cameras: int):
         """The job's camera mesh for this camera count (None: one device, or ``shard_cameras`` off)."""
-        from jaxface.camera_sharding import CameraSharding
-
         if not getattr(self, "shard_cameras", True):
             return None
         cache = self.__dict__.setdefault("_camera_shardings", {})
@@ -679,8 +666,6 @@ class FacePipeline:
 
     def _add_appearance(self, frames_device, wanted, width, detections, tracks, identities) -> None:
         """Identity-network embeddings of the same faces (one whole-frame pass per camera, read out per box)."""
-        from jaxface.models.idnet import idnet_embed
-
         num_cams = len(wanted)
         boxes = np.zeros((num_cams, width, 4), np.float32)
         lmk = np.zeros((num_cams, width, 5, 2), np.float32)
@@ -783,8 +768,6 @@ class FacePipeline:
     def process(self, cameras: list, fps: float = 25.0) -> list[list[TrackRow]]:
         """Run the job on in-memory footage: ``cameras`` is a list of (F, H, W, 3) uint8 BGR arrays (or lists of
         frames, or paths). Returns every reported row of every camera."""
-        from jaxface.runner import MemorySink, run_job
-
         sink = MemorySink()
         run_job(
             self,
@@ -797,7 +780,8 @@ class FacePipeline:
         return sink.rows
 
     def run(self, inputs: list, out_dir: str | Path, **kwargs):
-        """Run the job on files and write the outputs (see ``jaxface.runner.run_to_directory``)."""
-        from jaxface.runner import run_to_directory
+        """Run the job on files and write the outputs (see :func:`jaxface.run.run_to_directory`)."""
+        # the public facade composes the two passes one layer up (the one upward import: .importlinter)
+        from jaxface.run import run_to_directory
 
         return run_to_directory(self, inputs, out_dir, **kwargs)

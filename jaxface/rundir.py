@@ -1,14 +1,211 @@
-"""The run folder's contract with the files around it: what a job may never write over or delete.
+"""The run folder's contract: the one place that knows the on-disk layout of a run (``OUTDIR``).
 
-A job's inputs can sit inside its output folder (``jaxface track d/cam.mp4 --out d``). Whatever the options
+Every file and folder name a run writes, the row type and the format and parse of one CSV line, the summary's
+serialisation and the errors about the folder live here; the job, the batch pass, the segment merge and the Ray
+driver import them instead of spelling them out (docs/architecture.md, docs/outputs.md).
+
+What a job may never write over or delete: a job's inputs can sit inside its output folder (``jaxface track d/cam.mp4 --out d``). Whatever the options
 (``--force``, ``--resume``, ``--video``), nothing the job writes or deletes may be one of its inputs: a video file,
 a folder of frames or anything inside one. :class:`InputGuard` knows the inputs of one job and answers, for a path
 the job is about to write or delete, whether it is one of them (the same file by device and inode, so hard links and
 symbolic links to an input count too, or a path inside an input folder).
 """
 
+import csv
+import json
+import math
 import os
+from dataclasses import dataclass
 from pathlib import Path
+
+import numpy as np
+
+from jaxface._text import spreadsheet_safe
+
+# ---- names -----------------------------------------------------------------------------------------------------
+SUMMARY_FILE = "summary.json"  # who appeared where and when, per camera its frames and errors, the run's metadata
+STORE_FILE = (
+    "tracks.db"  # the track store (jaxface.trackstore): every recognition, thumbnails, tracks
+)
+REPORT_FILE = "report.html"  # the page (jaxface.report)
+CHECKPOINT_DIR = ".jaxface_checkpoint"  # checkpoint.jxc: what --resume continues
+CHECKPOINT_FILE = "checkpoint.jxc"
+RESERVE_FILE = ".jaxface_reserve"  # room for the final summary on a full disk, while the job runs
+WRITE_TEST_FILE = ".jaxface_write_test"  # the probe that the folder is writable
+PENDING_DIR = ".jaxface_batch"  # the batch pass's new files before they replace the job's (batch.json: the plan)
+# the job's own CSVs as it wrote them (hard links, no extra space), kept by the batch pass so that --resume of the
+# finished run finds the files its checkpoint recorded; FINAL_MANIFEST: the sha256 of the final CSVs
+ONLINE_DIR = ".jaxface_online"
+FINAL_MANIFEST = "final_sha256.json"
+SEGMENTS_DIR = ".jaxface_segments"  # <camera>/<index:05d>/: one segment's own run folder; job.json
+DONE_FILE = "DONE.json"
+JOB_FILE = "job.json"
+RAY_STATE_DIR = (
+    ".jaxface_ray"  # workers/<pid>.json: what each Ray worker is doing (removed at the end)
+)
+CSV_SUFFIX = ".csv"
+
+
+def csv_name(camera: str) -> str:
+    """A camera's CSV in the run folder."""
+    return f"{camera}{CSV_SUFFIX}"
+
+
+# ---- errors ----------------------------------------------------------------------------------------------------
+class OutputError(OSError):
+    """The output folder cannot be used or written."""
+
+
+class ResumeError(OutputError):
+    """``--resume`` cannot continue this folder: no or a damaged checkpoint, or another job's (inputs, config...)."""
+
+
+class JobError(ValueError):
+    """The job's arguments are unusable (an input given twice, colliding camera names, a bad fps...)."""
+
+
+# ---- rows --------------------------------------------------------------------------------------------------------
+@dataclass
+class TrackRow:
+    """One reported face of one camera on one frame (pixels of the input frames)."""
+
+    frame: int  # 1-based frame number of the camera
+    track_id: int  # per camera, 1-based
+    box_xyxy: tuple[float, float, float, float]
+    score: float  # detection score; -1 on frames where the box is a Kalman prediction only
+    identity: str
+    similarity: float
+    landmarks: np.ndarray | None = None  # (5, 2), when the row came from a detection
+
+
+CSV_COLUMNS = "frame,track_id,left,top,width,height,score,-1,-1,-1,identity,similarity"
+
+
+def csv_text(value: str) -> str:
+    """A text field that CSV readers parse back and spreadsheets do not run (OWASP "CSV injection"): control
+    characters (newlines, tabs...) become spaces, a field starting with ``= + - @`` gets a leading ``'``, and a field
+    holding ``,`` or ``"`` is quoted with ``"`` doubled (RFC 4180), so ``csv.reader`` returns the escaped text."""
+    text = spreadsheet_safe(
+        "".join(" " if ord(ch) < 32 or ord(ch) == 127 else ch for ch in str(value))
+    )
+    if "," in text or '"' in text:
+        text = '"' + text.replace('"', '""') + '"'
+    return text
+
+
+def format_row(r: TrackRow) -> str:
+    """One CSV line (MOTChallenge columns, then identity and similarity); the identity is escaped by csv_text."""
+    x1, y1, x2, y2 = r.box_xyxy
+    name = csv_text(r.identity)
+    return (
+        f"{r.frame},{r.track_id},{x1:.2f},{y1:.2f},{x2 - x1:.2f},{y2 - y1:.2f},{r.score:.4f},-1,-1,-1,"
+        f"{name},{r.similarity:.4f}\n"
+    )
+
+
+def csv_fields(line: str) -> list[str] | None:
+    """The 12 fields of one CSV line as :func:`format_row` writes it (the identity may be quoted, RFC 4180), or None
+    when the line has another number of fields (the caller names the file and line)."""
+    fields = next(csv.reader([line.rstrip("\n")]), [])
+    return fields if len(fields) == 12 else None
+
+
+# ---- the summary -------------------------------------------------------------------------------------------------
+def strict_json(obj):
+    """``obj`` with every NaN/inf float replaced by None, so ``json.dumps(allow_nan=False)`` writes strict JSON."""
+    if isinstance(obj, float):
+        return obj if math.isfinite(obj) else None
+    if isinstance(obj, dict):
+        return {k: strict_json(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [strict_json(v) for v in obj]
+    if isinstance(obj, np.generic):
+        return strict_json(obj.item())
+    return obj
+
+
+def json_default(obj):
+    """What JSON cannot hold natively, as the run folder's files write it (NumPy values as numbers and lists)."""
+    if isinstance(obj, np.generic):
+        return obj.item()
+    if isinstance(obj, np.ndarray):
+        return obj.tolist()
+    return str(obj)
+
+
+class SummaryBuilder:
+    """Who appeared where and when, accumulated row by row (constant memory per identity and camera segment)."""
+
+    def __init__(self, gap_s: float = 1.0):
+        self.gap_s = gap_s
+        self.data: dict = {}
+        # (identity, camera) -> the set of its "tracks" list: a lookup per row, not a scan of every track so far
+        # (hours of an unenrolled crowd make thousands of tracks per camera); rebuilt from the lists when needed
+        self._track_sets: dict = {}
+
+    def add(self, camera: str, fps: float, row: TrackRow) -> None:
+        ident = self.data.setdefault(row.identity, {})
+        cam = ident.setdefault(
+            camera,
+            {
+                "frames": 0,
+                "first_frame": row.frame,
+                "last_frame": row.frame,
+                "segments": [],
+                "tracks": [],
+            },
+        )
+        # frames counts distinct frames where this identity is on this camera
+        if cam.get("_last_counted") != row.frame:
+            cam["frames"] += 1
+            cam["_last_counted"] = row.frame
+        cam["first_frame"] = min(cam["first_frame"], row.frame)
+        cam["last_frame"] = max(cam["last_frame"], row.frame)
+        t = (row.frame - 1) / fps
+        segs = cam["segments"]
+        if segs and t - segs[-1][1] <= self.gap_s:
+            segs[-1][1] = t
+        else:
+            segs.append([t, t])
+        seen = self._track_sets.get((row.identity, camera))
+        if seen is None:
+            seen = self._track_sets[(row.identity, camera)] = set(cam["tracks"])
+        if row.track_id not in seen:
+            seen.add(row.track_id)
+            cam["tracks"].append(row.track_id)
+
+    def to_json(self, fps_by_camera: dict[str, float]) -> dict:
+        out = {}
+        for name, cams in sorted(self.data.items()):
+            entry = {"cameras": {}, "total_frames": 0}
+            for cam, d in sorted(cams.items()):
+                fps = fps_by_camera.get(cam, 25.0)
+                entry["cameras"][cam] = {
+                    "frames": d["frames"],
+                    "first_frame": d["first_frame"],
+                    "last_frame": d["last_frame"],
+                    "first_time_s": round((d["first_frame"] - 1) / fps, 3),
+                    "last_time_s": round((d["last_frame"] - 1) / fps, 3),
+                    "time_ranges_s": [
+                        [round(a, 3), round(b + 1 / fps, 3)] for a, b in d["segments"]
+                    ],
+                    "track_ids": sorted(d["tracks"]),
+                }
+                entry["total_frames"] += d["frames"]
+            out[name] = entry
+        return out
+
+    def state(self) -> dict:
+        return self.data
+
+    def restore(self, data: dict) -> None:
+        self.data = data
+        self._track_sets = {}
+
+
+def summary_text(payload: dict) -> str:
+    """``summary.json``'s text: strict JSON (no NaN), indented by 2; every writer of a summary goes through here."""
+    return json.dumps(strict_json(payload), indent=2, allow_nan=False, default=json_default)
 
 
 def _identity(path: str | Path) -> tuple[int, int] | None:

@@ -1,6 +1,6 @@
 """The stateful shell of the multi-camera job: readers in, compiled steps, writers out, checkpoints for --resume.
 
-Output folder layout (documented in the README):
+Output folder layout (documented in docs/outputs.md; the names are jaxface.rundir's):
 
 * ``<camera>.csv``: MOTChallenge rows ``frame,track_id,left,top,width,height,score,-1,-1,-1,identity,similarity``
   (no header; score -1 where the box is a Kalman prediction on a frame without detection), appended and flushed as the
@@ -47,9 +47,30 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from jaxface import __version__
 from jaxface._fs import fsync_dir
-from jaxface._text import spreadsheet_safe
-from jaxface.rundir import InputGuard
+from jaxface.detector import letterbox
+from jaxface.rundir import (
+    CHECKPOINT_DIR,
+    CHECKPOINT_FILE,
+    ONLINE_DIR,
+    PENDING_DIR,
+    REPORT_FILE,
+    RESERVE_FILE,
+    SEGMENTS_DIR,
+    STORE_FILE,
+    SUMMARY_FILE,
+    WRITE_TEST_FILE,
+    InputGuard,
+    JobError,
+    OutputError,
+    ResumeError,
+    SummaryBuilder,
+    TrackRow,
+    format_row,
+    json_default,
+    summary_text,
+)
 from jaxface.video import (
     IMAGE_SUFFIXES,
     CameraReader,
@@ -61,10 +82,8 @@ from jaxface.video import (
 )
 
 if TYPE_CHECKING:  # the job loop is driven by the facade and never imports it
-    from jaxface.pipeline import FacePipeline, TrackIdentities, TrackRow
+    from jaxface.pipeline import FacePipeline, TrackIdentities
 
-CHECKPOINT_DIR = ".jaxface_checkpoint"
-CHECKPOINT_FILE = "checkpoint.jxc"
 CHECKPOINT_MAGIC = b"JAXFACE-CHECKPOINT 2\n"
 CHECKPOINT_FORMAT = 2
 # checkpoint files of jaxface before format 2 (two files renamed one after the other); recognised, never resumed
@@ -74,35 +93,21 @@ _LEGACY_CHECKPOINT_FILES = (
     "checkpoint.tmp.json",
     "tracker.tmp.npz",
 )
-RESERVE_FILE = ".jaxface_reserve"
 RESERVE_BYTES = (
     4 * 2**20
 )  # room for the final summary on a full disk (summaries of long runs are ~100 kB)
-SUMMARY_FILE = "summary.json"
 _FIXED_OUTPUTS = (
     SUMMARY_FILE,
     "summary.json.partial",
     f".{SUMMARY_FILE}.tmp",
     RESERVE_FILE,
-    ".jaxface_write_test",
-    "tracks.db",  # the track store (jaxface.trackstore) and its SQLite journal
-    "tracks.db-journal",
+    WRITE_TEST_FILE,
+    STORE_FILE,  # the track store (jaxface.trackstore) and its SQLite journal
+    f"{STORE_FILE}-journal",
 )
 
 # the folders a job (its batch pass, segments, Ray) writes inside OUTDIR besides the checkpoint's
-_JOB_DIRS = (".jaxface_batch", ".jaxface_online", ".jaxface_online.final", ".jaxface_segments")
-
-
-class OutputError(OSError):
-    """The output folder cannot be used or written."""
-
-
-class ResumeError(OutputError):
-    """``--resume`` cannot continue this folder: no or a damaged checkpoint, or another job's (inputs, config...)."""
-
-
-class JobError(ValueError):
-    """The job's arguments are unusable (an input given twice, colliding camera names, a bad fps...)."""
+_JOB_DIRS = (PENDING_DIR, ONLINE_DIR, f"{ONLINE_DIR}.final", SEGMENTS_DIR)
 
 
 def _open_for_write(path: Path, mode: str):
@@ -144,19 +149,6 @@ def _atomic_write(path: Path, data: bytes, durable: bool = False) -> None:
         fsync_dir(path.parent)
 
 
-def strict_json(obj):
-    """``obj`` with every NaN/inf float replaced by None, so ``json.dumps(allow_nan=False)`` writes strict JSON."""
-    if isinstance(obj, float):
-        return obj if math.isfinite(obj) else None
-    if isinstance(obj, dict):
-        return {k: strict_json(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [strict_json(v) for v in obj]
-    if isinstance(obj, np.generic):
-        return strict_json(obj.item())
-    return obj
-
-
 def _tag_nonfinite(obj):
     """Checkpoint JSON keeps NaN/inf exactly (as tagged objects) and stays strict JSON."""
     if isinstance(obj, float) and not math.isfinite(obj):
@@ -170,76 +162,6 @@ def _tag_nonfinite(obj):
 
 def _untag_nonfinite(d: dict):
     return float(d["__float__"]) if set(d) == {"__float__"} else d
-
-
-class SummaryBuilder:
-    """Who appeared where and when, accumulated row by row (constant memory per identity and camera segment)."""
-
-    def __init__(self, gap_s: float = 1.0):
-        self.gap_s = gap_s
-        self.data: dict = {}
-        # (identity, camera) -> the set of its "tracks" list: a lookup per row, not a scan of every track so far
-        # (hours of an unenrolled crowd make thousands of tracks per camera); rebuilt from the lists when needed
-        self._track_sets: dict = {}
-
-    def add(self, camera: str, fps: float, row: "TrackRow") -> None:
-        ident = self.data.setdefault(row.identity, {})
-        cam = ident.setdefault(
-            camera,
-            {
-                "frames": 0,
-                "first_frame": row.frame,
-                "last_frame": row.frame,
-                "segments": [],
-                "tracks": [],
-            },
-        )
-        # frames counts distinct frames where this identity is on this camera
-        if cam.get("_last_counted") != row.frame:
-            cam["frames"] += 1
-            cam["_last_counted"] = row.frame
-        cam["first_frame"] = min(cam["first_frame"], row.frame)
-        cam["last_frame"] = max(cam["last_frame"], row.frame)
-        t = (row.frame - 1) / fps
-        segs = cam["segments"]
-        if segs and t - segs[-1][1] <= self.gap_s:
-            segs[-1][1] = t
-        else:
-            segs.append([t, t])
-        seen = self._track_sets.get((row.identity, camera))
-        if seen is None:
-            seen = self._track_sets[(row.identity, camera)] = set(cam["tracks"])
-        if row.track_id not in seen:
-            seen.add(row.track_id)
-            cam["tracks"].append(row.track_id)
-
-    def to_json(self, fps_by_camera: dict[str, float]) -> dict:
-        out = {}
-        for name, cams in sorted(self.data.items()):
-            entry = {"cameras": {}, "total_frames": 0}
-            for cam, d in sorted(cams.items()):
-                fps = fps_by_camera.get(cam, 25.0)
-                entry["cameras"][cam] = {
-                    "frames": d["frames"],
-                    "first_frame": d["first_frame"],
-                    "last_frame": d["last_frame"],
-                    "first_time_s": round((d["first_frame"] - 1) / fps, 3),
-                    "last_time_s": round((d["last_frame"] - 1) / fps, 3),
-                    "time_ranges_s": [
-                        [round(a, 3), round(b + 1 / fps, 3)] for a, b in d["segments"]
-                    ],
-                    "track_ids": sorted(d["tracks"]),
-                }
-                entry["total_frames"] += d["frames"]
-            out[name] = entry
-        return out
-
-    def state(self) -> dict:
-        return self.data
-
-    def restore(self, data: dict) -> None:
-        self.data = data
-        self._track_sets = {}
 
 
 class MemorySink:
@@ -270,28 +192,6 @@ class MemorySink:
 
     def finish(self, status: str, report: dict):
         self.report = report
-
-
-def csv_text(value: str) -> str:
-    """A text field that CSV readers parse back and spreadsheets do not run (OWASP "CSV injection"): control
-    characters (newlines, tabs...) become spaces, a field starting with ``= + - @`` gets a leading ``'``, and a field
-    holding ``,`` or ``"`` is quoted with ``"`` doubled (RFC 4180), so ``csv.reader`` returns the escaped text."""
-    text = spreadsheet_safe(
-        "".join(" " if ord(ch) < 32 or ord(ch) == 127 else ch for ch in str(value))
-    )
-    if "," in text or '"' in text:
-        text = '"' + text.replace('"', '""') + '"'
-    return text
-
-
-def format_row(r: "TrackRow") -> str:
-    """One CSV line (MOTChallenge columns, then identity and similarity); the identity is escaped by csv_text."""
-    x1, y1, x2, y2 = r.box_xyxy
-    name = csv_text(r.identity)
-    return (
-        f"{r.frame},{r.track_id},{x1:.2f},{y1:.2f},{x2 - x1:.2f},{y2 - y1:.2f},{r.score:.4f},-1,-1,-1,"
-        f"{name},{r.similarity:.4f}\n"
-    )
 
 
 class DirectorySink:
@@ -334,7 +234,7 @@ class DirectorySink:
             raise OutputError(f"output folder {self.out_dir} exists and is a file")
         try:
             self.out_dir.mkdir(parents=True, exist_ok=True)
-            probe = self.out_dir / ".jaxface_write_test"
+            probe = self.out_dir / WRITE_TEST_FILE
             probe.write_text("ok")
             probe.unlink()
         except OSError as exc:
@@ -393,7 +293,7 @@ class DirectorySink:
         return meta, arrays
 
     def _folder_entries(self) -> list[str]:
-        return sorted(p.name for p in self.out_dir.iterdir() if p.name != ".jaxface_write_test")
+        return sorted(p.name for p in self.out_dir.iterdir() if p.name != WRITE_TEST_FILE)
 
     def _verify_resume(self, infos, fingerprint):
         """The checkpoint to resume from, after checking it against this job and the CSVs (ResumeError if not)."""
@@ -535,7 +435,7 @@ class DirectorySink:
 
     def _planned_outputs(self, infos) -> list[Path]:
         """Every path this job may write or replace in the folder (one stands for each folder it writes in)."""
-        paths = [self.out_dir / n for n in _FIXED_OUTPUTS] + [self.out_dir / "report.html"]
+        paths = [self.out_dir / n for n in _FIXED_OUTPUTS] + [self.out_dir / REPORT_FILE]
         paths += [self.ckpt_path] + [self.out_dir / d / "x" for d in _JOB_DIRS]
         for i in infos:
             paths.append(self.out_dir / f"{i.name}.csv")
@@ -617,7 +517,7 @@ class DirectorySink:
             "summary": self.summary.state(),
             "errors": self.errors,
         }
-        text = json.dumps(_tag_nonfinite(meta), allow_nan=False, default=_json_default)
+        text = json.dumps(_tag_nonfinite(meta), allow_nan=False, default=json_default)
         buf = io.BytesIO()
         np.savez(buf, __meta__=np.frombuffer(text.encode("utf-8"), np.uint8), **arrays)
         payload = buf.getvalue()
@@ -645,8 +545,7 @@ class DirectorySink:
             "errors": self.errors,
             "run": {**self.meta, **(report or {})},
         }
-        text = json.dumps(strict_json(payload), indent=2, allow_nan=False, default=_json_default)
-        _atomic_write(self.out_dir / SUMMARY_FILE, text.encode("utf-8"))
+        _atomic_write(self.out_dir / SUMMARY_FILE, summary_text(payload).encode("utf-8"))
 
     def finish(self, status: str, report: dict):
         # first give the reserve back: on a full disk it is what lets the final summary be written
@@ -700,14 +599,6 @@ def _checkpoint_problem(data: bytes) -> str | None:
     return None
 
 
-def _json_default(obj):
-    if isinstance(obj, np.generic):
-        return obj.item()
-    if isinstance(obj, np.ndarray):
-        return obj.tolist()
-    return str(obj)
-
-
 def _listing(names: list[str], limit: int = 5) -> str:
     return ", ".join(names[:limit]) + (
         f" and {len(names) - limit} more" if len(names) > limit else ""
@@ -754,7 +645,7 @@ def gallery_content_sha256(gallery) -> str | None:
 
 def describe_input(item, name: str) -> dict:
     """What a camera input is, for the resume fingerprint: a file's size and mtime, a frame folder's files."""
-    # an opened source that describes itself (a frame range of a camera: jaxface.segments.RangeSource)
+    # an opened source that describes itself (a frame range of a camera: jaxface.scale.segments.RangeSource)
     if hasattr(item, "fingerprint"):
         return item.fingerprint(name)
     if not isinstance(item, (str, Path)):
@@ -811,7 +702,6 @@ def pipeline_metadata(pipe: "FacePipeline") -> dict:
 def job_fingerprint(pipe: "FacePipeline", inputs: list, names: list[str], fps) -> dict:
     """Everything that decides a job's output: inputs (sizes, mtimes), config, threshold, gallery content, weights,
     jaxface version. ``--resume`` refuses a checkpoint whose fingerprint differs."""
-    from jaxface import __version__
 
     md = pipeline_metadata(pipe)
     return {
@@ -1024,8 +914,6 @@ def probe_face_heights(pipe: "FacePipeline", sources, scale: float = 1.0) -> lis
     import jax
     import jax.numpy as jnp
 
-    from jaxface.detector import letterbox
-
     hws = [processed_hw(s.info.height, s.info.width, scale) for s in sources]
     canvas_hw = (max(canvas_bucket(hw)[0] for hw in hws), max(canvas_bucket(hw)[1] for hw in hws))
     mean = pipe.detector.model_config.mean_bgr
@@ -1228,8 +1116,6 @@ def run_job(
     import jax.numpy as jnp
 
     import tracking
-    from jaxface import __version__
-    from jaxface.detector import letterbox
 
     _check_job_arguments(inputs, names, fps, max_frames)
     if scales is not None and (
@@ -1573,45 +1459,3 @@ def _check_job_arguments(inputs, names, fps, max_frames) -> None:
             check_camera_names(list(names), len(inputs))
         except ValueError as exc:
             raise JobError(str(exc)) from exc
-
-
-def run_to_directory(
-    pipe: "FacePipeline",
-    inputs: list,
-    out_dir,
-    *,
-    video: bool = False,
-    resume: bool = False,
-    progress: bool | None = None,
-    fps: float | None = None,
-    checkpoint_every: int = 100,
-    max_frames: int | None = None,
-    force: bool = False,
-    names: list[str] | None = None,
-    store: bool = True,
-    online: bool = False,
-) -> dict:
-    """Run the job into ``out_dir`` (layout in the module docstring). A non-empty ``out_dir`` is refused unless
-    ``resume`` (continue its checkpoint, after checking it is this job's) or ``force`` (delete this job's earlier
-    outputs there first; other files stay). ``store`` also writes ``tracks.db`` and, when the job completes, gives
-    every track its final name (``jaxface.trackstore``, docs/batch.md); ``online`` keeps the online names."""
-    if resume and force:
-        raise JobError(
-            "resume and force exclude each other: resume continues a run, force starts it again"
-        )
-    _check_job_arguments(inputs, names, fps, max_frames)
-    sink = DirectorySink(out_dir, video=video, checkpoint_every=checkpoint_every, force=force)
-    if store:
-        from jaxface.trackstore import attach_store
-
-        sink = attach_store(pipe, sink, online=online)
-    return run_job(
-        pipe,
-        inputs,
-        sink,
-        names=names,
-        fps=fps,
-        progress=progress,
-        resume=resume,
-        max_frames=max_frames,
-    )

@@ -22,7 +22,12 @@ from pathlib import Path
 
 import numpy as np
 
-STORE_FILE = "tracks.db"
+from jaxface import __version__
+from jaxface._sqlite import sqlite_uri
+from jaxface.gallery import default_threshold
+from jaxface.pose import pose_from_5_batch, pose_frontalness
+from jaxface.rundir import ONLINE_DIR, STORE_FILE
+
 SCHEMA_VERSION = "1"
 THUMBNAILS_PER_TRACK = 3
 THUMBNAIL_SIZE = 112  # px, square
@@ -95,7 +100,6 @@ def pose_frontalness5(landmarks5) -> np.ndarray:
     """Frontalness from the head pose of the five points: (..., 5, 2) -> (...,) in [0, 1]
     (:func:`jaxface.pose.pose_frontalness` of :func:`jaxface.pose.pose_from_5_batch`, the NumPy form of
     ``pose_from_5``; 0 where the pose is unknown)."""
-    from jaxface.pose import pose_from_5_batch, pose_frontalness
 
     return pose_frontalness(pose_from_5_batch(landmarks5))
 
@@ -129,7 +133,7 @@ def thumbnail_jpeg(frame, box_xyxy, size: int = THUMBNAIL_SIZE) -> bytes:
 
 # ---- opening ---------------------------------------------------------------------------------------------------
 def connect(path: Path) -> sqlite3.Connection:
-    db = sqlite3.connect(str(path))
+    db = sqlite3.connect(sqlite_uri(path, "rwc"), uri=True)
     db.execute("PRAGMA journal_mode=DELETE")
     return db
 
@@ -156,7 +160,7 @@ def open_store(out_dir: str | Path, write: bool = False) -> sqlite3.Connection:
             "--no-store; run `jaxface track` again to make one"
         )
     try:
-        db = sqlite3.connect(f"file:{path}?mode={'rw' if write else 'ro'}", uri=True)
+        db = sqlite3.connect(sqlite_uri(path, "rw" if write else "ro"), uri=True)
         tables = {r[0] for r in db.execute("SELECT name FROM sqlite_master WHERE type = 'table'")}
     except sqlite3.DatabaseError as exc:
         raise StoreError(f"{path} is not a jaxface track store ({exc})") from exc
@@ -182,14 +186,21 @@ def store_meta(db: sqlite3.Connection) -> dict:
 
 # ---- the sink ------------------------------------------------------------------------------------------------
 class StoreSink:
-    """Wraps the job's DirectorySink: passes every call on, writes ``tracks.db`` beside it and runs the batch pass
-    (:func:`jaxface.batch.finalize`) when the job completes. ``online=True`` keeps the online names in the CSVs and
-    the summary (the store is still written, so ``jaxface relabel`` can name the run later)."""
+    """Wraps the job's DirectorySink: passes every call on and writes ``tracks.db`` beside it. When the job
+    completes, ``batch_ready`` says the store is whole: the caller (:func:`jaxface.run.run_with_store`) then runs
+    the batch pass. ``online=True`` is recorded for it (the online names stay in the CSVs and the summary; the store
+    is still written, so ``jaxface relabel`` can name the run later).
 
-    def __init__(self, inner, pipe, online: bool = False):
+    ``swap_back(out_dir)``: on ``--resume``, called before the folder is verified; it puts the job's own CSVs back
+    where the batch pass replaced them and returns ``(undo, done)`` (or None when there was nothing to put back):
+    ``undo()`` when the resume is refused, ``done()`` when it goes on (:func:`jaxface.batch.restore_online`)."""
+
+    def __init__(self, inner, pipe, online: bool = False, swap_back=None):
         self.inner = inner
         self.pipe = pipe
         self.online = online
+        self.swap_back = swap_back
+        self.batch_ready = False
         self.out_dir = Path(inner.out_dir)
         self.db: sqlite3.Connection | None = None
         self.infos = []
@@ -214,11 +225,9 @@ class StoreSink:
 
     # -- the sink interface --
     def begin(self, infos, meta, resume: bool):
-        from jaxface.batch import ONLINE_DIR, restore_online
-
         # a finished run: its CSVs as the job wrote them (the checkpoint's) go back first, and return to their
         # final names when the resume is refused
-        swap = restore_online(self.out_dir) if resume else None
+        swap = self.swap_back(self.out_dir) if resume and self.swap_back is not None else None
         try:
             restored = self.inner.begin(infos, meta, resume)
         except BaseException:
@@ -319,8 +328,6 @@ class StoreSink:
         self.store_s += time.perf_counter() - t0
 
     def _meta(self, meta: dict) -> dict:
-        from jaxface import __version__
-        from jaxface.batch import default_group_threshold
 
         rec = self.pipe.recognizer.identity
         gallery = self.pipe.gallery
@@ -332,7 +339,7 @@ class StoreSink:
             "embedding_size": str(rec["embedding_size"]),
             "gallery": "" if gallery is None else str(Path(gallery.path).resolve()),
             "threshold": repr(float(self.pipe.threshold)),
-            "group_threshold": repr(default_group_threshold(rec["variant"])),
+            "group_threshold": repr(float(default_threshold(rec["variant"]))),
             "config": json.dumps(meta.get("config", {}), default=str),
             "started": str(meta.get("started", "")),
         }
@@ -442,23 +449,11 @@ class StoreSink:
             return
         self.db.close()
         self.db = None
-        if status != "complete" or not self.enabled:
-            return
-        from jaxface.batch import BatchError, finalize
+        self.batch_ready = status == "complete" and self.enabled
 
-        try:
-            result = finalize(
-                self.out_dir,
-                gallery=self.pipe.gallery,
-                threshold=self.pipe.threshold,
-                online=self.online,
-                keep_online=True,
-            )
-            report["batch"] = result
-        except (BatchError, StoreError, OSError, sqlite3.Error) as exc:
-            self._batch_failed(
-                report, f"the batch pass (final names, groups) failed: {exc}", status
-            )
+    def batch_failed(self, report, message, status):
+        """Say in the summary (and on stderr) that the batch pass failed: the outputs keep the online names."""
+        self._batch_failed(report, message, status)
 
     def _batch_failed(self, report, message, status):
         print(f"error: {message}; the outputs keep the online names", file=sys.stderr)
@@ -470,6 +465,6 @@ class StoreSink:
             pass
 
 
-def attach_store(pipe, sink, online: bool = False) -> StoreSink:
+def attach_store(pipe, sink, online: bool = False, swap_back=None) -> StoreSink:
     """The job's DirectorySink with a track store beside it (what ``run_to_directory`` uses by default)."""
-    return StoreSink(sink, pipe, online=online)
+    return StoreSink(sink, pipe, online=online, swap_back=swap_back)

@@ -366,7 +366,7 @@ def camera_names(paths: list[str]) -> list[str]:
 
 def open_source(item, name: str, fps: float | None = None) -> FrameSource:
     """A video file, a folder of frames, or an in-memory array of frames."""
-    # an opened source passes through (a frame range of a camera: jaxface.segments.RangeSource)
+    # an opened source passes through (a frame range of a camera: jaxface.scale.segments.RangeSource)
     if isinstance(item, FrameSource):
         return item
     if not isinstance(item, (str, Path)):

@@ -1,6 +1,6 @@
 """Converted weights on disk: one sub-directory per model inside a weights directory.
 
-Format (documented in the README): ``WEIGHTS_DIR/NAME/params.npz`` holds every parameter as a float32 array under its
+Format (documented in docs/outputs.md): ``WEIGHTS_DIR/NAME/params.npz`` holds every parameter as a float32 array under its
 '/'-joined Flax path (read with ``allow_pickle=False``), and ``WEIGHTS_DIR/NAME/model.json`` records the model kind,
 its config, the source checkpoint and its sha256, and the jaxface version that converted it.
 

@@ -381,15 +381,15 @@ def _job(weights_dir, inputs, out, gallery, **kwargs):
     import time
 
     from jaxface.pipeline import FacePipeline
-    from jaxface.runner import DirectorySink, run_job
-    from jaxface.trackstore import attach_store
+    from jaxface.run import run_with_store
+    from jaxface.runner import DirectorySink
 
     pipe = FacePipeline(gallery, weights_dir)
     every = kwargs.pop("checkpoint_every", 100)
     online = kwargs.pop("online", False)
-    sink = attach_store(pipe, DirectorySink(out, checkpoint_every=every), online=online)
+    sink = DirectorySink(out, checkpoint_every=every)
     t0 = time.perf_counter()
-    report = run_job(pipe, inputs, sink, progress=False, **kwargs)
+    report = run_with_store(pipe, inputs, sink, online=online, progress=False, **kwargs)
     report["wall_s"] = time.perf_counter() - t0
     return report
 

@@ -28,17 +28,17 @@ from jaxface.cli import main
 from jaxface.detector import read_image
 from jaxface.gallery import Gallery
 from jaxface.pipeline import FacePipeline, PipelineConfig
-from jaxface.runner import (
+from jaxface.rundir import (
     CHECKPOINT_DIR,
     CHECKPOINT_FILE,
     RESERVE_FILE,
-    DirectorySink,
     JobError,
     ResumeError,
     csv_text,
     format_row,
     strict_json,
 )
+from jaxface.runner import DirectorySink
 from jaxface.video import (
     ArraySource,
     CameraReader,

@@ -1,4 +1,4 @@
-"""Ray as the engine of ``jaxface track`` (jaxface.distributed): a real local Ray cluster (2 CPUs, small object
+"""Ray as the engine of ``jaxface track`` (jaxface.scale.ray_engine): a real local Ray cluster (2 CPUs, small object
 store), real weights, small cameras copied from ../shared YouTube Faces clips at run time.
 
 The rule every cluster test checks: a run on Ray workers writes exactly what the in-process engine writes for the
@@ -27,8 +27,9 @@ from conftest import copy_frames as _copy_frames  # noqa: E402
 from conftest import job_outputs  # noqa: E402
 from conftest import youtube_clip as _clip  # noqa: E402
 
-from jaxface import distributed  # noqa: E402
-from jaxface.distributed import (  # noqa: E402
+from jaxface.runner import JobError  # noqa: E402
+from jaxface.scale import ray_engine as distributed  # noqa: E402
+from jaxface.scale.ray_engine import (  # noqa: E402
     RAY_STATE_DIR,
     RayEngineError,
     check_address,
@@ -36,7 +37,6 @@ from jaxface.distributed import (  # noqa: E402
     run_with_ray,
     worker_environment,
 )
-from jaxface.runner import JobError  # noqa: E402
 
 # ------------------------------------------------------------------------------------------------- fast checks
 
@@ -206,9 +206,9 @@ def pipe(pipe_kwargs):
 
 
 def _sequential(pipe, inputs, out: Path, segment_frames, overlap):
-    """The in-process engine on the same segments (jaxface.segments), for comparison."""
-    from jaxface import segments as S
+    """The in-process engine on the same segments (jaxface.scale.segments), for comparison."""
     from jaxface.runner import pipeline_metadata
+    from jaxface.scale import segments as S
 
     segs = S.plan_segments(
         inputs, None, segment_frames, overlap, None, align=S.job_alignment(pipe.config)
@@ -258,7 +258,7 @@ def test_whole_cameras_on_two_workers_equal_the_in_process_run(
     assert report["status"] == "complete" and report["errors"] == 0
     assert _snapshot(tmp_path / "out") == reference["whole"]
     # the single-process job writes the same CSVs too
-    from jaxface.runner import run_to_directory
+    from jaxface.run import run_to_directory
 
     run_to_directory(pipe, cams, tmp_path / "single", progress=False)
     single = _snapshot(tmp_path / "single")
@@ -399,7 +399,7 @@ def test_driver_interrupted_then_resumed_gives_the_same_outputs(
     """SIGINT to the driver while its one task (both whole cameras, batched) is writing rows: exit 130, nothing
     merged; --resume runs what is not done (the task in flight may still finish in its worker)."""
     out = tmp_path / "out"
-    # one worker: both cameras are one task (jaxface.segment_tasks.plan_tasks)
+    # one worker: both cameras are one task (jaxface.scale.tasks.plan_tasks)
     args = [*cams, "--out", str(out), "--weights", str(weights_dir), "--workers", "1", "--quiet"]
     proc = subprocess.Popen(
         [sys.executable, "-m", "jaxface", "track", *args],
@@ -453,7 +453,7 @@ def test_four_cameras_on_two_workers_run_as_two_batched_tasks_and_survive_a_kill
     """4 whole cameras on 2 workers: 2 tasks of 2 cameras (one run_job each, batch 2); the worker running camA's
     task is SIGKILLed once it has written rows: Ray retries the task, its segment folders are replaced, and the
     outputs are those of one camera per segment in this process and (CSVs) of the plain single process."""
-    from jaxface.runner import run_to_directory
+    from jaxface.run import run_to_directory
 
     _sequential(pipe, cams4, tmp_path / "ref", None, 0)
     reference = _snapshot(tmp_path / "ref")

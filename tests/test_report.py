@@ -650,13 +650,13 @@ def test_report_of_a_real_run_with_its_track_store(weights_dir, tmp_path):
     from conftest import require_shared
 
     from jaxface.pipeline import FacePipeline
-    from jaxface.runner import DirectorySink, run_job
-    from jaxface.trackstore import attach_store
+    from jaxface.run import run_with_store
+    from jaxface.runner import DirectorySink
 
     video = require_shared("data", "videos", "fr_short_hamilton_clip.mp4")
     pipe = FacePipeline(None, weights_dir)
     out = tmp_path / "run"
-    report = run_job(pipe, [str(video)], attach_store(pipe, DirectorySink(out)), max_frames=60)
+    report = run_with_store(pipe, [str(video)], DirectorySink(out), max_frames=60)
     assert report["status"] == "complete"
     assert (out / "report.html").is_file()  # written by the batch pass at the end of the job
     problems = []

@@ -12,7 +12,7 @@ from conftest import require_shared
 from jaxface.cli import main
 from jaxface.rundir import InputGuard
 from jaxface.runner import DirectorySink, OutputError
-from jaxface.segments import _prepare_folder
+from jaxface.scale.local import _prepare_folder
 from jaxface.video import SourceInfo
 
 

@@ -1,4 +1,4 @@
-"""jaxface.segment_tasks: several cameras' segments of one frame range run in one run_job (cameras batched), their
+"""jaxface.scale.tasks: several cameras' segments of one frame range run in one run_job (cameras batched), their
 outputs routed to each camera's own segment folder. The rule these tests hold it to: a run in multi-camera tasks
 writes exactly what the one-camera-per-segment run writes (CSVs byte for byte, summary identities/groups/errors/
 cameras, every table of the merged track store), and whole cameras in tasks write the plain process's CSVs; resume
@@ -16,8 +16,7 @@ from conftest import copy_frames as _copy_frames
 from conftest import job_outputs
 from conftest import youtube_clip as _clip
 
-from jaxface.segment_tasks import WHOLE, plan_tasks, run_task
-from jaxface.segments import (
+from jaxface.scale.segments import (
     DONE_FILE,
     Segment,
     is_done,
@@ -25,6 +24,7 @@ from jaxface.segments import (
     segment_dir,
     segment_fingerprint,
 )
+from jaxface.scale.tasks import WHOLE, plan_tasks, run_task
 
 
 def _seg(cam: str, c: int, k: int, start: int, stop: int, own_start=None, own_stop=None):
@@ -186,7 +186,7 @@ def footage(weights_dir, tmp_path_factory):
 @pytest.fixture(scope="module")
 def one_per_segment(footage):
     """The reference: one camera per run_job (cameras_per_task=1), in segments and whole."""
-    from jaxface.segments import run_segmented
+    from jaxface.scale.local import run_segmented
 
     root, pipe, cams = footage["root"], footage["pipe"], footage["cams"]
     seg = run_segmented(
@@ -200,7 +200,7 @@ def one_per_segment(footage):
 
 @pytest.fixture(scope="module")
 def in_tasks(footage):
-    from jaxface.segments import run_segmented
+    from jaxface.scale.local import run_segmented
 
     root, pipe, cams = footage["root"], footage["pipe"], footage["cams"]
     seg = run_segmented(
@@ -227,7 +227,7 @@ def test_segments_in_tasks_write_what_one_camera_per_segment_writes(one_per_segm
 def test_whole_cameras_in_one_task_write_the_plain_process_outputs(
     footage, one_per_segment, in_tasks, tmp_path
 ):
-    from jaxface.runner import run_to_directory
+    from jaxface.run import run_to_directory
 
     out, report = in_tasks["whole"]
     assert report["status"] == "complete" and report["tasks"] == [
@@ -265,7 +265,7 @@ def test_each_camera_of_a_task_has_its_own_verified_segment(footage, in_tasks):
 def test_resume_after_a_partial_run_of_a_task_runs_only_its_unfinished_segments(
     footage, one_per_segment, in_tasks, tmp_path
 ):
-    from jaxface.segments import run_segmented
+    from jaxface.scale.local import run_segmented
 
     out = tmp_path / "out"
     shutil.copytree(in_tasks["seg"][0], out)
@@ -302,7 +302,7 @@ def _corrupt_copy(src: str, dst: Path, victims) -> list[Path]:
 def test_a_corrupt_frame_in_one_camera_of_a_task_is_reported_with_the_rest_merged(
     footage, one_per_segment, tmp_path
 ):
-    from jaxface.segments import run_segmented
+    from jaxface.scale.local import run_segmented
 
     cams = footage["cams"]
     bad = tmp_path / "camB"
@@ -329,7 +329,7 @@ def test_a_corrupt_frame_in_one_camera_of_a_task_is_reported_with_the_rest_merge
     frames = [int(line.split(",")[0]) for line in got["csv"]["camB.csv"].decode().splitlines()]
     assert 13 not in frames and max(frames) == 40
     # whole cameras in one task are the plain job, bad frame included: byte-identical CSVs
-    from jaxface.runner import run_to_directory
+    from jaxface.run import run_to_directory
 
     run_segmented(footage["pipe"], inputs, tmp_path / "whole", progress=False)
     run_to_directory(footage["pipe"], inputs, tmp_path / "plain", progress=False)
@@ -356,7 +356,7 @@ def test_a_camera_that_cannot_be_opened_fails_its_own_segment_only(footage, tmp_
     rows = (segment_dir(out, a) / "camA.csv").read_text()
     assert rows.count("\n") > 0
     # the camera that ran: what it writes alone
-    from jaxface.segments import run_segment
+    from jaxface.scale.segments import run_segment
 
     run_segment(footage["pipe"], a, tmp_path / "alone")
     assert rows == (segment_dir(tmp_path / "alone", a) / "camA.csv").read_text()
@@ -372,7 +372,7 @@ def test_a_task_refuses_two_segments_of_one_camera(tmp_path):
 def test_cameras_of_one_task_keep_their_own_automatic_scale(footage, tmp_path):
     """camA (320x240, faces ~42 px: scale 1) and camB shrunk to 128x96 at run time (faces ~25 px: scale 1.5) in one
     task: each camera runs at the scale it gets alone, and writes what it writes alone (rows, store, scale)."""
-    from jaxface.segments import run_segment
+    from jaxface.scale.segments import run_segment
 
     small = tmp_path / "camB"
     small.mkdir()

@@ -1,4 +1,4 @@
-"""jaxface.segments: planning, frame-exact ranges, and the job in time segments against one run of the whole
+"""jaxface.scale.segments: planning, frame-exact ranges, and the job in time segments against one run of the whole
 cameras on real footage (ids consistent per camera, rows differing only where explained, a corrupt frame inside a
 segment, a segment that did not complete)."""
 
@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from jaxface.runner import JobError, OutputError, ResumeError
-from jaxface.segments import (
+from jaxface.scale.segments import (
     SEGMENTS_DIR,
     RangeSource,
     Segment,
@@ -168,8 +168,8 @@ def runs(weights_dir, tmp_path_factory):
 
     from jaxface.detector import read_image
     from jaxface.pipeline import FacePipeline
-    from jaxface.runner import run_to_directory
-    from jaxface.segments import run_segmented
+    from jaxface.run import run_to_directory
+    from jaxface.scale.local import run_segmented
 
     source = require_shared("data", "videos", "fr_short_hamilton_clip.mp4")
     clip = require_shared("data", "youtube_faces", "Aishwarya_Rai", "0")
@@ -285,7 +285,7 @@ def test_done_markers_are_verified_and_a_failed_segment_is_reported_with_the_res
     runs, tmp_path
 ):
     from jaxface.runner import pipeline_metadata
-    from jaxface.segments import DONE_FILE
+    from jaxface.scale.segments import DONE_FILE
 
     out_s, _ = runs["seg"]
     out = tmp_path / "copy"
@@ -329,7 +329,7 @@ def _plan(out: Path):
 
 @pytest.mark.slow
 def test_a_corrupt_frame_inside_a_segment_is_reported_and_the_rest_processed(runs, tmp_path):
-    from jaxface.segments import run_segmented
+    from jaxface.scale.local import run_segmented
 
     clip = Path(runs["inputs"][1])
     bad = tmp_path / "Aishwarya_Rai" / "0"
@@ -381,7 +381,7 @@ def test_the_command_refuses_bad_segment_options_before_loading_models(tmp_path,
 
 
 def test_resume_refuses_another_jobs_folder(tmp_path):
-    from jaxface.segments import _prepare_folder
+    from jaxface.scale.local import _prepare_folder
 
     out = tmp_path / "o"
     (out / SEGMENTS_DIR).mkdir(parents=True)

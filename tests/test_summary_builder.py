@@ -3,8 +3,7 @@ identity and camera, whatever the number of tracks, also across a checkpoint's r
 
 import json
 
-from jaxface.pipeline import TrackRow
-from jaxface.runner import SummaryBuilder
+from jaxface.rundir import SummaryBuilder, TrackRow
 
 
 def _row(frame, track_id, identity):

@@ -193,8 +193,8 @@ _PIPES = {}
 
 
 def _job(weights_dir, inputs, out, record=None, **kwargs):
-    from jaxface.runner import DirectorySink, run_job
-    from jaxface.trackstore import attach_store
+    from jaxface.run import run_with_store
+    from jaxface.runner import DirectorySink
 
     if (
         weights_dir not in _PIPES
@@ -211,8 +211,8 @@ def _job(weights_dir, inputs, out, record=None, **kwargs):
 
         pipe.rows_for_step = rows_for_step
     every = kwargs.pop("checkpoint_every", 100)
-    sink = attach_store(pipe, DirectorySink(out, checkpoint_every=every))
-    return run_job(pipe, inputs, sink, progress=False, **kwargs)
+    sink = DirectorySink(out, checkpoint_every=every)
+    return run_with_store(pipe, inputs, sink, progress=False, **kwargs)
 
 
 @pytest.mark.slow

@@ -5,7 +5,7 @@ frames before the frames it contributes (its *own* frames), so that its tracks a
 its own frames begin. Those warm-up frames are also the last frames of segment ``k - 1``: both segments saw them, and
 the tracks are matched there.
 
-Pure numpy, no JAX and no state: used by the job (``jaxface.segments``) and by the MOT evaluation
+Pure numpy, no JAX and no state: used by the job (``jaxface.scale.segments``) and by the MOT evaluation
 (``experiments/eval_segments.py``).
 
 * :func:`stitch_tracks`: which track of the later segment continues which track of the earlier one. For every pair

@@ -175,7 +175,7 @@ def add_parser(sub) -> None:
         "--force",
         action="store_true",
         help="start again in a non-empty OUTDIR: delete the files a jaxface job writes there (its CSVs, videos, "
-        "summary and checkpoint; other files stay)",
+        "summary, track store and checkpoint; other files, and the job's own inputs, stay)",
     )
     p.add_argument(
         "--checkpoint-every",
@@ -305,7 +305,7 @@ def _non_negative_float(text: str) -> float:
 
 
 def _add_ray_arguments(p) -> None:
-    """--ray [ADDRESS], --workers, --cpus-per-worker, --gpus-per-worker (jaxface.distributed, docs/scale.md)."""
+    """--ray [ADDRESS], --workers, --cpus-per-worker, --gpus-per-worker (jaxface.scale.ray_engine, docs/scale.md)."""
     g = p.add_argument_group(
         "Ray engine (pip install 'jaxface[ray]'; docs/scale.md)",
         "segments (--segment-frames) or whole cameras run on Ray workers that load and compile the pipeline once "
@@ -345,11 +345,11 @@ def _add_ray_arguments(p) -> None:
 
 
 def _run_ray(args, pipe, config) -> int:
-    """The job on Ray (jaxface.distributed.run_with_ray); exit codes as for the single-process job."""
+    """The job on Ray (jaxface.scale.ray_engine.run_with_ray); exit codes as for the single-process job."""
     from dataclasses import asdict
 
-    from jaxface.distributed import run_with_ray
     from jaxface.runner import JobError, OutputError
+    from jaxface.scale.ray_engine import run_with_ray
 
     refused = [o for o, v in (("--video", args.video), ("--max-frames", args.max_frames)) if v]
     if refused:
@@ -415,9 +415,10 @@ def _run_ray(args, pipe, config) -> int:
 
 
 def _run_segmented(args, pipe) -> int:
-    """The job in time segments in this process (jaxface.segments.run_segmented); exit codes as for the job."""
+    """The job in time segments in this process (jaxface.scale.segments.run_segmented); exit codes as for the job."""
     from jaxface.runner import JobError, OutputError
-    from jaxface.segments import DEFAULT_OVERLAP, run_segmented
+    from jaxface.scale.local import run_segmented
+    from jaxface.scale.segments import DEFAULT_OVERLAP
 
     refused = [o for o, v in (("--video", args.video), ("--max-frames", args.max_frames)) if v]
     if refused:
@@ -456,7 +457,8 @@ def _run_segmented(args, pipe) -> int:
 def run(args) -> int:
     from jaxface.gallery import GalleryError
     from jaxface.pipeline import FacePipeline, PipelineConfig
-    from jaxface.runner import JobError, OutputError, run_to_directory
+    from jaxface.run import run_to_directory
+    from jaxface.runner import JobError, OutputError
     from jaxface.weights import WeightsError
 
     if args.resume and args.force:
@@ -472,7 +474,7 @@ def run(args) -> int:
         )
         return 2
     if args.segment_frames is not None or args.overlap is not None:
-        from jaxface.segments import DEFAULT_OVERLAP
+        from jaxface.scale.segments import DEFAULT_OVERLAP
 
         overlap = DEFAULT_OVERLAP if args.overlap is None else args.overlap
         if args.segment_frames is None:
@@ -508,7 +510,7 @@ def run(args) -> int:
             )
         on_ray = args.ray is not None or args.workers is not None
         if on_ray:  # engine values and the cluster's address are refused before any model loads
-            from jaxface.distributed import check_address, check_engine_arguments
+            from jaxface.scale.ray_engine import check_address, check_engine_arguments
 
             address = args.ray if args.ray not in (None, "", "local") else None
             check_engine_arguments(
@@ -516,7 +518,7 @@ def run(args) -> int:
             )
             if address is not None:
                 check_address(address)
-        if not on_ray:  # a Ray worker's devices follow its own CPUs (jaxface.distributed)
+        if not on_ray:  # a Ray worker's devices follow its own CPUs (jaxface.scale.ray_engine)
             _set_cpu_devices(args)
         pipe = FacePipeline(args.gallery, weights_dir(args), args.recognizer, args.detector, config)
     except (ValueError, WeightsError, GalleryError) as exc:

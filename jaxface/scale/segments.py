@@ -15,7 +15,7 @@ by a worker), and stitched into one run's outputs (docs/scale.md, "Time segments
   evidence of a stitched track is that of all its parts), and OUTDIR gets the CSVs, ``summary.json`` and
   ``tracks.db`` of a single run; then the batch pass (final names, groups) and the report page run once.
 * :func:`run_segmented`: the in-process sequential driver (``jaxface track --segment-frames N --overlap K``). The
-  cameras' segments of one frame range run together, batched, as one task (:mod:`jaxface.segment_tasks`); every
+  cameras' segments of one frame range run together, batched, as one task (:mod:`jaxface.scale.tasks`); every
   segment keeps its own folder and ``DONE.json``.
 
 Videos are read frame-exactly without seeking: frames before a segment's start are decoded and dropped
@@ -23,7 +23,6 @@ Videos are read frame-exactly without seeking: frames before a segment's start a
 (``.h265``) have no index. Frame folders are exact by construction (one file per frame, natural name order).
 """
 
-import csv
 import hashlib
 import json
 import math
@@ -37,24 +36,31 @@ from pathlib import Path
 import numpy as np
 
 from jaxface._fs import write_text_atomically
-from jaxface.rundir import InputGuard
-from jaxface.runner import (
-    CHECKPOINT_DIR,
+from jaxface._sqlite import sqlite_uri
+from jaxface.batch import BatchError, finalize
+from jaxface.rundir import (
+    DONE_FILE,
+    SEGMENTS_DIR,
+    STORE_FILE,
     SUMMARY_FILE,
     JobError,
     OutputError,
-    ResumeError,
-    SummaryBuilder,
-    _check_job_arguments,
-    _differences,
-    describe_input,
+    csv_fields,
     strict_json,
 )
+from jaxface.runner import (
+    DirectorySink,
+    SummaryBuilder,
+    _check_job_arguments,
+    camera_scales,
+    describe_input,
+    job_fingerprint,
+    run_job,
+)
+from jaxface.trackstore import StoreError, attach_store, create_store
 from jaxface.video import FrameSource, SourceError, camera_names, open_source
+from tracking.stitch import IOU_THRESHOLD, MIN_FRAMES, Part, TrackRows, chain_parts
 
-SEGMENTS_DIR = ".jaxface_segments"
-DONE_FILE = "DONE.json"
-JOB_FILE = "job.json"
 DONE_FORMAT = 1
 DEFAULT_OVERLAP = 25  # frames: 1 s at 25 fps; tracks are confirmed after min_hits (3) of them
 _STORE_TABLES = (
@@ -222,7 +228,6 @@ def segment_dir(out_dir, seg: Segment) -> Path:
 def segment_fingerprint(pipe, seg: Segment, fps=None) -> dict:
     """What decides a segment's outputs: the job's fingerprint for its camera (input, config, gallery, weights,
     version) and the segment itself."""
-    from jaxface.runner import job_fingerprint
 
     return {
         "job": json.loads(json.dumps(job_fingerprint(pipe, [seg.source], [seg.camera], fps))),
@@ -280,11 +285,6 @@ def _camera_scale(pipe, seg: Segment, fps=None) -> float | None:
     decided here from the camera's first frames and the segment runs at it. None when the scale is fixed."""
     if getattr(pipe.config, "scale", 1.0) is not None:
         return None
-    from jaxface import runner
-
-    camera_scales = getattr(runner, "camera_scales", None)
-    if camera_scales is None:
-        return None
     try:
         source = open_source(seg.source, seg.camera, fps)
     except SourceError:
@@ -306,8 +306,6 @@ def run_segment(
     """Process frames ``[seg.start, seg.stop)`` of one camera with :func:`jaxface.runner.run_job` into
     :func:`segment_dir` (absolute frame numbers, the track store, online names; no batch pass), then write
     ``DONE.json`` when it completed. Returns run_job's report. Re-running a segment replaces its folder."""
-    from jaxface.runner import DirectorySink, run_job
-    from jaxface.trackstore import attach_store
 
     folder = segment_dir(out_dir, seg)
     if folder.exists():
@@ -360,10 +358,10 @@ def _read_segment_csv(path: Path):
     lines, frames, ids, boxes, names = [], [], [], [], []
     with open(path, encoding="utf-8") as f:
         for number, line in enumerate(f, 1):
-            fields = next(csv.reader([line.rstrip("\n")]), [])
-            if len(fields) != 12:
+            fields = csv_fields(line)
+            if fields is None:
                 raise OutputError(
-                    f"{path} line {number}: expected 12 columns, found {len(fields)} (a segment's CSV is damaged)"
+                    f"{path} line {number}: expected the 12 columns of a jaxface CSV (a segment's CSV is damaged)"
                 )
             left, top, w, h = (float(v) for v in fields[2:6])
             lines.append(line if line.endswith("\n") else line + "\n")
@@ -398,8 +396,6 @@ def merge_segments(
     ``errors``: (camera, message) of cameras that could not be opened. A segment that is not done (failed, missing)
     is reported and its camera's other segments are kept (ids start afresh after the gap). Returns a report dict
     (status, camera_frames, errors, failed_cameras, segments, boundaries, batch)."""
-    from jaxface.trackstore import STORE_FILE, create_store
-    from tracking.stitch import IOU_THRESHOLD, MIN_FRAMES, Part, TrackRows, chain_parts
 
     t0 = time.perf_counter()
     out = Path(out_dir)
@@ -482,7 +478,7 @@ def merge_segments(
                     run_meta = {
                         key: v for key, v in summary.get("run", {}).items() if key in _RUN_META
                     }
-            db = sqlite3.connect(f"file:{folder / STORE_FILE}?mode=ro", uri=True)
+            db = sqlite3.connect(sqlite_uri(folder / STORE_FILE, "ro"), uri=True)
             try:
                 if store_meta_rows is None:
                     store_meta_rows = dict(db.execute("SELECT key, value FROM meta"))
@@ -594,9 +590,6 @@ def merge_segments(
         json.dumps(strict_json(payload), indent=2, allow_nan=False, default=str),
     )
     if store_meta_rows is not None:
-        from jaxface.batch import BatchError, finalize
-        from jaxface.trackstore import StoreError
-
         g, opened = gallery, None
         try:
             if g is None and pipe_meta.get("gallery"):
@@ -617,231 +610,4 @@ def merge_segments(
             if opened is not None:
                 opened.close()
     report["merge_s"] = round(time.perf_counter() - t0, 3)
-    return report
-
-
-# ---- the sequential driver ---------------------------------------------------------------------------------------
-# what a jaxface job writes into OUTDIR besides the per-camera files (for --force)
-_TOP_OUTPUTS = (
-    SUMMARY_FILE,
-    "tracks.db",
-    "tracks.db-journal",
-    "report.html",
-    ".jaxface_reserve",
-    ".jaxface_write_test",
-)
-_TOP_DIRS = (
-    SEGMENTS_DIR,
-    CHECKPOINT_DIR,
-    ".jaxface_batch",
-    ".jaxface_online",
-    ".jaxface_online.final",
-)
-
-
-def job_record(pipe, inputs, names, fps, segment_frames, overlap) -> dict:
-    """What a segmented job is (``OUTDIR/.jaxface_segments/job.json``): --resume refuses another job's folder."""
-    from jaxface.runner import job_fingerprint
-
-    return json.loads(
-        json.dumps(
-            {
-                "format": DONE_FORMAT,
-                "fingerprint": job_fingerprint(pipe, list(inputs), list(names), fps),
-                "segment_frames": segment_frames,
-                "overlap": overlap,
-            }
-        )
-    )
-
-
-def _prepare_folder(
-    out: Path, names: list[str], record: dict, resume: bool, force: bool, inputs=()
-) -> None:
-    """Refuse or clear OUTDIR as the job does (a non-empty folder needs --resume or --force; --resume only a
-    segmented run of this same job). Nothing that is one of ``inputs`` (or inside an input folder) is written over
-    or deleted: such a job is refused before anything changes."""
-    guard = InputGuard(inputs)
-    planned = [out / n for n in _TOP_OUTPUTS] + [out / d / "x" for d in _TOP_DIRS]
-    problem = guard.problem(planned + [out / f"{n}.csv" for n in names])
-    if problem is not None:
-        raise OutputError(problem)
-    if out.exists() and not out.is_dir():
-        raise OutputError(f"output folder {out} exists and is a file")
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-        probe = out / ".jaxface_write_test"
-        probe.write_text("ok")
-        probe.unlink()
-    except OSError as exc:
-        raise OutputError(f"cannot write to output folder {out}: {exc.strerror or exc}") from exc
-    entries = sorted(p.name for p in out.iterdir())
-    job_file = out / SEGMENTS_DIR / JOB_FILE
-    if resume:
-        if not entries:
-            return
-        try:
-            earlier = json.loads(job_file.read_text())
-        except (OSError, ValueError):
-            raise ResumeError(
-                f"--resume: {out} holds no segmented jaxface run ({SEGMENTS_DIR}/{JOB_FILE} missing or "
-                "unreadable); start again with --force, or use another folder"
-            ) from None
-        problems = _differences(earlier, record)
-        if problems:
-            raise ResumeError(
-                f"--resume: {out} holds another job's segments: "
-                + "; ".join(problems[:8])
-                + ". Resume with the same inputs and options, or start again with --force"
-            )
-        return
-    if entries:
-        if not force:
-            listing = ", ".join(entries[:5]) + (
-                f" and {len(entries) - 5} more" if len(entries) > 5 else ""
-            )
-            raise OutputError(
-                f"output folder {out} is not empty ({listing}): continue its run with --resume, replace its "
-                "jaxface outputs with --force, or choose another folder"
-            )
-        victims = [out / n for n in _TOP_OUTPUTS] + [
-            out / f"{n}.{x}" for n in names for x in ("csv", "mp4")
-        ]
-        removed = 0
-        for v in victims:
-            if (v.is_file() or v.is_symlink()) and not guard.protects(v):
-                v.unlink()
-                removed += 1
-        for d in _TOP_DIRS:
-            if (out / d).is_dir() and not guard.holds_input(out / d):
-                shutil.rmtree(out / d)
-                removed += 1
-        print(f"note: --force: removed {removed} jaxface output(s) from {out}", file=sys.stderr)
-
-
-def run_segmented(
-    pipe,
-    inputs,
-    out_dir,
-    names=None,
-    fps=None,
-    segment_frames=None,
-    overlap: int = DEFAULT_OVERLAP,
-    resume: bool = False,
-    *,
-    force: bool = False,
-    online: bool = False,
-    progress: bool | None = None,
-    iou_threshold: float | None = None,
-    min_frames: int | None = None,
-    cameras_per_task: int | None = None,
-) -> dict:
-    """The job in time segments, one after another in this process: plan, run every segment that is not done yet
-    (``resume``: segments whose DONE record matches this job are kept), merge. Returns merge_segments' report
-    (``status`` interrupted when a segment was interrupted: continue with ``resume``).
-
-    Segments of different cameras with the same frame range run together as one task (one run_job, the cameras
-    batched: :mod:`jaxface.segment_tasks`); ``cameras_per_task`` caps a task (1: one camera per run_job)."""
-    if resume and force:
-        raise JobError(
-            "resume and force exclude each other: resume continues a run, force starts it again"
-        )
-    inputs = list(inputs)
-    _check_job_arguments(inputs, names, fps, None)
-    names = list(names) if names is not None else camera_names([str(i) for i in inputs])
-    open_errors: list = []
-    plan = plan_segments(
-        inputs,
-        names,
-        segment_frames,
-        overlap,
-        fps,
-        align=job_alignment(pipe.config),
-        errors=open_errors,
-    )
-    for _name, message in open_errors:
-        print(f"error: {message}", file=sys.stderr)
-    out = Path(out_dir)
-    record = job_record(pipe, inputs, names, fps, segment_frames, overlap)
-    _prepare_folder(out, names, record, resume, force, inputs=inputs)
-    (out / SEGMENTS_DIR).mkdir(exist_ok=True)
-    write_text_atomically(out / SEGMENTS_DIR / JOB_FILE, json.dumps(record, indent=1))
-    fingerprints: dict[str, dict] = {}
-    t0 = time.perf_counter()
-    kept = ran = 0
-    from jaxface.segment_tasks import plan_tasks, run_tasks_in_process
-
-    if cameras_per_task is not None:
-        plan_tasks([], 1, cameras_per_task)  # a bad value is refused before any work
-    seg_fps: dict = {}
-    todo = []
-    for seg in plan:
-        fp = fingerprints.get(seg.camera)
-        if fp is None:
-            fp = fingerprints[seg.camera] = segment_fingerprint(pipe, seg, fps)["job"]
-        seg_fps[(seg.camera, seg.index)] = {"job": fp, "segment": asdict(seg)}
-        if resume and is_done(out, seg, seg_fps[(seg.camera, seg.index)]):
-            kept += 1
-        else:
-            todo.append(seg)
-    tasks = plan_tasks(todo, 1, cameras_per_task, plan=plan)
-    for task in tasks:
-        if progress is not False and sys.stderr.isatty():
-            print(
-                f"{task.describe()}"
-                if len(task.segments) > 1
-                else f"segment {task.segments[0].camera} {task.segments[0].index}: "
-                f"frames {task.segments[0].start + 1}-{task.segments[0].stop}",
-                file=sys.stderr,
-            )
-        _, reports = next(run_tasks_in_process(pipe, [task], out, fps, seg_fps, progress))
-        ran += len(task.segments)
-        if any(r.get("status") == "interrupted" for r in reports):
-            seg = task.segments[0]
-            payload = {
-                "status": "interrupted",
-                "cameras": {},
-                "identities": {},
-                "errors": [],
-                "run": {
-                    "segments_planned": len(plan),
-                    "interrupted_segment": asdict(seg),
-                    "interrupted_task": [asdict(s) for s in task.segments],
-                    "note": "continue with the same command and --resume: finished segments are kept",
-                },
-            }
-            write_text_atomically(out / SUMMARY_FILE, json.dumps(payload, indent=2))
-            return {
-                "status": "interrupted",
-                "steps": 0,
-                "camera_frames": 0,
-                "camera_frames_per_s": None,
-                "errors": 0,
-                "failed_cameras": [],
-            }
-    elapsed = time.perf_counter() - t0
-    from jaxface.runner import pipeline_metadata
-
-    report = merge_segments(
-        pipeline_metadata(pipe),
-        plan,
-        out,
-        final_names=not online,
-        errors=open_errors,
-        gallery=pipe.gallery,
-        iou_threshold=iou_threshold,
-        min_frames=min_frames,
-        extra={
-            "segments_run": ran,
-            "segments_kept": kept,
-            "segment_frames": segment_frames,
-            "overlap": overlap,
-            "tasks": [[[s.camera, s.index] for s in t.segments] for t in tasks],
-        },
-    )
-    report["steps"] = max((s.stop for s in plan), default=0)
-    report["wall_s"] = round(time.perf_counter() - t0, 3)
-    report["camera_frames_per_s"] = (
-        round(report["camera_frames"] / elapsed, 2) if elapsed > 0 and ran else None
-    )
     return report

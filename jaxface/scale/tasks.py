@@ -1,6 +1,6 @@
 """Multi-camera tasks for the segment engines (docs/scale.md, "Tasks"): several cameras' segments of the same
 frame range run together in ONE :func:`jaxface.runner.run_job` call (one compiled step, the cameras batched as in a
-plain run), and every camera's outputs land in its own segment folder (:func:`jaxface.segments.segment_dir`: its
+plain run), and every camera's outputs land in its own segment folder (:func:`jaxface.scale.segments.segment_dir`: its
 CSV, its track store, its ``DONE.json`` with that segment's fingerprint), so that ``is_done``, ``--resume`` and
 ``merge_segments`` are unchanged and resume stays per segment.
 
@@ -10,11 +10,11 @@ CSV, its track store, its ``DONE.json`` with that segment's fingerprint), so tha
   are split into ``ceil(workers / keys)`` tasks of about equal size (so 4 whole cameras on 2 workers are 2 tasks of
   2 cameras, 4 cameras x 8 time segments are 8 tasks of 4 cameras). ``cameras_per_task`` caps a task's size (1: one
   camera per task, the engines' behaviour before tasks). A job of one camera gets one segment per task, run by
-  :func:`jaxface.segments.run_segment` exactly as before.
+  :func:`jaxface.scale.segments.run_segment` exactly as before.
 * :func:`run_task`: the task's run_job with a :class:`TaskSink`, which forwards each camera's begin / write / error /
   checkpoint / finish and the track store's hooks (``pipe.on_recognition``, ``pipe.on_tentative``: camera indices
   remapped) to that camera's own DirectorySink + track store, then writes each completed camera's ``DONE.json``.
-  Each camera runs at the scale one run of the whole camera chooses (``_camera_scale`` of jaxface.segments,
+  Each camera runs at the scale one run of the whole camera chooses (``_camera_scale`` of jaxface.scale.segments,
   decided for the task's cameras in one batched probe). A camera that cannot be opened gets a failed segment (no
   ``DONE.json``); a bad frame or a camera whose decoding stops is reported in that camera's segment, as with one
   camera per segment; the other cameras complete.
@@ -29,17 +29,20 @@ from dataclasses import asdict, dataclass, replace
 import numpy as np
 
 from jaxface._fs import write_text_atomically
-from jaxface.runner import strict_json
-from jaxface.segments import (
+from jaxface.rundir import strict_json
+from jaxface.runner import DirectorySink, _slice_state, camera_scales, run_job
+from jaxface.scale.segments import (
     DONE_FILE,
     DONE_FORMAT,
     RangeSource,
     Segment,
     _segment_files,
     _sha256,
+    run_segment,
     segment_dir,
     segment_fingerprint,
 )
+from jaxface.trackstore import attach_store
 from jaxface.video import SourceError, open_source
 
 WHOLE = "whole"  # the key of a camera's only segment
@@ -244,7 +247,6 @@ class TaskSink:
                 s.error(camera, message, fatal)
 
     def checkpoint(self, step: int, state, identities):
-        from jaxface.runner import _slice_state
 
         for c, store in enumerate(self.opened):
             store.checkpoint(step, _slice_state(state, [c]), _camera_identities(identities, c))
@@ -294,7 +296,6 @@ def _task_scales(pipe, segments, fps=None) -> list | None:
     first frames), None for a camera that cannot be opened; None when the scale is fixed."""
     if getattr(pipe.config, "scale", 1.0) is not None:
         return None
-    from jaxface.runner import camera_scales
 
     sources, where = [], []
     for k, seg in enumerate(segments):
@@ -326,8 +327,6 @@ def run_task(
     folders, then write each completed segment's ``DONE.json``. Returns ``{"status", "segments": [report per
     segment], ...}``; a segment's report is what its own run_job would report (its status, camera_frames, errors).
     Re-running replaces the task's segment folders."""
-    from jaxface.runner import DirectorySink, run_job
-    from jaxface.trackstore import attach_store
 
     segments = list(segments)
     if len({s.camera for s in segments}) != len(segments):
@@ -411,8 +410,7 @@ def run_task(
 
 def run_tasks_in_process(pipe, tasks, out_dir, fps, fingerprints: dict, progress=None):
     """Yield (task, per-segment reports) for every task, one after another in this process: a task of one segment
-    runs through :func:`jaxface.segments.run_segment` (the one-camera path, unchanged)."""
-    from jaxface.segments import run_segment
+    runs through :func:`jaxface.scale.segments.run_segment` (the one-camera path, unchanged)."""
 
     for task in tasks:
         fps_list = [fingerprints[(s.camera, s.index)] for s in task.segments]

@@ -1,16 +1,16 @@
-"""Ray as the engine of ``jaxface track --ray [ADDRESS] --workers N``: the job's time segments (``jaxface.segments``)
+"""Ray as the engine of ``jaxface track --ray [ADDRESS] --workers N``: the job's time segments (``jaxface.scale.segments``)
 run as Ray actor tasks, the driver merges them into the outputs a single-process run writes (docs/scale.md, "Ray").
 
 * The driver (this process) validates everything, builds the pipeline once for its metadata and the segments'
-  fingerprints (no compilation), plans the segments (:func:`jaxface.segments.plan_segments`), skips the verified
-  ones with ``resume`` (:func:`jaxface.segments.is_done`), groups the rest into tasks
-  (:func:`jaxface.segment_tasks.plan_tasks`: the cameras' segments of one frame range together, whole cameras split
+  fingerprints (no compilation), plans the segments (:func:`jaxface.scale.segments.plan_segments`), skips the verified
+  ones with ``resume`` (:func:`jaxface.scale.segments.is_done`), groups the rest into tasks
+  (:func:`jaxface.scale.tasks.plan_tasks`: the cameras' segments of one frame range together, whole cameras split
   over the workers) and hands the tasks to a :class:`ray.util.ActorPool`.
 * Each worker is a Ray actor holding ``cpus_per_worker`` CPUs (and ``gpus_per_worker`` GPUs): it builds the
   :class:`~jaxface.pipeline.FacePipeline` once, compiles its step for the cameras of its first task (their batch and
   canvas) through the shared persistent compilation cache (the first worker compiles, the others start once its
   programs are in the cache), and then runs task after task: one run_job of the task's cameras, batched
-  (:func:`jaxface.segment_tasks.run_task`; a task of one segment: :func:`jaxface.segments.run_segment`), each
+  (:func:`jaxface.scale.tasks.run_task`; a task of one segment: :func:`jaxface.scale.segments.run_segment`), each
   camera's outputs in its own segment folder under ``OUTDIR/.jaxface_segments/``.
   XLA's threads follow the CPUs it holds (environment in the actor's ``runtime_env``: one CPU turns XLA:CPU's Eigen
   thread pool off, so the worker uses one core).
@@ -20,7 +20,7 @@ run as Ray actor tasks, the driver merges them into the outputs a single-process
   on; the run then exits 1. Progress and ``summary.json``'s ``run.engine.segments[]`` stay per segment (each with
   its ``task``); ``run.engine.tasks[]`` has each task's times and Ray's overhead. Ctrl-C stops the driver and the
   workers; ``--resume`` runs only the segments without a verified ``DONE.json``.
-* The driver merges (:func:`jaxface.segments.merge_segments`: stitching, CSVs, summary.json, tracks.db, the batch
+* The driver merges (:func:`jaxface.scale.segments.merge_segments`: stitching, CSVs, summary.json, tracks.db, the batch
   pass, the report page). Merging and the batch pass are the serial part of the job.
 
 A local Ray instance (the default, no ADDRESS) listens on 127.0.0.1 only, starts no dashboard and sends no usage
@@ -38,9 +38,31 @@ import warnings
 from dataclasses import asdict
 from pathlib import Path
 
-from jaxface.runner import JobError, strict_json
+from jaxface._fs import write_text_atomically
+from jaxface.compile_cache import cache_stats, enable_compilation_cache
+from jaxface.pipeline import FacePipeline, PipelineConfig
+from jaxface.rundir import (
+    JOB_FILE,
+    RAY_STATE_DIR,
+    SEGMENTS_DIR,
+    SUMMARY_FILE,
+    JobError,
+    strict_json,
+)
+from jaxface.runner import pipeline_metadata
+from jaxface.scale.local import _prepare_folder, job_record
+from jaxface.scale.segments import (
+    DEFAULT_OVERLAP,
+    is_done,
+    job_alignment,
+    merge_segments,
+    plan_segments,
+    run_segment,
+    segment_fingerprint,
+)
+from jaxface.scale.tasks import plan_tasks, run_task
+from jaxface.video import camera_names, open_source
 
-RAY_STATE_DIR = ".jaxface_ray"  # OUTDIR/.jaxface_ray/workers/<pid>.json: what each worker is doing (removed at the end)
 DEFAULT_RETRIES = 2
 DEFAULT_OBJECT_STORE_MB = (
     128  # segments exchange small reports only; the frames never travel through Ray
@@ -188,7 +210,6 @@ class SegmentWorker:
             import cv2
 
             cv2.setNumThreads(threads)
-        from jaxface.compile_cache import cache_stats, enable_compilation_cache
 
         enable_compilation_cache()  # JAXFACE_CACHE from the runtime_env: the driver's folder, or off
         self.pipe = build_pipeline(pipeline_kwargs)
@@ -216,7 +237,6 @@ class SegmentWorker:
         self.segments = 0
 
     def ready(self) -> dict:
-        from jaxface.compile_cache import cache_stats
 
         return {
             "pid": self.pid,
@@ -253,7 +273,6 @@ class SegmentWorker:
 
     def run(self, seg, fingerprint: dict | None = None) -> dict:
         """Run one segment; returns what the driver reports (the segment, run_job's report, times, memory)."""
-        from jaxface.segments import run_segment
 
         self._status(seg, "running")
         wall0, cpu0 = time.perf_counter(), time.process_time()
@@ -283,7 +302,6 @@ class SegmentWorker:
 
     def _record(self, started: float, wall: float, cpu: float) -> dict:
         """This worker after a segment or task: its process, what it ran, the task's wall / CPU time, memory, cache."""
-        from jaxface.compile_cache import cache_stats
 
         return {
             "pid": self.pid,
@@ -298,10 +316,8 @@ class SegmentWorker:
         }
 
     def run_task(self, index: int, segments, fingerprints) -> dict:
-        """Run one task (:mod:`jaxface.segment_tasks`: several cameras' segments of one frame range in one run_job;
+        """Run one task (:mod:`jaxface.scale.tasks`: several cameras' segments of one frame range in one run_job;
         a task of one segment is :meth:`run`'s). Returns the task's times and a report per segment."""
-        from jaxface.segment_tasks import run_task
-        from jaxface.segments import run_segment
 
         segments = list(segments)
         self._status(segments[0], "running", segments)
@@ -357,7 +373,6 @@ class SegmentFailed(RuntimeError):
 
 def pipeline_config(kwargs: dict):
     """The PipelineConfig of ``pipeline_kwargs['config']`` (a dict of its fields, or one), validated."""
-    from jaxface.pipeline import PipelineConfig
 
     config = kwargs.get("config") or {}
     return config if isinstance(config, PipelineConfig) else PipelineConfig(**config)
@@ -366,7 +381,6 @@ def pipeline_config(kwargs: dict):
 def build_pipeline(kwargs: dict):
     """The FacePipeline of ``pipeline_kwargs``: gallery, weights, recognizer, detector, config (a dict of
     PipelineConfig fields)."""
-    from jaxface.pipeline import FacePipeline
 
     rest = {k: v for k, v in kwargs.items() if k != "config"}
     return FacePipeline(config=pipeline_config(kwargs), **rest)
@@ -520,36 +534,19 @@ def run_with_ray(
     ``detector`` and ``config``, a dict of PipelineConfig fields); ``pipe``: the driver's own pipeline of the same
     arguments when it already has one (metadata and fingerprints; else it is built here, without compiling).
     ``segment_frames`` None: whole cameras. ``keep_ray``: leave the Ray instance running (tests, benchmarks).
-    The segments to run are grouped into tasks (:func:`jaxface.segment_tasks.plan_tasks`: the cameras' segments of
+    The segments to run are grouped into tasks (:func:`jaxface.scale.tasks.plan_tasks`: the cameras' segments of
     one frame range together, whole cameras split into ``workers`` tasks; ``cameras_per_task`` caps a task, 1 runs
     one camera per task); each task is one run_job on one worker, its cameras batched.
 
     Returns the merge report with ``engine`` (workers, cluster, per-segment times, retries, Ray's overhead). Raises
     RayEngineError / JobError / OutputError (the CLI's exit 2) before any segment runs.
     """
-    from jaxface._fs import write_text_atomically
-    from jaxface.runner import SUMMARY_FILE, pipeline_metadata
-    from jaxface.segments import (
-        DEFAULT_OVERLAP,
-        JOB_FILE,
-        SEGMENTS_DIR,
-        _prepare_folder,
-        is_done,
-        job_alignment,
-        job_record,
-        merge_segments,
-        plan_segments,
-        segment_fingerprint,
-    )
-    from jaxface.video import camera_names
-
     t_start = time.perf_counter()
     if resume and force:
         raise JobError(
             "resume and force exclude each other: resume continues a run, force starts it again"
         )
     check_engine_arguments(workers, cpus_per_worker, gpus_per_worker, retries, address)
-    from jaxface.segment_tasks import plan_tasks
 
     try:
         plan_tasks([], workers, cameras_per_task)
@@ -758,7 +755,6 @@ def _summarise(engine: dict) -> dict:
 def _task_shapes(task, fps, config) -> list | None:
     """The processed sizes of a task's cameras (what its run_job compiles for), None when a camera cannot be
     opened (it reports its own problem). The automatic scale is taken as 1 (the probe decides in the worker)."""
-    from jaxface.video import open_source
 
     scale = (dict(config).get("scale", 1.0) if config else 1.0) or 1.0
     shapes = []
@@ -793,7 +789,7 @@ def _run_on_actors(
     pin=None,
 ) -> str:
     """Start the actors (the first one alone, so that the others find its programs in the cache), run every
-    task of ``tasks`` (:class:`jaxface.segment_tasks.Task`) through an ActorPool, record results in ``engine``.
+    task of ``tasks`` (:class:`jaxface.scale.tasks.Task`) through an ActorPool, record results in ``engine``.
     Worker ``i`` is warmed up for the cameras of task ``i`` (the pool hands the first tasks out in order), so its
     first task does not compile. Returns complete / interrupted."""
     from ray.util import ActorPool

@@ -1,0 +1,261 @@
+"""The in-process driver of a segmented job (``jaxface track --segment-frames``): plan, run every segment that is
+not done yet, one task after another in this process, merge (docs/scale.md). The Ray driver
+(:mod:`jaxface.scale.ray_engine`) shares its folder rules and job record: either can ``--resume`` the other's."""
+
+import json
+import shutil
+import sys
+import time
+from dataclasses import asdict
+from pathlib import Path
+
+from jaxface._fs import write_text_atomically
+from jaxface.rundir import (
+    CHECKPOINT_DIR,
+    JOB_FILE,
+    ONLINE_DIR,
+    PENDING_DIR,
+    REPORT_FILE,
+    RESERVE_FILE,
+    SEGMENTS_DIR,
+    STORE_FILE,
+    SUMMARY_FILE,
+    WRITE_TEST_FILE,
+    InputGuard,
+    JobError,
+    OutputError,
+    ResumeError,
+    summary_text,
+)
+from jaxface.runner import _check_job_arguments, _differences, job_fingerprint, pipeline_metadata
+from jaxface.scale.segments import (
+    DEFAULT_OVERLAP,
+    DONE_FORMAT,
+    is_done,
+    job_alignment,
+    merge_segments,
+    plan_segments,
+    segment_fingerprint,
+)
+from jaxface.scale.tasks import plan_tasks, run_tasks_in_process
+from jaxface.video import camera_names
+
+# what a jaxface job writes into OUTDIR besides the per-camera files (for --force)
+# what a jaxface job writes into OUTDIR besides the per-camera files (for --force)
+_TOP_OUTPUTS = (
+    SUMMARY_FILE,
+    STORE_FILE,
+    f"{STORE_FILE}-journal",
+    REPORT_FILE,
+    RESERVE_FILE,
+    WRITE_TEST_FILE,
+)
+_TOP_DIRS = (
+    SEGMENTS_DIR,
+    CHECKPOINT_DIR,
+    PENDING_DIR,
+    ONLINE_DIR,
+    f"{ONLINE_DIR}.final",
+)
+
+
+def job_record(pipe, inputs, names, fps, segment_frames, overlap) -> dict:
+    """What a segmented job is (``OUTDIR/.jaxface_segments/job.json``): --resume refuses another job's folder."""
+    return json.loads(
+        json.dumps(
+            {
+                "format": DONE_FORMAT,
+                "fingerprint": job_fingerprint(pipe, list(inputs), list(names), fps),
+                "segment_frames": segment_frames,
+                "overlap": overlap,
+            }
+        )
+    )
+
+
+def _prepare_folder(
+    out: Path, names: list[str], record: dict, resume: bool, force: bool, inputs=()
+) -> None:
+    """Refuse or clear OUTDIR as the job does (a non-empty folder needs --resume or --force; --resume only a
+    segmented run of this same job). Nothing that is one of ``inputs`` (or inside an input folder) is written over
+    or deleted: such a job is refused before anything changes."""
+    guard = InputGuard(inputs)
+    planned = [out / n for n in _TOP_OUTPUTS] + [out / d / "x" for d in _TOP_DIRS]
+    problem = guard.problem(planned + [out / f"{n}.csv" for n in names])
+    if problem is not None:
+        raise OutputError(problem)
+    if out.exists() and not out.is_dir():
+        raise OutputError(f"output folder {out} exists and is a file")
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        probe = out / ".jaxface_write_test"
+        probe.write_text("ok")
+        probe.unlink()
+    except OSError as exc:
+        raise OutputError(f"cannot write to output folder {out}: {exc.strerror or exc}") from exc
+    entries = sorted(p.name for p in out.iterdir())
+    job_file = out / SEGMENTS_DIR / JOB_FILE
+    if resume:
+        if not entries:
+            return
+        try:
+            earlier = json.loads(job_file.read_text())
+        except (OSError, ValueError):
+            raise ResumeError(
+                f"--resume: {out} holds no segmented jaxface run ({SEGMENTS_DIR}/{JOB_FILE} missing or "
+                "unreadable); start again with --force, or use another folder"
+            ) from None
+        problems = _differences(earlier, record)
+        if problems:
+            raise ResumeError(
+                f"--resume: {out} holds another job's segments: "
+                + "; ".join(problems[:8])
+                + ". Resume with the same inputs and options, or start again with --force"
+            )
+        return
+    if entries:
+        if not force:
+            listing = ", ".join(entries[:5]) + (
+                f" and {len(entries) - 5} more" if len(entries) > 5 else ""
+            )
+            raise OutputError(
+                f"output folder {out} is not empty ({listing}): continue its run with --resume, replace its "
+                "jaxface outputs with --force, or choose another folder"
+            )
+        victims = [out / n for n in _TOP_OUTPUTS] + [
+            out / f"{n}.{x}" for n in names for x in ("csv", "mp4")
+        ]
+        removed = 0
+        for v in victims:
+            if (v.is_file() or v.is_symlink()) and not guard.protects(v):
+                v.unlink()
+                removed += 1
+        for d in _TOP_DIRS:
+            if (out / d).is_dir() and not guard.holds_input(out / d):
+                shutil.rmtree(out / d)
+                removed += 1
+        print(f"note: --force: removed {removed} jaxface output(s) from {out}", file=sys.stderr)
+
+
+def run_segmented(
+    pipe,
+    inputs,
+    out_dir,
+    names=None,
+    fps=None,
+    segment_frames=None,
+    overlap: int = DEFAULT_OVERLAP,
+    resume: bool = False,
+    *,
+    force: bool = False,
+    online: bool = False,
+    progress: bool | None = None,
+    iou_threshold: float | None = None,
+    min_frames: int | None = None,
+    cameras_per_task: int | None = None,
+) -> dict:
+    """The job in time segments, one after another in this process: plan, run every segment that is not done yet
+    (``resume``: segments whose DONE record matches this job are kept), merge. Returns merge_segments' report
+    (``status`` interrupted when a segment was interrupted: continue with ``resume``).
+
+    Segments of different cameras with the same frame range run together as one task (one run_job, the cameras
+    batched: :mod:`jaxface.scale.tasks`); ``cameras_per_task`` caps a task (1: one camera per run_job)."""
+    if resume and force:
+        raise JobError(
+            "resume and force exclude each other: resume continues a run, force starts it again"
+        )
+    inputs = list(inputs)
+    _check_job_arguments(inputs, names, fps, None)
+    names = list(names) if names is not None else camera_names([str(i) for i in inputs])
+    open_errors: list = []
+    plan = plan_segments(
+        inputs,
+        names,
+        segment_frames,
+        overlap,
+        fps,
+        align=job_alignment(pipe.config),
+        errors=open_errors,
+    )
+    for _name, message in open_errors:
+        print(f"error: {message}", file=sys.stderr)
+    out = Path(out_dir)
+    record = job_record(pipe, inputs, names, fps, segment_frames, overlap)
+    _prepare_folder(out, names, record, resume, force, inputs=inputs)
+    (out / SEGMENTS_DIR).mkdir(exist_ok=True)
+    write_text_atomically(out / SEGMENTS_DIR / JOB_FILE, json.dumps(record, indent=1))
+    fingerprints: dict[str, dict] = {}
+    t0 = time.perf_counter()
+    kept = ran = 0
+    if cameras_per_task is not None:
+        plan_tasks([], 1, cameras_per_task)  # a bad value is refused before any work
+    seg_fps: dict = {}
+    todo = []
+    for seg in plan:
+        fp = fingerprints.get(seg.camera)
+        if fp is None:
+            fp = fingerprints[seg.camera] = segment_fingerprint(pipe, seg, fps)["job"]
+        seg_fps[(seg.camera, seg.index)] = {"job": fp, "segment": asdict(seg)}
+        if resume and is_done(out, seg, seg_fps[(seg.camera, seg.index)]):
+            kept += 1
+        else:
+            todo.append(seg)
+    tasks = plan_tasks(todo, 1, cameras_per_task, plan=plan)
+    for task in tasks:
+        if progress is not False and sys.stderr.isatty():
+            print(
+                f"{task.describe()}"
+                if len(task.segments) > 1
+                else f"segment {task.segments[0].camera} {task.segments[0].index}: "
+                f"frames {task.segments[0].start + 1}-{task.segments[0].stop}",
+                file=sys.stderr,
+            )
+        _, reports = next(run_tasks_in_process(pipe, [task], out, fps, seg_fps, progress))
+        ran += len(task.segments)
+        if any(r.get("status") == "interrupted" for r in reports):
+            seg = task.segments[0]
+            payload = {
+                "status": "interrupted",
+                "cameras": {},
+                "identities": {},
+                "errors": [],
+                "run": {
+                    "segments_planned": len(plan),
+                    "interrupted_segment": asdict(seg),
+                    "interrupted_task": [asdict(s) for s in task.segments],
+                    "note": "continue with the same command and --resume: finished segments are kept",
+                },
+            }
+            write_text_atomically(out / SUMMARY_FILE, summary_text(payload))
+            return {
+                "status": "interrupted",
+                "steps": 0,
+                "camera_frames": 0,
+                "camera_frames_per_s": None,
+                "errors": 0,
+                "failed_cameras": [],
+            }
+    elapsed = time.perf_counter() - t0
+    report = merge_segments(
+        pipeline_metadata(pipe),
+        plan,
+        out,
+        final_names=not online,
+        errors=open_errors,
+        gallery=pipe.gallery,
+        iou_threshold=iou_threshold,
+        min_frames=min_frames,
+        extra={
+            "segments_run": ran,
+            "segments_kept": kept,
+            "segment_frames": segment_frames,
+            "overlap": overlap,
+            "tasks": [[[s.camera, s.index] for s in t.segments] for t in tasks],
+        },
+    )
+    report["steps"] = max((s.stop for s in plan), default=0)
+    report["wall_s"] = round(time.perf_counter() - t0, 3)
+    report["camera_frames_per_s"] = (
+        round(report["camera_frames"] / elapsed, 2) if elapsed > 0 and ran else None
+    )
+    return report
