@@ -40,17 +40,24 @@ from jaxface.gallery import Gallery, default_threshold
 from jaxface.pose import pose_from_5_batch, pose_frontalness
 from jaxface.report import write_report
 from jaxface.rundir import (
+    BATCH_PLAN,
     CSV_COLUMNS,
+    CSV_FIELDS,
     FINAL_MANIFEST,
     ONLINE_DIR,
     PENDING_DIR,
     SUMMARY_FILE,
+    RunFolderError,
     SummaryBuilder,
     TrackRow,
     csv_fields,
-    csv_text,
     format_row,
+    load_summary,
+    member,
+    read_json,
+    summary_cameras,
     summary_text,
+    with_identity,
 )
 from jaxface.trackstore import (
     FRONTALNESS,
@@ -89,7 +96,7 @@ EXPOSURE_DARK = 70.0
 EXPOSURE_BRIGHT = 35.0
 
 
-class BatchError(ValueError):
+class BatchError(RunFolderError):
     """A run folder cannot be relabelled as asked (names the file or the label and the problem)."""
 
 
@@ -163,7 +170,10 @@ def load_evidence(
     quality and an unknown (NaN) yaw."""
 
     method = FRONTALNESS if frontalness is None else frontalness
-    size = int(store_meta(db).get("embedding_size", 0))
+    try:
+        size = int(store_meta(db).get("embedding_size", 0))
+    except (TypeError, ValueError) as exc:
+        raise StoreError(f"the track store's embedding_size is not a number ({exc})") from None
     out: dict[tuple[str, int], TrackEvidence] = {}
     rows = db.execute(
         "SELECT camera, track_id, step, frame, quality, embedding, det_score, face_px, landmarks "
@@ -171,6 +181,17 @@ def load_evidence(
     ).fetchall()
     points, where, extra = [], [], []
     for cam, tid, step, frame, quality, blob, score, face_px, lmk in rows:
+        what = f"the track store's recognition of camera {cam!r} track {tid!r} step {step!r}"
+        if not isinstance(blob, bytes) or not isinstance(cam, str):
+            raise StoreError(f"{what}: its embedding is not the float32 bytes jaxface stores")
+        if not all(isinstance(v, (int, float)) for v in (tid, step, frame)) or not all(
+            v is None or isinstance(v, (int, float)) for v in (quality, score, face_px)
+        ):
+            raise StoreError(f"{what}: text or another type where jaxface stores numbers")
+        if lmk is not None and not isinstance(lmk, bytes):
+            raise StoreError(f"{what}: its landmarks are not the float32 bytes jaxface stores")
+        if len(blob) % 4:
+            raise StoreError(f"{what}: its embedding is {len(blob)} bytes, not float32 values")
         vec = np.frombuffer(blob, "<f4")
         if size and vec.shape[0] != size:
             raise StoreError(f"a stored embedding has {vec.shape[0]} values, the store says {size}")
@@ -217,7 +238,7 @@ def _parse(line: str, path: Path, number: int) -> list[str]:
     if fields is None:
         found = len(next(csv.reader([line.rstrip("\n")]), []))
         raise BatchError(
-            f"{path} line {number}: expected 12 comma-separated columns ({CSV_COLUMNS}), found {found}"
+            f"{path} line {number}: expected {CSV_FIELDS} comma-separated columns ({CSV_COLUMNS}), found {found}"
         )
     return fields
 
@@ -517,15 +538,27 @@ def recover(out_dir: str | Path) -> str | None:
         db = open_store(out_dir)
         committed = store_meta(db).get("batch_id")
         db.close()
+    if pending.is_symlink() or not pending.is_dir():
+        raise BatchError(
+            f"{pending}: an interrupted batch pass's folder is a link or not a folder; jaxface leaves it alone "
+            "(remove it to go on)"
+        )
     try:
-        plan = json.loads((pending / "batch.json").read_text())
-    except (OSError, ValueError):
+        plan = read_json(member(pending, BATCH_PLAN, "batch pass's plan"), what="batch pass's plan")
+    except (OSError, RunFolderError):
         plan = None
-    if plan is not None and plan.get("id") == committed:
-        for name in plan["files"]:
-            src = pending / name
+    if isinstance(plan, dict) and plan.get("id") == committed:
+        files = plan.get("files")
+        if not isinstance(files, list):
+            raise BatchError(f"{pending / BATCH_PLAN}: 'files' should be a list of file names")
+        # every name is checked before anything moves: a plan naming a path outside the folder changes nothing
+        moves = [
+            (member(pending, n, "file of the batch pass"), member(out_dir, n, "file of the run"))
+            for n in files
+        ]
+        for src, dst in moves:
             if src.exists():
-                os.replace(src, out_dir / name)
+                os.replace(src, dst)
         shutil.rmtree(pending)
         return "rolled forward"
     shutil.rmtree(pending)
@@ -639,12 +672,10 @@ def finalize(
     recover(out_dir)
     summary_path = out_dir / SUMMARY_FILE
     try:
-        summary = json.loads(summary_path.read_text())
-    except (OSError, ValueError) as exc:
+        summary = load_summary(out_dir)
+    except OSError as exc:
         raise BatchError(f"{summary_path}: cannot read the run's summary ({exc})") from exc
-    cameras = summary.get("cameras")
-    if not isinstance(cameras, dict):
-        raise BatchError(f"{summary_path}: no 'cameras' entry; not a jaxface run folder")
+    cameras = summary_cameras(summary, out_dir)
     db = open_store(out_dir, write=True)
     try:
         meta = store_meta(db)
@@ -694,10 +725,7 @@ def finalize(
                     for number, line in with_early_rows(f, early.get(cam)):
                         fields = _parse(line, src, number)
                         d = decisions[(cam, int(fields[1]))]
-                        lines.append(
-                            ",".join(fields[:10] + [csv_text(d.identity), f"{d.similarity:.4f}"])
-                            + "\n"
-                        )
+                        lines.append(with_identity(fields, d.identity, d.similarity))
                         builder.add(
                             cam,
                             info.get("fps") or 25.0,
@@ -756,7 +784,7 @@ def finalize(
             summary.setdefault("run", {})["batch"] = info
             _fsync_write(pending / SUMMARY_FILE, summary_text(summary))
             files.append(SUMMARY_FILE)
-            _fsync_write(pending / "batch.json", json.dumps({"id": batch_id, "files": files}))
+            _fsync_write(pending / BATCH_PLAN, json.dumps({"id": batch_id, "files": files}))
         # best first by face quality x exposure (a dark crop shows little even of a good face; the names and
         # groups never use exposure)
         thumbs = sorted(
@@ -842,17 +870,21 @@ def restore_online(out_dir: str | Path):
     the final CSVs back: the resume was refused) and ``done()`` (forget the final ones) functions."""
     out_dir = Path(out_dir)
     keep = out_dir / ONLINE_DIR
-    if not keep.is_dir():
-        return None
+    if keep.is_symlink() or not keep.is_dir():
+        return None  # a link is never followed: the job's check of the CSVs then decides
     try:
         recover(out_dir)
     except StoreError:
         shutil.rmtree(out_dir / PENDING_DIR, ignore_errors=True)
     try:
-        manifest = json.loads((keep / FINAL_MANIFEST).read_text())
-    except (OSError, ValueError):
+        manifest = read_json(keep / FINAL_MANIFEST, what="manifest of the final CSVs")
+    except (OSError, RunFolderError):
+        manifest = None
+    if not isinstance(manifest, dict):
         manifest = None
     names = sorted(f.name for f in keep.iterdir() if f.name != FINAL_MANIFEST)
+    if any((keep / n).is_symlink() or not (keep / n).is_file() for n in names):
+        return None  # not the job's own CSVs as the batch pass kept them
     for (
         n
     ) in names:  # a CSV edited since the batch pass wrote it is left for the job's check to refuse
@@ -890,17 +922,15 @@ def _write_report(out_dir: Path) -> None:
 
 # ---- relabel and enrol from a run ------------------------------------------------------------------------------
 def _check_run(out_dir: Path) -> dict:
-    path = out_dir / SUMMARY_FILE
     if not out_dir.is_dir():
         raise BatchError(f"{out_dir} is not a run folder (no such folder)")
     try:
-        summary = json.loads(path.read_text())
+        summary = load_summary(out_dir)
     except OSError as exc:
         raise BatchError(
             f"{out_dir} is not a run folder: no readable summary.json ({exc.strerror})"
         ) from exc
-    except ValueError as exc:
-        raise BatchError(f"{path} is not valid JSON ({exc})") from exc
+    summary_cameras(summary, out_dir)
     if summary.get("status") != "complete":
         raise BatchError(
             f"{out_dir}: the run's status is {summary.get('status')!r}, not 'complete'; finish it with "

@@ -12,11 +12,13 @@ symbolic links to an input count too, or a path inside an input folder).
 """
 
 import csv
+import errno
 import json
 import math
 import os
+import stat
 from dataclasses import dataclass
-from pathlib import Path
+from pathlib import Path, PurePosixPath
 
 import numpy as np
 
@@ -32,7 +34,8 @@ CHECKPOINT_DIR = ".jaxface_checkpoint"  # checkpoint.jxc: what --resume continue
 CHECKPOINT_FILE = "checkpoint.jxc"
 RESERVE_FILE = ".jaxface_reserve"  # room for the final summary on a full disk, while the job runs
 WRITE_TEST_FILE = ".jaxface_write_test"  # the probe that the folder is writable
-PENDING_DIR = ".jaxface_batch"  # the batch pass's new files before they replace the job's (batch.json: the plan)
+PENDING_DIR = ".jaxface_batch"  # the batch pass's new files before they replace the job's
+BATCH_PLAN = "batch.json"  # in PENDING_DIR: the batch id and the files it replaces
 # the job's own CSVs as it wrote them (hard links, no extra space), kept by the batch pass so that --resume of the
 # finished run finds the files its checkpoint recorded; FINAL_MANIFEST: the sha256 of the final CSVs
 ONLINE_DIR = ".jaxface_online"
@@ -62,6 +65,153 @@ class ResumeError(OutputError):
 
 class JobError(ValueError):
     """The job's arguments are unusable (an input given twice, colliding camera names, a bad fps...)."""
+
+
+class RunFolderError(ValueError):
+    """A file of a run folder is not what jaxface writes there: a path that leaves the folder, a symbolic link, not
+    a regular file, larger than a run writes, or not its format. The message names the file and the problem."""
+
+
+# ---- paths and reads: a run folder is untrusted input -------------------------------------------------------------
+# The most a run writes into each file it reads back (a summary of hours of crowds is a few MB; the small records
+# are kilobytes): a file larger than that was not written by jaxface, and is refused before it is read.
+MAX_SUMMARY_BYTES = 256 * 2**20
+MAX_RECORD_BYTES = 16 * 2**20  # batch.json, job.json, DONE.json, final_sha256.json
+MAX_CHECKPOINT_BYTES = 4 * 2**30
+
+
+def member(out_dir: str | Path, name, what: str = "file") -> Path:
+    """The path of ``name`` inside the run folder ``out_dir``, for a name read from the folder's own files
+    (``summary.json``'s CSV names, ``batch.json``'s plan...) or written by the job. ``name`` must be a relative
+    POSIX path of plain components (no absolute path, ``..``, ``.``, empty part, backslash or NUL), and no component
+    that exists may be a symbolic link: nothing is followed out of the folder. RunFolderError otherwise."""
+    folder = Path(out_dir)
+    if not isinstance(name, str):
+        raise RunFolderError(
+            f"{folder}: the {what} should be named by a string, got {type(name).__name__} {_short(name)}"
+        )
+    parts = name.split("/")
+    if (
+        not name
+        or "\x00" in name
+        or "\\" in name
+        or PurePosixPath(name).is_absolute()
+        or any(p in ("", ".", "..") for p in parts)
+    ):
+        raise RunFolderError(
+            f"{folder}: the {what} {name!r} is not a plain name inside the run folder (absolute paths, '..', "
+            "empty parts and backslashes are refused)"
+        )
+    path = folder
+    for part in parts:
+        path = path / part
+        if path.is_symlink():
+            raise RunFolderError(
+                f"{path}: the {what} is a symbolic link; jaxface never follows a link out of a run folder "
+                "(remove it, or run into a new folder)"
+            )
+    return path
+
+
+def _short(value, limit: int = 60) -> str:
+    text = repr(value)
+    return text if len(text) <= limit else text[: limit - 3] + "..."
+
+
+def read_limited(path: str | Path, limit: int, what: str = "file") -> bytes:
+    """The bytes of the regular file ``path``, read without following a link at its last component and without
+    blocking on a FIFO; RunFolderError for a link, a FIFO, a device or a file over ``limit`` bytes (checked before
+    reading), OSError (FileNotFoundError...) when it cannot be opened."""
+    flags = os.O_RDONLY | getattr(os, "O_NOFOLLOW", 0) | getattr(os, "O_NONBLOCK", 0)
+    try:
+        fd = os.open(path, flags)
+    except OSError as exc:
+        if exc.errno == errno.ELOOP:
+            raise RunFolderError(
+                f"{path}: the {what} is a symbolic link; jaxface never follows a link out of a run folder"
+            ) from None
+        raise
+    try:
+        st = os.fstat(fd)
+        if not stat.S_ISREG(st.st_mode):
+            raise RunFolderError(
+                f"{path}: the {what} is not a regular file (a FIFO, device or folder); a run writes plain files"
+            )
+        if st.st_size > limit:
+            raise RunFolderError(
+                f"{path}: the {what} is {st.st_size} bytes, more than a jaxface run writes there ({limit})"
+            )
+        chunks, size = [], 0
+        while size <= limit:
+            chunk = os.read(fd, min(1 << 20, limit + 1 - size))
+            if not chunk:
+                break
+            chunks.append(chunk)
+            size += len(chunk)
+        if size > limit:  # grew while being read
+            raise RunFolderError(
+                f"{path}: the {what} is larger than a jaxface run writes ({limit})"
+            )
+        return b"".join(chunks)
+    finally:
+        os.close(fd)
+
+
+def read_json(path: str | Path, limit: int = MAX_RECORD_BYTES, what: str = "file"):
+    """:func:`read_limited`, parsed as JSON; RunFolderError for text that is not JSON or nested too deeply."""
+    data = read_limited(path, limit, what)
+    try:
+        return json.loads(data)
+    except RecursionError:
+        raise RunFolderError(f"{path}: the {what} is nested too deeply to be jaxface's") from None
+    except ValueError as exc:
+        raise RunFolderError(f"{path}: the {what} is not JSON ({exc})") from None
+
+
+def load_summary(out_dir: str | Path) -> dict:
+    """``OUTDIR/summary.json`` as a dict (bounded, not through a link); RunFolderError naming the problem, OSError
+    (FileNotFoundError...) when it cannot be opened."""
+    path = member(out_dir, SUMMARY_FILE, "summary")
+    summary = read_json(path, MAX_SUMMARY_BYTES, "summary")
+    if not isinstance(summary, dict):
+        raise RunFolderError(f"{path}: expected a JSON object, got {type(summary).__name__}")
+    return summary
+
+
+def summary_cameras(summary: dict, out_dir: str | Path) -> dict:
+    """The ``cameras`` of a run's summary, checked as the job writes them: an object of camera name -> object whose
+    ``csv`` is that camera's own CSV in the folder (``<camera>.csv``, a plain file name, not a link).
+    RunFolderError naming the entry otherwise, so that no later step reads or rewrites another file."""
+    cameras = summary.get("cameras")
+    where = Path(out_dir) / SUMMARY_FILE
+    if not isinstance(cameras, dict):
+        raise RunFolderError(f"{where}: no 'cameras' object; not a jaxface run folder")
+    for name, info in cameras.items():
+        if not isinstance(info, dict):
+            raise RunFolderError(
+                f"{where}: cameras[{name!r}] should be an object, got {type(info).__name__}"
+            )
+        if "/" in name or name in ("", ".", "..") or info.get("csv") != csv_name(name):
+            raise RunFolderError(
+                f"{where}: cameras[{name!r}].csv is {_short(info.get('csv'))}; a run writes each camera's rows "
+                f"to its own {csv_name('<camera>')} in the folder"
+            )
+        member(out_dir, info["csv"], f"CSV of camera {name!r}")
+    return cameras
+
+
+def open_nofollow(path: str | Path, flags: int, mode: int = 0o666) -> int:
+    """``os.open`` for a file the job writes, refusing a symbolic link at the last component (``opener`` of
+    ``open``): a link planted in the run folder is never written through. OutputError for a link."""
+    try:
+        return os.open(path, flags | getattr(os, "O_NOFOLLOW", 0), mode)
+    except OSError as exc:
+        if exc.errno == errno.ELOOP:
+            raise OutputError(
+                f"{path} is a symbolic link; jaxface never writes through a link in its output folder "
+                "(remove it, or choose another folder)"
+            ) from None
+        raise
 
 
 # ---- rows --------------------------------------------------------------------------------------------------------
@@ -103,11 +253,23 @@ def format_row(r: TrackRow) -> str:
     )
 
 
+CSV_FIELDS = len(CSV_COLUMNS.split(","))  # 12
+IDENTITY_FIELD = CSV_COLUMNS.split(",").index(
+    "identity"
+)  # the identity, then the similarity, end a line
+
+
 def csv_fields(line: str) -> list[str] | None:
-    """The 12 fields of one CSV line as :func:`format_row` writes it (the identity may be quoted, RFC 4180), or None
+    """The fields of one CSV line as :func:`format_row` writes it (the identity may be quoted, RFC 4180), or None
     when the line has another number of fields (the caller names the file and line)."""
     fields = next(csv.reader([line.rstrip("\n")]), [])
-    return fields if len(fields) == 12 else None
+    return fields if len(fields) == CSV_FIELDS else None
+
+
+def with_identity(fields: list[str], identity: str, similarity: float) -> str:
+    """The CSV line of ``fields`` (:func:`csv_fields`) with another identity and similarity, as :func:`format_row`
+    writes them: the batch pass renames rows without touching their boxes."""
+    return ",".join(fields[:IDENTITY_FIELD] + [csv_text(identity), f"{similarity:.4f}"]) + "\n"
 
 
 # ---- the summary -------------------------------------------------------------------------------------------------

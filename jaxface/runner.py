@@ -53,6 +53,7 @@ from jaxface.detector import letterbox
 from jaxface.rundir import (
     CHECKPOINT_DIR,
     CHECKPOINT_FILE,
+    MAX_CHECKPOINT_BYTES,
     ONLINE_DIR,
     PENDING_DIR,
     REPORT_FILE,
@@ -65,10 +66,15 @@ from jaxface.rundir import (
     JobError,
     OutputError,
     ResumeError,
+    RunFolderError,
     SummaryBuilder,
     TrackRow,
     format_row,
     json_default,
+    load_summary,
+    member,
+    open_nofollow,
+    read_limited,
     summary_text,
 )
 from jaxface.video import (
@@ -113,7 +119,7 @@ _JOB_DIRS = (PENDING_DIR, ONLINE_DIR, f"{ONLINE_DIR}.final", SEGMENTS_DIR)
 def _open_for_write(path: Path, mode: str):
     """Every byte the DirectorySink writes goes through here: unbuffered, so what ``write`` returned is in the file
     (tests put a simulated full disk behind this function)."""
-    return open(path, mode, buffering=0)
+    return open(path, mode, buffering=0, opener=open_nofollow)  # never through a planted link
 
 
 def _write_all(f, data: bytes, path) -> None:
@@ -254,7 +260,10 @@ class DirectorySink:
     def load_checkpoint(self):
         """(meta, tracker arrays) of the folder's checkpoint, None when there is none; ResumeError when it is
         damaged or of an older format. Reads only."""
-        path = self.ckpt_path
+        try:
+            path = member(self.out_dir, f"{CHECKPOINT_DIR}/{CHECKPOINT_FILE}", "checkpoint")
+        except RunFolderError as exc:
+            raise ResumeError(f"--resume: {exc}; nothing in {self.out_dir} was changed") from None
         if not path.is_file():
             if any((self.ckpt_dir / n).exists() for n in _LEGACY_CHECKPOINT_FILES):
                 raise ResumeError(
@@ -263,7 +272,9 @@ class DirectorySink:
                 )
             return None
         try:
-            data = path.read_bytes()
+            data = read_limited(path, MAX_CHECKPOINT_BYTES, "checkpoint")
+        except RunFolderError as exc:
+            raise ResumeError(f"--resume: {exc}; nothing in {self.out_dir} was changed") from None
         except OSError as exc:
             raise ResumeError(
                 f"--resume: cannot read the checkpoint {path}: {exc.strerror or exc}"
@@ -333,7 +344,12 @@ class DirectorySink:
                 + ". Resume with the same inputs and options, or start again with --force"
             )
         for c, name in enumerate(names):
-            path = self.out_dir / f"{name}.csv"
+            try:  # a CSV that is a link would be truncated and appended to through it
+                path = member(self.out_dir, f"{name}.csv", f"CSV of camera {name!r}")
+            except RunFolderError as exc:
+                raise ResumeError(
+                    f"--resume: {exc}; nothing in {self.out_dir} was changed"
+                ) from None
             offset, digest = ck["csv_offsets"][c], ck["csv_sha256"][c]
             try:
                 size = path.stat().st_size
@@ -355,7 +371,7 @@ class DirectorySink:
         one), and nothing else."""
         names = {i.name for i in infos}
         try:
-            earlier = json.loads((self.out_dir / SUMMARY_FILE).read_text())
+            earlier = load_summary(self.out_dir)
             names |= {
                 n for n in earlier.get("cameras", {}) if isinstance(n, str) and safe_name(n) == n
             }
@@ -365,16 +381,19 @@ class DirectorySink:
         for n in names:
             victims += [self.out_dir / f"{n}.csv", self.out_dir / f"{n}.mp4"]
             victims += list(self.out_dir.glob(f"{n}.from*.mp4"))
-        victims += [
-            self.ckpt_dir / n
-            for n in (CHECKPOINT_FILE, f".{CHECKPOINT_FILE}.tmp", *_LEGACY_CHECKPOINT_FILES)
-        ]
+        if self.ckpt_dir.is_symlink():  # the link goes, never what it points to
+            victims.append(self.ckpt_dir)
+        else:
+            victims += [
+                self.ckpt_dir / n
+                for n in (CHECKPOINT_FILE, f".{CHECKPOINT_FILE}.tmp", *_LEGACY_CHECKPOINT_FILES)
+            ]
         removed = []
         for v in victims:
             if (v.is_file() or v.is_symlink()) and not self._guard.protects(v):
                 v.unlink()
                 removed.append(v.name)
-        if self.ckpt_dir.is_dir():
+        if self.ckpt_dir.is_dir() and not self.ckpt_dir.is_symlink():
             try:
                 self.ckpt_dir.rmdir()
             except OSError:

@@ -26,7 +26,7 @@ from jaxface import __version__
 from jaxface._sqlite import sqlite_uri
 from jaxface.gallery import default_threshold
 from jaxface.pose import pose_from_5_batch, pose_frontalness
-from jaxface.rundir import ONLINE_DIR, STORE_FILE
+from jaxface.rundir import ONLINE_DIR, STORE_FILE, RunFolderError, member
 
 SCHEMA_VERSION = "1"
 THUMBNAILS_PER_TRACK = 3
@@ -62,7 +62,7 @@ CREATE TABLE IF NOT EXISTS tracks (
 """
 
 
-class StoreError(ValueError):
+class StoreError(RunFolderError):
     """A track store is missing, from another version or unusable."""
 
 
@@ -151,9 +151,14 @@ def create_store(path: Path, meta: dict) -> sqlite3.Connection:
 
 def open_store(out_dir: str | Path, write: bool = False) -> sqlite3.Connection:
     """The store of a finished run folder, checked: StoreError naming the folder and the problem otherwise."""
-    path = Path(out_dir) / STORE_FILE
     if not Path(out_dir).is_dir():
         raise StoreError(f"{out_dir} is not a run folder (no such folder)")
+    try:
+        path = member(
+            out_dir, STORE_FILE, "track store"
+        )  # a link to another run's store is refused
+    except RunFolderError as exc:
+        raise StoreError(str(exc)) from None
     if not path.is_file():
         raise StoreError(
             f"{out_dir} has no {STORE_FILE}: it was written by a jaxface older than the track store or with "

@@ -119,3 +119,167 @@ def test_the_issue_repro_loses_nothing(clip_in_folder, weights_dir, capsys):
     assert after["d/cam.mp4"] == before["d/cam.mp4"]
     assert after["beside.txt"] == before["beside.txt"]
     assert "d/cam.csv" in after
+
+
+# ---- a run folder is untrusted input: paths, links, sizes and types (items 2, 3, 6, 7) ----------------------------
+@pytest.fixture(scope="module")
+def finished_run(weights_dir, tmp_path_factory):
+    """One small finished run (12 real frames, no gallery: everyone grouped), copied by each test."""
+    from conftest import copy_frames, youtube_clip
+
+    from jaxface.pipeline import FacePipeline
+
+    root = tmp_path_factory.mktemp("finished")
+    cam = copy_frames(youtube_clip("Aaron_Guiel"), root / "camA", 12)
+    out = root / "run"
+    report = FacePipeline(None, weights_dir).run([cam], out, progress=False)
+    assert report["status"] == "complete"
+    return out, cam
+
+
+def _copy_run(finished_run, tmp_path) -> Path:
+    """``tmp/box/run``: a copy of the finished run, with a sibling ``tmp/box/other`` a test may point at."""
+    box = tmp_path / "box"
+    shutil.copytree(finished_run[0], box / "run", symlinks=True)
+    (box / "other").mkdir()
+    (box / "other" / "camA.csv").write_text("1,1,0,0,1,1,1,-1,-1,-1,someone,1\n")
+    (box / "evil").write_text("outside")
+    return box / "run"
+
+
+def _relabel_refused(run: Path, capsys, *expected) -> None:
+    box = run.parent
+    before = _tree(box)
+    assert main(["relabel", str(run), "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert "Traceback" not in err
+    for text in expected:
+        assert text in err, (text, err)
+    assert _tree(box) == before  # nothing inside or beside the run changed
+
+
+def test_a_batch_plan_naming_a_path_outside_moves_nothing(finished_run, tmp_path, capsys):
+    import json
+
+    from jaxface.batch import recover
+    from jaxface.rundir import RunFolderError
+
+    run = _copy_run(finished_run, tmp_path)
+    pending = run / ".jaxface_batch"
+    pending.mkdir()
+    (pending / "x").write_text("pending")
+    db = __import__("sqlite3").connect(run / "tracks.db")
+    batch_id = dict(db.execute("SELECT key, value FROM meta"))["batch_id"]
+    db.close()
+    for name in ("../evil", "/etc/passwd", "a/../../evil", 7):
+        (pending / "batch.json").write_text(json.dumps({"id": batch_id, "files": ["x", name]}))
+        before = _tree(run.parent)
+        with pytest.raises(RunFolderError):
+            recover(run)
+        assert _tree(run.parent) == before
+
+
+def test_summary_csv_names_and_links_are_refused(finished_run, tmp_path, capsys):
+    import json
+
+    run = _copy_run(finished_run, tmp_path)
+    summary = json.loads((run / "summary.json").read_text())
+    for csv in ("../other/camA.csv", str(run.parent / "other" / "camA.csv"), 3, "camB.csv"):
+        bad = json.loads(json.dumps(summary))
+        bad["cameras"]["camA"]["csv"] = csv
+        (run / "summary.json").write_text(json.dumps(bad))
+        _relabel_refused(run, capsys, "cameras['camA'].csv")
+    (run / "summary.json").write_text(json.dumps(summary))
+    # the right name, but a link to another run's CSV: never rewritten through
+    (run / "camA.csv").unlink()
+    (run / "camA.csv").symlink_to(run.parent / "other" / "camA.csv")
+    _relabel_refused(run, capsys, "symbolic link")
+
+
+def test_a_store_or_summary_that_is_a_link_or_not_a_file_is_refused(finished_run, tmp_path, capsys):
+    run = _copy_run(finished_run, tmp_path)
+    shutil.copyfile(run / "tracks.db", run.parent / "other" / "tracks.db")
+    (run / "tracks.db").unlink()
+    (run / "tracks.db").symlink_to(run.parent / "other" / "tracks.db")
+    _relabel_refused(run, capsys, "symbolic link")
+    run = _copy_run(finished_run, tmp_path / "2")
+    (run / "summary.json").unlink()
+    (run / "summary.json").symlink_to("/dev/zero")  # would grow to all memory if read
+    _relabel_refused(run, capsys, "symbolic link")
+    (run / "summary.json").unlink()
+    os.mkfifo(run / "summary.json")  # would block forever if opened for reading
+    _relabel_refused(run, capsys, "not a regular file")
+
+
+def test_an_oversized_or_deeply_nested_summary_is_refused(finished_run, tmp_path, capsys):
+    from jaxface.rundir import MAX_SUMMARY_BYTES
+
+    run = _copy_run(finished_run, tmp_path)
+    with open(run / "summary.json", "r+b") as f:
+        f.truncate(MAX_SUMMARY_BYTES + 1)  # sparse: refused by its size, before a byte is read
+    _relabel_refused(run, capsys, "more than a jaxface run writes")
+    (run / "summary.json").write_text("[" * 100_000 + "]" * 100_000)
+    _relabel_refused(run, capsys, "nested too deeply")
+    (run / "summary.json").write_text('{"cameras": [1, 2]}')
+    _relabel_refused(run, capsys, "cameras")
+
+
+@pytest.mark.parametrize(
+    "column, value",
+    [("embedding", "'text'"), ("embedding", "x'00'"), ("step", "'five'"), ("quality", "'good'")],
+)
+def test_tampered_store_values_are_a_clear_error(finished_run, tmp_path, capsys, column, value):
+    import sqlite3
+
+    run = _copy_run(finished_run, tmp_path)
+    db = sqlite3.connect(run / "tracks.db")
+    with db:
+        db.execute(f"UPDATE recognitions SET {column} = {value} WHERE rowid = 1")
+    db.close()
+    _relabel_refused(run, capsys, "recognition")
+
+
+def test_resume_never_writes_through_a_linked_csv_or_checkpoint(finished_run, tmp_path, capsys):
+    from jaxface.rundir import ResumeError
+
+    run = _copy_run(finished_run, tmp_path)
+    # this job's own fingerprint: only the link differs from a resumable folder
+    meta = {"fingerprint": DirectorySink(run).load_checkpoint()[0]["fingerprint"]}
+    outside = run.parent / "other" / "camA.csv"
+    (run / "camA.csv").unlink()
+    (run / "camA.csv").symlink_to(outside)
+    before = _tree(run.parent)
+    info = SourceInfo("camA", finished_run[1], "frames", 25.0, 12, 240, 320)
+    with pytest.raises(ResumeError, match="symbolic link"):
+        DirectorySink(run).begin([info], meta, resume=True)
+    assert _tree(run.parent) == before
+    run = _copy_run(finished_run, tmp_path / "2")
+    ck = run / ".jaxface_checkpoint"
+    shutil.move(ck, run.parent / "other" / "ck")
+    ck.symlink_to(run.parent / "other" / "ck")
+    before = _tree(run.parent)
+    with pytest.raises(ResumeError, match="symbolic link"):
+        DirectorySink(run).begin([info], meta, resume=True)
+    # --force removes the link itself, never the linked folder's files
+    sink = DirectorySink(run, force=True)
+    sink.begin([info], {}, resume=False)
+    sink.finish("complete", {})
+    assert not ck.is_symlink() or not ck.exists()
+    assert _tree(run.parent / "other") == {
+        k.removeprefix("other/"): v for k, v in before.items() if k.startswith("other/")
+    }
+
+
+def test_a_linked_segment_folder_is_never_emptied(tmp_path):
+    from jaxface.scale.segments import Segment, segment_dir
+
+    out = tmp_path / "out"
+    (out / ".jaxface_segments").mkdir(parents=True)
+    victim = tmp_path / "victim"
+    victim.mkdir()
+    (victim / "precious.txt").write_text("keep")
+    (out / ".jaxface_segments" / "cam").symlink_to(victim)
+    seg = Segment("cam", 0, "cam.mp4", 0, 0, 10, 0, 10)
+    with pytest.raises(OutputError, match="symbolic link"):
+        segment_dir(out, seg)
+    assert (victim / "precious.txt").read_text() == "keep"

@@ -11,7 +11,7 @@ def add_parser(sub) -> None:
         help="re-match a finished run's stored faces against a (changed) gallery and rewrite its outputs",
         description="Re-matches every stored recognition of OUTDIR/tracks.db against the gallery, decides each "
         "track's final name, regroups the unnamed tracks (unknown-1, unknown-2, ...) and rewrites the CSVs, "
-        "summary.json and tracks.db together, without decoding a frame. The result is what `jaxface track` with "
+        "summary.json, tracks.db and the report page together, without decoding a frame. The result is what `jaxface track` with "
         "that gallery writes (exactly, unless the run used --retry-unknown or --idnet, whose recognitions depend "
         "on the gallery).",
     )
@@ -47,8 +47,11 @@ def add_parser(sub) -> None:
 
 
 def run(args) -> int:
+    import sqlite3
+
     from jaxface.batch import BatchError, relabel
     from jaxface.gallery import GalleryError
+    from jaxface.rundir import RunFolderError
     from jaxface.trackstore import StoreError
 
     if args.gallery is not None and args.no_gallery:
@@ -62,8 +65,23 @@ def run(args) -> int:
             no_gallery=args.no_gallery,
             group_threshold=args.group_threshold,
         )
-    except (BatchError, StoreError, GalleryError) as exc:
+    except (BatchError, StoreError, GalleryError, RunFolderError) as exc:
         print(f"error: {exc}", file=sys.stderr)
+        return 2
+    except (
+        TypeError,
+        ValueError,
+        KeyError,
+        IndexError,
+        AttributeError,
+        sqlite3.DatabaseError,
+    ) as exc:
+        # a run folder is untrusted input: values of a type or shape the job never writes (docs/guarantees.md)
+        print(
+            f"error: {args.out_dir}: its track store or summary holds values jaxface does not write "
+            f"({type(exc).__name__}: {exc}); the outputs keep their earlier labels",
+            file=sys.stderr,
+        )
         return 2
     except OSError as exc:
         print(

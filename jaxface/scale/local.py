@@ -25,6 +25,8 @@ from jaxface.rundir import (
     JobError,
     OutputError,
     ResumeError,
+    RunFolderError,
+    read_json,
     summary_text,
 )
 from jaxface.runner import _check_job_arguments, _differences, job_fingerprint, pipeline_metadata
@@ -99,8 +101,8 @@ def _prepare_folder(
         if not entries:
             return
         try:
-            earlier = json.loads(job_file.read_text())
-        except (OSError, ValueError):
+            earlier = read_json(job_file, what="segmented job's record")
+        except (OSError, RunFolderError):
             raise ResumeError(
                 f"--resume: {out} holds no segmented jaxface run ({SEGMENTS_DIR}/{JOB_FILE} missing or "
                 "unreadable); start again with --force, or use another folder"
@@ -131,7 +133,10 @@ def _prepare_folder(
                 v.unlink()
                 removed += 1
         for d in _TOP_DIRS:
-            if (out / d).is_dir() and not guard.holds_input(out / d):
+            if (out / d).is_symlink():  # the link goes, never what it points to
+                (out / d).unlink()
+                removed += 1
+            elif (out / d).is_dir() and not guard.holds_input(out / d):
                 shutil.rmtree(out / d)
                 removed += 1
         print(f"note: --force: removed {removed} jaxface output(s) from {out}", file=sys.stderr)

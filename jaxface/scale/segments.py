@@ -39,13 +39,21 @@ from jaxface._fs import write_text_atomically
 from jaxface._sqlite import sqlite_uri
 from jaxface.batch import BatchError, finalize
 from jaxface.rundir import (
+    CSV_COLUMNS,
+    CSV_FIELDS,
     DONE_FILE,
+    IDENTITY_FIELD,
     SEGMENTS_DIR,
     STORE_FILE,
     SUMMARY_FILE,
     JobError,
     OutputError,
+    RunFolderError,
     csv_fields,
+    csv_name,
+    load_summary,
+    member,
+    read_json,
     strict_json,
 )
 from jaxface.runner import (
@@ -221,8 +229,12 @@ class RangeSource(FrameSource):
 
 # ---- one segment -------------------------------------------------------------------------------------------------
 def segment_dir(out_dir, seg: Segment) -> Path:
-    """``OUTDIR/.jaxface_segments/<camera>/<index:05d>``."""
-    return Path(out_dir) / SEGMENTS_DIR / seg.camera / f"{seg.index:05d}"
+    """``OUTDIR/.jaxface_segments/<camera>/<index:05d>``; OutputError when a part of it is a link (a segment's
+    folder is deleted and rewritten: never through a link)."""
+    try:
+        return member(out_dir, f"{SEGMENTS_DIR}/{seg.camera}/{seg.index:05d}", "segment folder")
+    except RunFolderError as exc:
+        raise OutputError(str(exc)) from None
 
 
 def segment_fingerprint(pipe, seg: Segment, fps=None) -> dict:
@@ -244,15 +256,15 @@ def _sha256(path: Path) -> str:
 
 
 def _segment_files(seg: Segment) -> list[str]:
-    return [f"{seg.camera}.csv", SUMMARY_FILE, "tracks.db"]
+    return [csv_name(seg.camera), SUMMARY_FILE, STORE_FILE]
 
 
 def read_done(out_dir, seg: Segment) -> dict | None:
     """The segment's DONE record when the segment is complete and its files are the ones it recorded, else None."""
     folder = segment_dir(out_dir, seg)
     try:
-        done = json.loads((folder / DONE_FILE).read_text())
-    except (OSError, ValueError):
+        done = read_json(folder / DONE_FILE, what="segment's DONE record")
+    except (OSError, RunFolderError):
         return None
     if not isinstance(done, dict) or done.get("format") != DONE_FORMAT:
         return None
@@ -361,14 +373,15 @@ def _read_segment_csv(path: Path):
             fields = csv_fields(line)
             if fields is None:
                 raise OutputError(
-                    f"{path} line {number}: expected the 12 columns of a jaxface CSV (a segment's CSV is damaged)"
+                    f"{path} line {number}: expected the {CSV_FIELDS} columns of a jaxface CSV ({CSV_COLUMNS}; a "
+                    "segment's CSV is damaged)"
                 )
             left, top, w, h = (float(v) for v in fields[2:6])
             lines.append(line if line.endswith("\n") else line + "\n")
             frames.append(int(fields[0]))
             ids.append(int(fields[1]))
             boxes.append((left, top, left + w, top + h))
-            names.append(fields[10])
+            names.append(fields[IDENTITY_FIELD])
     return lines, frames, ids, boxes, names
 
 
@@ -424,10 +437,13 @@ def merge_segments(
             done = read_done(out, seg)
             summary = None
             try:
-                summary = json.loads((folder / SUMMARY_FILE).read_text())
-            except (OSError, ValueError):
+                summary = load_summary(folder)
+            except (OSError, RunFolderError):
                 pass
-            for e in (summary or {}).get("errors", []):
+            seg_errors = (summary or {}).get("errors")
+            for e in seg_errors if isinstance(seg_errors, list) else []:
+                if not isinstance(e, dict):
+                    continue
                 entry = {
                     "camera": e.get("camera", cam),
                     "error": e.get("error"),
@@ -452,7 +468,7 @@ def merge_segments(
                 stores.append(None)
                 continue
             last = k == len(segs) - 1
-            lines, frames, ids, boxes, names = _read_segment_csv(folder / f"{cam}.csv")
+            lines, frames, ids, boxes, names = _read_segment_csv(folder / csv_name(cam))
             rows = TrackRows.of(frames, ids, np.asarray(boxes, np.float64).reshape(-1, 4))
             parts.append(
                 Part(rows, seg.start + 1, seg.own_start + 1, None if last else seg.own_stop + 1)
