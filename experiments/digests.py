@@ -25,6 +25,7 @@ import tempfile
 from pathlib import Path
 
 from jaxface._shared import shared_path
+from jaxface._sqlite import sqlite_uri
 
 RESULTS = Path(__file__).resolve().parent / "results"
 
@@ -74,7 +75,7 @@ def _report_digest(path: Path) -> str:
 
 def _store_digests(path: Path) -> dict:
     out = {}
-    con = sqlite3.connect(f"file:{path}?mode=ro", uri=True)
+    con = sqlite3.connect(sqlite_uri(path, "ro"), uri=True)
     try:
         tables = [r[0] for r in con.execute("SELECT name FROM sqlite_master WHERE type='table'")]
         for t in sorted(tables):

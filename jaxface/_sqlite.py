@@ -22,9 +22,9 @@ def sqlite_uri(path: str | os.PathLike, mode: str, **params: str) -> str:
     keywords. ValueError for another mode or a path holding a NUL character (no file can have one)."""
     if mode not in MODES:
         raise ValueError(f"SQLite open mode must be one of {', '.join(MODES)}, got {mode!r}")
-    raw = os.fsencode(
-        Path(path).absolute()
-    )  # undecodable file-name bytes (surrogate escapes) come back as they were
+    # made absolute, not resolved (SQLite follows links as open() does); undecodable file-name bytes (surrogate
+    # escapes) come back as they were
+    raw = os.fsencode(Path(path).absolute())
     if b"\x00" in raw:
         raise ValueError(f"{os.fsdecode(raw)!r}: a file name cannot contain a NUL character")
     query = urllib.parse.urlencode({"mode": mode, **params}, quote_via=urllib.parse.quote)

@@ -24,6 +24,7 @@ network runs, so it takes seconds for hours of footage.
 import csv
 import hashlib
 import json
+import math
 import os
 import shutil
 import sqlite3
@@ -36,9 +37,16 @@ from pathlib import Path
 
 import numpy as np
 
-from jaxface.gallery import Gallery, default_threshold
+from jaxface.gallery import (
+    GROUP_PREFIX,
+    UNKNOWN,
+    Gallery,
+    GalleryError,
+    check_name,
+    default_threshold,
+)
 from jaxface.pose import pose_from_5_batch, pose_frontalness
-from jaxface.report import write_report
+from jaxface.report import thumbnail_header_problem, write_report
 from jaxface.rundir import (
     BATCH_PLAN,
     CSV_COLUMNS,
@@ -55,6 +63,7 @@ from jaxface.rundir import (
     load_summary,
     member,
     read_json,
+    record_outputs,
     summary_cameras,
     summary_text,
     with_identity,
@@ -71,8 +80,6 @@ from jaxface.trackstore import (
     store_meta,
 )
 
-UNKNOWN = "unknown"
-GROUP_PREFIX = "unknown-"
 # average linkage can never bring a cluster pair holding such a pair under the cut
 CANNOT_LINK_DISTANCE = 1e9
 # A track is grouped only when one of its faces reaches this quality (else it has no usable face and stays
@@ -111,9 +118,12 @@ def default_group_threshold(variant: str) -> float:
 def thumbnail_exposure(jpeg: bytes) -> float:
     """How well exposed a stored thumbnail's face is, in [0, 1]: 1 for a mean grey level of the central 80 x 80
     px (the face box inside the 1.4x crop) between EXPOSURE_DARK and 255 - EXPOSURE_BRIGHT, falling linearly to 0
-    at black or white; 0 for bytes that do not decode."""
+    at black or white; 0 for bytes that do not decode, or whose header declares more pixels than jaxface stores
+    (never decoded: a tiny JPEG can declare gigapixels)."""
     import cv2
 
+    if thumbnail_header_problem(jpeg) is not None:
+        return 0.0
     try:
         grey = cv2.imdecode(np.frombuffer(jpeg, np.uint8), cv2.IMREAD_GRAYSCALE)
     except (cv2.error, TypeError, ValueError):
@@ -835,6 +845,7 @@ def finalize(
     if not online:
         recover(out_dir)  # moves the committed files into place
     _write_report(out_dir)
+    record_outputs(out_dir)  # the final files: what a later --force may delete
     return info
 
 
@@ -986,18 +997,33 @@ def relabel(
             g.close()
 
 
+FACES_FROM_RUN = 5  # the best faces (by quality) of a group that --from-run enrols
+
+
+def _number(value) -> float | None:
+    if isinstance(value, bool) or not isinstance(value, int | float):
+        return None
+    value = float(value)
+    return value if math.isfinite(value) else None
+
+
 def enroll_from_run(
-    out_dir: str | Path, group: str, name: str, gallery: str | Path, faces: int = 5
+    out_dir: str | Path, group: str, name: str, gallery: str | Path, faces: int = FACES_FROM_RUN
 ) -> dict:
     """Add the best ``faces`` recognitions (by face quality) of the tracks labelled ``group`` in a finished run to
-    ``gallery`` as ``name`` (the gallery is created for the run's recogniser when missing). Returns
-    {'added', 'already_enrolled', 'tracks'}. Run ``jaxface relabel OUTDIR --gallery FILE`` afterwards."""
-
+    ``gallery`` as ``name`` (created for the run's recogniser when missing), all in one transaction: every chosen
+    face is checked first (its stored embedding, box and score), and a face that is unusable raises naming its
+    camera, track and frame, with nothing added (a gallery this call created is removed again). Returns
+    {'added', 'already_enrolled', 'tracks'}. ``name`` must be a usable person name
+    (:func:`jaxface.gallery.check_name`; group labels are reserved). Raises BatchError, StoreError (run folder),
+    GalleryError."""
+    name = check_name(name)
     out_dir = Path(out_dir)
     _check_run(out_dir)
     recover(out_dir)
     identity = store_identity(out_dir)
-    if Path(gallery).exists():  # another recogniser's gallery is refused before anything else
+    existed = Path(gallery).exists()
+    if existed:  # another recogniser's gallery is refused before anything else
         Gallery.open(gallery, identity).close()
     db = open_store(out_dir)
     try:
@@ -1006,7 +1032,7 @@ def enroll_from_run(
         )
         if not tracks:
             labels = sorted(
-                (r[0] for r in db.execute("SELECT DISTINCT identity FROM tracks")),
+                (str(r[0]) for r in db.execute("SELECT DISTINCT identity FROM tracks")),
                 key=lambda s: (not s.startswith(GROUP_PREFIX), len(s), s),
             )
             raise BatchError(
@@ -1022,24 +1048,49 @@ def enroll_from_run(
         run_id = store_meta(db).get("started", "")
     finally:
         db.close()
-    rows.sort(key=lambda r: -r[3])
-    g = Gallery.open_or_create(gallery, identity)
-    added = 0
-    try:
-        for cam, tid, frame, _q, score, x1, y1, x2, y2, blob in rows[:faces]:
-            source = f"{out_dir.resolve()}/{cam}.csv#track={tid}&frame={frame}"
-            added += g.add_photo(
-                name,
+    # best first; a quality that is not a number (a damaged store) sorts last
+    rows.sort(key=lambda r: math.inf if _number(r[3]) is None else -_number(r[3]))
+    chosen = rows[:faces]
+    size = int(identity["embedding_size"])
+    photos = []
+    for k, (cam, tid, frame, _q, score, *box, blob) in enumerate(chosen, 1):
+        where = (
+            f"{out_dir / STORE_FILE}: face {k} of {len(chosen)} to enrol (camera {cam!r}, track {tid}, "
+            f"frame {frame})"
+        )
+        if not isinstance(blob, bytes) or len(blob) != 4 * size:
+            got = f"{len(blob)} bytes" if isinstance(blob, bytes) else type(blob).__name__
+            problem = f"its embedding has {got}, expected {size} float32 values ({4 * size} bytes)"
+        elif not np.all(np.isfinite(np.frombuffer(blob, "<f4"))):
+            problem = "its embedding holds non-finite values (NaN or infinity)"
+        elif any(_number(v) is None for v in box) or (score is not None and _number(score) is None):
+            problem = f"its box {box!r} or detection score {score!r} is not a finite number"
+        else:
+            problem = None
+        if problem is not None:
+            raise BatchError(f"{where}: {problem}; nothing was added to {gallery}")
+        photos.append(
+            (
                 np.frombuffer(blob, "<f4"),
-                source,
-                sha256=f"run:{run_id}:{cam}:{tid}:{frame}",
-                box=(x1, y1, x2, y2),
-                det_score=score,
+                f"{out_dir.resolve()}/{cam}.csv#track={tid}&frame={frame}",
+                f"run:{run_id}:{cam}:{tid}:{frame}",
+                box,
+                score,
+                where,
             )
+        )
+    g = Gallery.open_or_create(gallery, identity)
+    added, ok = 0, False
+    try:
+        with g.transaction():
+            for emb, source, key, box, score, where in photos:
+                try:
+                    added += g.add_photo(name, emb, source, key, box, score)
+                except GalleryError as exc:
+                    raise GalleryError(f"{where}: {exc}; nothing was added to {gallery}") from exc
+        ok = True
     finally:
         g.close()
-    return {
-        "added": added,
-        "already_enrolled": min(faces, len(rows)) - added,
-        "tracks": len(tracks),
-    }
+        if not ok and not existed:
+            Path(gallery).unlink(missing_ok=True)
+    return {"added": added, "already_enrolled": len(chosen) - added, "tracks": len(tracks)}

@@ -14,23 +14,38 @@ File format (``format_version`` 1), three tables:
 Inspect one without jaxface: ``sqlite3 gallery.db 'select name, count(*) from people join photos on
 people.id = person_id group by name'``.
 
+Person names: 'unknown' and the group labels of a run, 'unknown-<k>', are reserved (:func:`reserved_name`, checked
+by :func:`check_name` in :meth:`Gallery.add_photo`); a gallery holding one (an older jaxface allowed it) is refused by
+:meth:`Gallery.open` unless ``allow_reserved`` (listing, removing). Changes made inside :meth:`Gallery.transaction`
+are committed all together or not at all.
+
 Matching (:func:`match_embeddings`, pure and jittable): the similarity of a query to a person is the best cosine over
 all of that person's enrolled photos; the best person is returned, and a query whose best similarity is below the
 threshold is "unknown". A gallery refuses embeddings from another recogniser variant, embedding size or weights
 (:meth:`Gallery.check_compatible`), with a message naming both.
 """
 
+import contextlib
 import datetime
 import json
 import os
+import re
 import sqlite3
+import unicodedata
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
+from jaxface._sqlite import sqlite_uri
+
 FORMAT_VERSION = 1
 UNKNOWN = "unknown"
+# The label a run gives the k-th group of faces not in the gallery is GROUP_PREFIX + str(k) (jaxface.batch, which
+# may import it from here). A person enrolled under such a name would merge with that group at the next relabel, so
+# 'unknown' and every 'unknown-<digits>' are reserved (reserved_name).
+GROUP_PREFIX = "unknown-"
+_RESERVED = re.compile(f"{re.escape(UNKNOWN)}|{re.escape(GROUP_PREFIX)}[0-9]+")
 # Default cosine thresholds per variant, chosen by experiments/eval_recognition.py on ../shared/data/identities plus
 # YouTube Faces frames as extra strangers (docs/recognition.md, experiments/results/recognition_eval.json): the middle
 # of the range with perfect open-set accuracy and no false accepts (foamliu 0.32-0.55, xiaoccer 0.37-0.55).
@@ -46,6 +61,48 @@ FALLBACK_THRESHOLD = 0.35
 
 class GalleryError(ValueError):
     """A gallery file is unusable, or belongs to another recogniser."""
+
+
+def reserved_name(name: str) -> bool:
+    """True for a name no person may have: ``unknown`` (faces below the threshold) and ``unknown-<k>`` for any
+    digits k (``unknown-0`` and ``unknown-007`` too: they read as group labels), compared as the gallery compares
+    names, ignoring case and surrounding spaces, and also after Unicode compatibility folding (NFKC: full-width
+    letters and digits), with format characters (zero-width spaces, direction marks) removed and any dash read as
+    '-', so no spelling that displays as a group label gets through."""
+    return _RESERVED.fullmatch(_name_key(name)) is not None
+
+
+def _name_key(name: str) -> str:
+    """What a name looks like, for comparing with the reserved labels: NFKC, case-folded, trimmed, without format
+    characters, every dash (Unicode Pd, the minus sign) as '-'."""
+    text = unicodedata.normalize("NFKC", str(name))
+    text = "".join(
+        "-" if ch == "\u2212" or unicodedata.category(ch) == "Pd" else ch
+        for ch in text
+        if unicodedata.category(ch) != "Cf"
+    )
+    return text.strip().casefold()
+
+
+def check_name(name: str) -> str:
+    """``name`` without surrounding spaces, as a person is stored; GalleryError when it is empty, reserved
+    (:func:`reserved_name`) or not text (a lone surrogate: a folder name's byte that is not UTF-8, which SQLite
+    cannot store), naming it and why."""
+    text = str(name).strip()
+    if not text:
+        raise GalleryError("person name is empty")
+    if any(0xD800 <= ord(ch) <= 0xDFFF for ch in text):
+        raise GalleryError(f"person name {text!r} is not text: it holds bytes that are not UTF-8")
+    if reserved_name(text):
+        if _name_key(text) == UNKNOWN:
+            why = "is reserved for faces below the threshold"
+        else:
+            why = (
+                f"is reserved: a run labels the groups of faces not in the gallery {GROUP_PREFIX}1, "
+                f"{GROUP_PREFIX}2, ..., and a person of that name would merge with a group"
+            )
+        raise GalleryError(f"person name {text!r} {why}; choose another name")
+    return text
 
 
 def default_threshold(variant: str) -> float:
@@ -151,6 +208,7 @@ class Gallery:
         self._db = connection
         self._db.execute("PRAGMA foreign_keys = ON")
         self._cache = None
+        self._in_transaction = False
 
     # ---- opening ----------------------------------------------------------------------------------------------
     @classmethod
@@ -170,7 +228,7 @@ class Gallery:
             check_threshold(threshold)
         from jaxface import __version__
 
-        db = sqlite3.connect(path)
+        db = sqlite3.connect(sqlite_uri(path, "rwc"), uri=True)
         with db:
             db.executescript(_SCHEMA)
             rows = {
@@ -189,12 +247,19 @@ class Gallery:
 
     @classmethod
     def open(
-        cls, path: str | Path, identity: dict | None = None, *, read_only: bool = False
+        cls,
+        path: str | Path,
+        identity: dict | None = None,
+        *,
+        read_only: bool = False,
+        allow_reserved: bool = False,
     ) -> "Gallery":
         """An existing gallery; with ``identity`` it must have been made by the same recogniser (else GalleryError
         naming both). ``read_only`` opens it for matching only (a write-protected gallery can be used). A file
         that is not SQLite, damaged, of another schema, with unusable metadata or from a newer jaxface raises
-        GalleryError naming the file and what was expected."""
+        GalleryError naming the file and what was expected. So does a gallery holding a person under a reserved
+        name (:func:`reserved_name`; an older jaxface let ``unknown-<k>`` through), whose faces would merge with a
+        run's group of that label, unless ``allow_reserved`` (to list it, or remove those people)."""
         path = Path(path)
         if path.is_dir():
             raise GalleryError(f"gallery {path} is a folder, expected a gallery file")
@@ -211,7 +276,7 @@ class Gallery:
             )
         db = None
         try:
-            db = sqlite3.connect(f"file:{path}?mode={'ro' if read_only else 'rw'}", uri=True)
+            db = sqlite3.connect(sqlite_uri(path, "ro" if read_only else "rw"), uri=True)
             check = [r[0] for r in db.execute("PRAGMA quick_check")]
             tables = {
                 r[0] for r in db.execute("SELECT name FROM sqlite_master WHERE type = 'table'")
@@ -239,6 +304,8 @@ class Gallery:
             gallery._check_schema()
             if identity is not None:
                 gallery.check_compatible(identity)
+            if not allow_reserved:
+                gallery._check_names()
         except (GalleryError, sqlite3.DatabaseError) as exc:
             db.close()
             if isinstance(exc, GalleryError):
@@ -290,6 +357,23 @@ class Gallery:
         if "threshold" in meta:
             check_threshold(meta["threshold"], f"{self.path}: stored threshold")
 
+    def _check_names(self) -> None:
+        """GalleryError naming every stored person whose name is reserved, and how to fix the gallery."""
+        bad = [
+            name for (name,) in self._db.execute("SELECT name FROM people") if reserved_name(name)
+        ]
+        if bad:
+            listed = ", ".join(repr(n) for n in sorted(bad)[:10]) + (
+                ", ..." if len(bad) > 10 else ""
+            )
+            raise GalleryError(
+                f"{self.path} holds {len(bad)} person(s) under a reserved name ({listed}; an older jaxface "
+                f"accepted them): 'unknown' and '{GROUP_PREFIX}<k>' are the labels a run gives faces below the "
+                "threshold and groups of people not in the gallery, so these people would merge with them. "
+                f"Remove them (`jaxface enroll --gallery {self.path} --remove NAME`) and enrol their photos again "
+                "under another name"
+            )
+
     @classmethod
     def open_or_create(
         cls, path: str | Path, identity: dict, threshold: float | None = None
@@ -337,7 +421,7 @@ class Gallery:
         return default_threshold(meta.get("variant", ""))
 
     def set_threshold(self, threshold: float | None) -> None:
-        with self._db:
+        with self._writing():
             if threshold is None:
                 self._db.execute("DELETE FROM meta WHERE key = 'threshold'")
             else:
@@ -373,6 +457,35 @@ class Gallery:
             )
 
     # ---- contents ---------------------------------------------------------------------------------------------
+    @contextlib.contextmanager
+    def transaction(self):
+        """Every change made inside the block (:meth:`add_photo`, :meth:`remove_person`) is committed together at
+        its end, or, when an exception leaves the block, none is: the gallery file is as it was before."""
+        if self._in_transaction:
+            raise GalleryError("a gallery transaction is already open")
+        if self._db.in_transaction:  # not ours (each change commits): keep it out of this one
+            self._db.commit()
+        self._in_transaction = True
+        try:
+            yield self
+        except BaseException:
+            self._db.rollback()
+            raise
+        else:
+            self._db.commit()
+        finally:
+            self._in_transaction = False
+            self._cache = None
+
+    @contextlib.contextmanager
+    def _writing(self):
+        """One change: its own transaction, or a part of the open :meth:`transaction`."""
+        if self._in_transaction:
+            yield
+        else:
+            with self._db:
+                yield
+
     def _person_id(self, name: str, create: bool) -> int | None:
         row = self._db.execute("SELECT id FROM people WHERE name = ?", (name,)).fetchone()
         if row is not None:
@@ -408,13 +521,7 @@ class Gallery:
     ) -> bool:
         """Enrol one embedding (D,) of ``name``; False (nothing written) when that photo (same sha256) is already
         enrolled for this person."""
-        name = name.strip()
-        if not name:
-            raise GalleryError("person name is empty")
-        if name.lower() == UNKNOWN:
-            raise GalleryError(
-                f"{UNKNOWN!r} is reserved for faces below the threshold; rename that person"
-            )
+        name = check_name(name)
         emb = np.asarray(embedding, np.float32).reshape(-1)
         if emb.shape[0] != self.embedding_size:
             raise GalleryError(
@@ -424,7 +531,7 @@ class Gallery:
         if not np.all(np.isfinite(emb)):
             raise GalleryError(f"embedding of {source} is not finite")
         emb = emb / max(float(np.linalg.norm(emb)), 1e-12)
-        with self._db:
+        with self._writing():
             pid = self._person_id(name, create=True)
             try:
                 self._db.execute(
@@ -447,7 +554,7 @@ class Gallery:
 
     def remove_person(self, name: str) -> int:
         """Delete a person and all their photos; the number of photos removed (0 if unknown name)."""
-        with self._db:
+        with self._writing():
             pid = self._person_id(name, create=False)
             if pid is None:
                 return 0

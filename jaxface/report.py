@@ -46,6 +46,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from jaxface._fs import write_text_atomically
+from jaxface._sqlite import sqlite_uri
+from jaxface._text import displayable
 
 REPORT_NAME = "report.html"
 SUMMARY_NAME = "summary.json"
@@ -53,6 +55,10 @@ STORE_NAME = "tracks.db"
 
 MAX_THUMBS_PER_LABEL = 6
 MAX_THUMB_BYTES = 64 * 1024
+# the most pixels a stored thumbnail's JPEG header may declare before it is decoded: jaxface writes
+# jaxface.trackstore.THUMBNAIL_SIZE (112) px square crops; 4 times that on a side is room enough (a 2 KB JPEG can
+# declare 23000 x 23000, which decodes into gigabytes)
+MAX_THUMB_PIXELS = (4 * 112) ** 2
 THUMB_BUDGET_BYTES = 4 * 1024 * 1024
 TIMELINE_BINS = 250
 MAX_TRACK_IDS = 30
@@ -144,10 +150,13 @@ class Report:
 
 
 def _esc(value) -> str:
-    """Any value as HTML text safe in element content and in quoted attributes."""
+    """Any value as HTML text safe in element content and in quoted attributes, every character that would not be
+    seen as itself made visible: lone surrogates (json allows "\\ud800"; they cannot be written as UTF-8) and C0
+    controls become U+FFFD as before; tab, newline, carriage return, C1 controls, format characters (U+202E would
+    show a path reversed, U+2066 isolates) and line / paragraph separators are shown as escapes (``\\u202e``,
+    :func:`jaxface._text.displayable`)."""
     text = value if isinstance(value, str) else str(value)
-    # lone surrogates (json allows "\\ud800") cannot be written as UTF-8; controls are not text
-    text = _CONTROL_RE.sub("\ufffd", text)
+    text = displayable(_CONTROL_RE.sub("\ufffd", text))
     return html.escape(text, quote=True)
 
 
@@ -370,7 +379,7 @@ def _open_store(path: Path, problems: list[str], notes: list[str]) -> Store | No
         return None
     what = f"{path.name}: "
     try:
-        con = sqlite3.connect(f"{path.resolve().as_uri()}?mode=ro", uri=True)
+        con = sqlite3.connect(sqlite_uri(path, "ro"), uri=True)
         tables = {
             r[0]
             for r in con.execute("SELECT name FROM sqlite_master WHERE type IN ('table', 'view')")
@@ -420,13 +429,42 @@ def _open_store(path: Path, problems: list[str], notes: list[str]) -> Store | No
     return store
 
 
-def _jpeg_ok(data: bytes) -> bool:
-    if len(data) < 4 or data[:3] != b"\xff\xd8\xff":
-        return False
+_DECLARES = "its JPEG header declares"
+
+
+def thumbnail_header_problem(data) -> str | None:
+    """None when ``data`` may be decoded as a thumbnail: JPEG whose header (read without decoding, by the photo
+    reader's parser, :func:`jaxface.detector.image_header`) declares 1 to MAX_THUMB_PIXELS pixels; else why not
+    (``'not JPEG data...'``, ``'its JPEG header declares W x H pixels...'``). Call it before any decode of a
+    stored thumbnail."""
+    if not isinstance(data, bytes) or len(data) < 4 or data[:3] != b"\xff\xd8\xff":
+        return "not JPEG data"
+    from jaxface.detector import image_header
+
+    header = image_header(data)
+    if header is None or header.format != "JPEG":
+        return "not JPEG data (no frame header)"
+    w, h = header.width, header.height
+    if w < 1 or h < 1 or w * h > MAX_THUMB_PIXELS:
+        return (
+            f"{_DECLARES} {w} x {h} pixels, not 1 to {MAX_THUMB_PIXELS} "
+            f"(jaxface stores 112 x 112 crops; refused without decoding)"
+        )
+    return None
+
+
+def thumbnail_problem(data) -> str | None:
+    """None when ``data`` is a usable thumbnail: :func:`thumbnail_header_problem` finds nothing, and it then
+    decodes; else why not (its message, or ``'not decodable JPEG data'``)."""
+    why = thumbnail_header_problem(data)
+    if why is not None:
+        return why
     import cv2
     import numpy as np
 
-    return cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR) is not None
+    if cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR) is None:
+        return "not decodable JPEG data"
+    return None
 
 
 def _fill_thumbnails(
@@ -440,6 +478,7 @@ def _fill_thumbnails(
     budget = THUMB_BUDGET_BYTES
     too_big: list[str] = []
     not_jpeg: list[str] = []
+    huge: list[str] = []  # headers declaring more pixels than a thumbnail has
     pending: dict[int, list] = {}
     for e in entries:
         # every crop of the card's tracks: the best crop of each track first, then by quality; a
@@ -477,8 +516,13 @@ def _fill_thumbnails(
                     problems.append(f"{STORE_NAME}: reading a thumbnail failed ({exc}); left out")
                     return
                 data = row[0] if row else None
-                if not isinstance(data, bytes) or not _jpeg_ok(data):
-                    not_jpeg.append(f"{cam} track {tid} rank {rank}")
+                why = thumbnail_problem(data)
+                if why is not None:
+                    where = f"{cam} track {tid} rank {rank}"
+                    if why.startswith(_DECLARES):
+                        huge.append(f"{where}: {why}")
+                    else:
+                        not_jpeg.append(where)
                     continue
                 quality = row[1] if _finite(row[1]) else None
                 e.thumbs.append(Thumb(cam, tid, rank, frame, quality, data))
@@ -488,6 +532,11 @@ def _fill_thumbnails(
             f"{STORE_NAME}: {len(too_big)} thumbnail(s) larger than {MAX_THUMB_BYTES} bytes "
             "left out "
             f"(e.g. {too_big[0]})"
+        )
+    if huge:
+        problems.append(
+            f"{STORE_NAME}: {len(huge)} thumbnail(s) declare more pixels than a face crop has, left out "
+            f"(e.g. {huge[0]})"
         )
     if not_jpeg:
         problems.append(
@@ -935,7 +984,7 @@ def write_report(out_dir, *, problems: list[str] | None = None, warn=True) -> Pa
         problems.extend(located)
     if warn:
         for p in located:
-            print(f"warning: report: {p}", file=sys.stderr)
+            print(displayable(f"warning: report: {p}"), file=sys.stderr)  # a path may hold controls
     target = out / REPORT_NAME
     try:
         write_text_atomically(target, report.html)

@@ -11,7 +11,7 @@ import sqlite3
 from pathlib import Path
 
 from jaxface.batch import BatchError, finalize, restore_online
-from jaxface.rundir import JobError
+from jaxface.rundir import JobError, record_outputs
 from jaxface.runner import DirectorySink, _check_job_arguments, run_job
 from jaxface.trackstore import StoreError, StoreSink, attach_store
 
@@ -35,6 +35,7 @@ def run_with_store(pipe, inputs, sink: DirectorySink, *, online: bool = False, *
             store.batch_failed(
                 report, f"the batch pass (final names, groups) failed: {exc}", report["status"]
             )
+            record_outputs(sink.out_dir)
     return report
 
 

@@ -13,6 +13,7 @@ symbolic links to an input count too, or a path inside an input folder).
 
 import csv
 import errno
+import hashlib
 import json
 import math
 import os
@@ -22,6 +23,7 @@ from pathlib import Path, PurePosixPath
 
 import numpy as np
 
+from jaxface._fs import write_text_atomically
 from jaxface._text import spreadsheet_safe
 
 # ---- names -----------------------------------------------------------------------------------------------------
@@ -47,6 +49,11 @@ RAY_STATE_DIR = (
     ".jaxface_ray"  # workers/<pid>.json: what each Ray worker is doing (removed at the end)
 )
 CSV_SUFFIX = ".csv"
+# what the runs of this folder wrote: {"format": 1, "files": {relative name: sha256 | null}}; null while the run that
+# wrote it has not finished (or for a folder); --force deletes only what is listed with the content recorded
+MANIFEST_FILE = ".jaxface_manifest.json"
+MANIFEST_FORMAT = 1
+FOLDER = "folder"  # a folder's entry once its files are recorded (None: a run is writing into it)
 
 
 def csv_name(camera: str) -> str:
@@ -425,3 +432,158 @@ class InputGuard:
             if any(self.protects(os.path.join(root, n)) for n in (*dirs, *files)):
                 return True
         return False
+
+
+# ---- the manifest: what --force may delete ------------------------------------------------------------------------
+def read_manifest(out_dir: str | Path) -> dict[str, str | None]:
+    """The manifest's files (name -> sha256 or None); {} when there is none or it is not jaxface's (then nothing in
+    the folder is provably a run's)."""
+    try:
+        data = read_json(member(out_dir, MANIFEST_FILE, "manifest"), MAX_SUMMARY_BYTES, "manifest")
+    except (OSError, RunFolderError):
+        return {}
+    files = data.get("files") if isinstance(data, dict) else None
+    if data.get("format") != MANIFEST_FORMAT or not isinstance(files, dict):
+        return {}
+    return {
+        n: d
+        for n, d in files.items()
+        if isinstance(n, str) and (d is None or isinstance(d, str)) and _plain(n)
+    }
+
+
+def _plain(name: str) -> bool:
+    try:
+        member(".", name)
+    except RunFolderError:
+        return False
+    return True
+
+
+def _write_manifest(out_dir: Path, files: dict) -> None:
+    text = json.dumps({"format": MANIFEST_FORMAT, "files": dict(sorted(files.items()))}, indent=1)
+    write_text_atomically(Path(out_dir) / MANIFEST_FILE, text)
+
+
+def claim_outputs(out_dir: str | Path, names) -> None:
+    """Before a run writes ``names`` (files or folders of OUTDIR), list them in the manifest as being written
+    (sha256 None): a run killed half way still leaves a folder whose files --force can prove are jaxface's."""
+    files = read_manifest(out_dir)
+    names = list(names)
+    for n in names:
+        files[n] = None
+    prefixes = tuple(f"{n}/" for n in names)
+    for n in files:  # what is inside a claimed folder is being rewritten too
+        if n.startswith(prefixes):
+            files[n] = None
+    _write_manifest(Path(out_dir), files)
+
+
+def record_outputs(out_dir: str | Path) -> None:
+    """After a run (or relabel, or a merge) finished writing: the sha256 of every listed file as it now is, and of
+    every file inside a listed folder. A listed name that does not exist (yet) stays listed as being written;
+    a listed file that is now a link is dropped (a link is never proof of anything)."""
+    out_dir = Path(out_dir)
+    files = read_manifest(out_dir)
+    recorded: dict[str, str | None] = {}
+    for n in files:
+        path = out_dir / n
+        if path.is_symlink():
+            continue
+        recorded.setdefault(n, None)
+        if path.is_file():
+            recorded[n] = _file_sha256(path)
+        elif path.is_dir():
+            recorded[n] = FOLDER  # recorded: from now on only its listed files are the run's
+            for root, dirs, names in os.walk(path):
+                dirs[:] = [d for d in dirs if not os.path.islink(os.path.join(root, d))]
+                for f in names:
+                    full = Path(root) / f
+                    if not full.is_symlink() and full.is_file():
+                        recorded[str(full.relative_to(out_dir).as_posix())] = _file_sha256(full)
+    _write_manifest(out_dir, recorded)
+
+
+def _file_sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb", opener=lambda p, f: open_nofollow(p, f)) as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def clear_for_force(out_dir: str | Path, guard: "InputGuard", planned) -> list[str]:
+    """``--force``: delete what the manifest proves the folder's earlier runs wrote (a listed file whose content is
+    the recorded one, or whose run never recorded it; listed folders once empty), never an input, never through a
+    link (a link itself is removed only when the manifest lists it). ``planned``: the names the new run writes (files,
+    or folders it writes into). Refuses (OutputError, before deleting anything) when a planned name, or anything
+    inside a planned folder, would remain: a file jaxface cannot prove it wrote is never overwritten. Returns the
+    names removed."""
+    out_dir = Path(out_dir)
+    files = read_manifest(out_dir)
+    victims, changed = [], []
+    for n, digest in sorted(files.items()):
+        path = out_dir / n
+        parent = PurePosixPath(n).parent
+        try:  # never through a link: a listed file behind a linked folder is not the run's any more
+            if str(parent) != ".":
+                member(out_dir, str(parent))
+        except RunFolderError:
+            continue
+        if guard.protects(path) or not (path.is_file() or path.is_symlink()):
+            continue
+        if path.is_symlink() or digest is None or digest == FOLDER or _file_sha256(path) == digest:
+            victims.append(n)
+        else:
+            changed.append(n)
+    # a folder the last run was still writing into (killed before it recorded its files): what is inside is its
+    open_folders = [
+        n
+        for n, d in files.items()
+        if d is None and (out_dir / n).is_dir() and not (out_dir / n).is_symlink()
+    ]
+    for n in open_folders:
+        try:
+            member(out_dir, n)
+        except RunFolderError:
+            continue
+        for root, dirs, names in os.walk(out_dir / n):
+            for f in [*names, *(d for d in dirs if os.path.islink(os.path.join(root, d)))]:
+                rel = (Path(root) / f).relative_to(out_dir).as_posix()
+                if rel not in victims and not guard.protects(out_dir / rel):
+                    victims.append(rel)
+    gone = set(victims)
+    blocking = []
+    for n in planned:
+        path = out_dir / n
+        if path.is_symlink() or path.is_file():
+            if n not in gone:
+                blocking.append(n)
+        elif path.is_dir():
+            for root, dirs, names in os.walk(path):
+                for f in [*names, *(d for d in dirs if os.path.islink(os.path.join(root, d)))]:
+                    rel = (Path(root) / f).relative_to(out_dir).as_posix()
+                    if rel not in gone:
+                        blocking.append(rel)
+    if blocking:
+        why = [
+            f"{b} (changed since jaxface wrote it)" if b in changed else b for b in sorted(blocking)
+        ]
+        raise OutputError(
+            f"--force: {out_dir} holds files where this job writes that no jaxface run of this folder can be "
+            f"shown to have written ({', '.join(why[:5])}{' and more' if len(why) > 5 else ''}); nothing was "
+            "deleted: move them away, or choose another output folder"
+        )
+    for n in victims:
+        (out_dir / n).unlink()
+    # listed folders (and the folders the removed files were in) that are now empty
+    folders = {n for n in files if (out_dir / n).is_dir() and not (out_dir / n).is_symlink()}
+    folders |= {str(PurePosixPath(n).parent) for n in victims if "/" in n}
+    for d in sorted(folders, key=lambda x: -x.count("/")):
+        try:
+            (out_dir / d).rmdir()
+        except OSError:
+            pass  # holds files that are not provably ours: left alone
+    if (out_dir / MANIFEST_FILE).is_file():
+        (out_dir / MANIFEST_FILE).unlink()
+    return victims

@@ -47,12 +47,13 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from jaxface import __version__
+import jaxface
 from jaxface._fs import fsync_dir
 from jaxface.detector import letterbox
 from jaxface.rundir import (
     CHECKPOINT_DIR,
     CHECKPOINT_FILE,
+    MANIFEST_FILE,
     MAX_CHECKPOINT_BYTES,
     ONLINE_DIR,
     PENDING_DIR,
@@ -69,12 +70,15 @@ from jaxface.rundir import (
     RunFolderError,
     SummaryBuilder,
     TrackRow,
+    claim_outputs,
+    clear_for_force,
+    csv_name,
     format_row,
     json_default,
-    load_summary,
     member,
     open_nofollow,
     read_limited,
+    record_outputs,
     summary_text,
 )
 from jaxface.video import (
@@ -84,7 +88,6 @@ from jaxface.video import (
     camera_names,
     check_camera_names,
     open_source,
-    safe_name,
 )
 
 if TYPE_CHECKING:  # the job loop is driven by the facade and never imports it
@@ -304,14 +307,16 @@ class DirectorySink:
         return meta, arrays
 
     def _folder_entries(self) -> list[str]:
-        return sorted(p.name for p in self.out_dir.iterdir() if p.name != WRITE_TEST_FILE)
+        return sorted(
+            p.name for p in self.out_dir.iterdir() if p.name not in (WRITE_TEST_FILE, MANIFEST_FILE)
+        )
 
     def _verify_resume(self, infos, fingerprint):
         """The checkpoint to resume from, after checking it against this job and the CSVs (ResumeError if not)."""
         loaded = self.load_checkpoint()
         if loaded is None:
             # empty, or stopped before its first checkpoint (only this job's own files): nothing to verify
-            own = {*_FIXED_OUTPUTS, CHECKPOINT_DIR} | {
+            own = {*_FIXED_OUTPUTS, CHECKPOINT_DIR, MANIFEST_FILE} | {
                 f"{i.name}.{x}" for i in infos for x in ("csv", "mp4")
             }
             entries = [e for e in self._folder_entries() if e not in own]
@@ -367,37 +372,9 @@ class DirectorySink:
         return ck, arrays
 
     def _clear_previous_outputs(self, infos) -> None:
-        """--force: delete the files a jaxface job writes here (of the earlier run, per its summary, and of this
-        one), and nothing else."""
-        names = {i.name for i in infos}
-        try:
-            earlier = load_summary(self.out_dir)
-            names |= {
-                n for n in earlier.get("cameras", {}) if isinstance(n, str) and safe_name(n) == n
-            }
-        except (OSError, ValueError, AttributeError):
-            pass
-        victims = [self.out_dir / n for n in _FIXED_OUTPUTS]
-        for n in names:
-            victims += [self.out_dir / f"{n}.csv", self.out_dir / f"{n}.mp4"]
-            victims += list(self.out_dir.glob(f"{n}.from*.mp4"))
-        if self.ckpt_dir.is_symlink():  # the link goes, never what it points to
-            victims.append(self.ckpt_dir)
-        else:
-            victims += [
-                self.ckpt_dir / n
-                for n in (CHECKPOINT_FILE, f".{CHECKPOINT_FILE}.tmp", *_LEGACY_CHECKPOINT_FILES)
-            ]
-        removed = []
-        for v in victims:
-            if (v.is_file() or v.is_symlink()) and not self._guard.protects(v):
-                v.unlink()
-                removed.append(v.name)
-        if self.ckpt_dir.is_dir() and not self.ckpt_dir.is_symlink():
-            try:
-                self.ckpt_dir.rmdir()
-            except OSError:
-                pass  # holds files that are not ours: left alone
+        """--force: delete the files that the folder's manifest proves a jaxface run wrote (rundir.clear_for_force),
+        never an input and nothing else; refused (OutputError) when another file sits where this job writes."""
+        removed = clear_for_force(self.out_dir, self._guard, self._planned_names(infos))
         kept = self._folder_entries()
         print(
             f"note: --force: removed {len(removed)} file(s) of an earlier run from {self.out_dir}"
@@ -426,6 +403,9 @@ class DirectorySink:
                 )
             self._clear_previous_outputs(infos)
         self._make_reserve()
+        claim_outputs(
+            self.out_dir, self._planned_names(infos)
+        )  # --force can prove these are the job's
         self._files, self._paths, self._complete, self._hashers = [], [], [], []
         for c, info in enumerate(infos):
             path = self.out_dir / f"{info.name}.csv"
@@ -452,15 +432,19 @@ class DirectorySink:
         self._write_summary("running")
         return restored
 
+    def _planned_names(self, infos) -> list[str]:
+        """Every name this job (and its batch pass) writes in the folder: files, and the folders it writes into."""
+        names = [*_FIXED_OUTPUTS, REPORT_FILE, CHECKPOINT_DIR, *_JOB_DIRS]
+        for i in infos:
+            names.append(csv_name(i.name))
+            if self.video:
+                names.append(f"{i.name}.mp4")
+        return names
+
     def _planned_outputs(self, infos) -> list[Path]:
         """Every path this job may write or replace in the folder (one stands for each folder it writes in)."""
-        paths = [self.out_dir / n for n in _FIXED_OUTPUTS] + [self.out_dir / REPORT_FILE]
-        paths += [self.ckpt_path] + [self.out_dir / d / "x" for d in _JOB_DIRS]
-        for i in infos:
-            paths.append(self.out_dir / f"{i.name}.csv")
-            if self.video:
-                paths.append(self.out_dir / f"{i.name}.mp4")
-        return paths
+        paths = [self.out_dir / n for n in self._planned_names(infos)]
+        return paths + [self.ckpt_path] + [self.out_dir / d / "x" for d in _JOB_DIRS]
 
     def _make_reserve(self) -> None:
         path = self.out_dir / RESERVE_FILE
@@ -602,6 +586,7 @@ class DirectorySink:
             except OSError:
                 pass
         self._write_summary(status, report)
+        record_outputs(self.out_dir)  # the files as they are now: what a later --force may delete
 
 
 def _checkpoint_problem(data: bytes) -> str | None:
@@ -724,7 +709,7 @@ def job_fingerprint(pipe: "FacePipeline", inputs: list, names: list[str], fps) -
 
     md = pipeline_metadata(pipe)
     return {
-        "jaxface": __version__,
+        "jaxface": jaxface.__version__,
         "inputs": [describe_input(i, n) for i, n in zip(inputs, names)],
         "fps": fps,
         "config": md["config"],
@@ -1177,7 +1162,7 @@ def run_job(
     fingerprint = job_fingerprint(pipe, inputs, names, fps)
     fingerprint["scales"] = {i.name: sc for i, sc in zip(infos, scales)}
     meta = {
-        "jaxface": __version__,
+        "jaxface": jaxface.__version__,
         "jax": jax.__version__,
         "backend": jax.default_backend(),
         "devices": jax.local_device_count(),  # the camera axis is split over them (jaxface.camera_sharding)

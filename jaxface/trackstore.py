@@ -22,7 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
-from jaxface import __version__
+import jaxface
 from jaxface._sqlite import sqlite_uri
 from jaxface.gallery import default_threshold
 from jaxface.pose import pose_from_5_batch, pose_frontalness
@@ -338,7 +338,7 @@ class StoreSink:
         gallery = self.pipe.gallery
         return {
             "schema_version": SCHEMA_VERSION,
-            "jaxface_version": __version__,
+            "jaxface_version": jaxface.__version__,
             "recognizer": rec["recognizer"],
             "recognizer_identity": json.dumps(rec),
             "embedding_size": str(rec["embedding_size"]),

@@ -34,6 +34,7 @@ from jaxface.rundir import (
     RESERVE_FILE,
     JobError,
     ResumeError,
+    claim_outputs,
     csv_text,
     format_row,
     strict_json,
@@ -560,6 +561,11 @@ def test_fresh_run_discards_an_earlier_runs_checkpoint_only_with_force(tmp_path)
     assert (stale / CHECKPOINT_FILE).exists()
     with pytest.raises(ResumeError, match="damaged checkpoint"):
         DirectorySink(tmp_path).begin([info], {}, resume=True)
+    # a checkpoint that no run of this folder is known to have written is never deleted, even by --force
+    with pytest.raises(runner.OutputError, match="checkpoint.jxc"):
+        DirectorySink(tmp_path, force=True).begin([info], {}, resume=False)
+    assert (stale / CHECKPOINT_FILE).exists()
+    claim_outputs(tmp_path, [CHECKPOINT_DIR])  # as the earlier run listed it
     sink = DirectorySink(tmp_path, force=True)
     assert sink.begin([info], {}, resume=False) is None
     assert (

@@ -10,7 +10,7 @@ import pytest
 from conftest import require_shared
 
 from jaxface.cli import main
-from jaxface.rundir import InputGuard
+from jaxface.rundir import InputGuard, claim_outputs, record_outputs
 from jaxface.runner import DirectorySink, OutputError
 from jaxface.scale.local import _prepare_folder
 from jaxface.video import SourceInfo
@@ -65,6 +65,8 @@ def test_force_never_deletes_an_input_named_like_an_earlier_output(clip_in_folde
     d = clip_in_folder
     (d / "summary.json").write_text('{"cameras": {"cam": {}}}')  # an earlier run had a camera "cam"
     (d / "cam.csv").write_text("1,1\n")
+    # its manifest even lists the video (as if an earlier --video run had written d/cam.mp4): still an input now
+    claim_outputs(d, ["summary.json", "cam.csv", "cam.mp4"])
     before = _tree(d)
     sink = DirectorySink(d, force=True)
     sink.begin([_info(d / "cam.mp4")], {}, resume=False)
@@ -89,12 +91,13 @@ def test_segmented_force_keeps_inputs(clip_in_folder):
     d = clip_in_folder
     (d / "cam.csv").write_text("old\n")
     (d / ".jaxface_online").mkdir()
-    (d / ".jaxface_online" / "x.mp4").symlink_to(d / "cam.mp4")
+    (d / ".jaxface_online" / "cam.csv").write_text("old\n")
+    claim_outputs(d, ["cam.csv", "cam.mp4", ".jaxface_online"])  # the input listed too: still kept
+    record_outputs(d)
     before = _tree(d)
     _prepare_folder(d, ["cam"], {}, resume=False, force=True, inputs=[str(d / "cam.mp4")])
-    assert not (d / "cam.csv").exists()
+    assert not (d / "cam.csv").exists() and not (d / ".jaxface_online").exists()
     assert _tree(d)["cam.mp4"] == before["cam.mp4"]
-    assert (d / ".jaxface_online").is_dir()  # it holds (a link to) an input: left alone
     frames = d / "frames"
     frames.mkdir()
     with pytest.raises(OutputError, match="would overwrite an input"):
@@ -283,3 +286,50 @@ def test_a_linked_segment_folder_is_never_emptied(tmp_path):
     with pytest.raises(OutputError, match="symbolic link"):
         segment_dir(out, seg)
     assert (victim / "precious.txt").read_text() == "keep"
+
+
+# ---- --force deletes only what a run of this folder provably wrote (item 9) ---------------------------------------
+def test_force_refuses_files_no_jaxface_run_wrote(tmp_path):
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "summary.json").write_text('{"mine": true}')
+    (out / "tracks.db").write_bytes(b"my own database")
+    (out / "notes.txt").write_text("mine")
+    before = _tree(tmp_path)
+    info = SourceInfo("cam", "cam.mp4", "video", 25.0, 10, 4, 4)
+    with pytest.raises(OutputError, match="summary.json, tracks.db"):
+        DirectorySink(out, force=True).begin([info], {}, resume=False)
+    assert _tree(tmp_path) == before  # nothing was deleted
+
+
+def test_force_refuses_a_user_file_inside_a_jaxface_folder(tmp_path):
+    out = tmp_path / "out"
+    (out / ".jaxface_online").mkdir(parents=True)
+    claim_outputs(out, [".jaxface_online"])  # a run wrote the folder and recorded what was in it
+    record_outputs(out)
+    (out / ".jaxface_online" / "mine.txt").write_text("the batch pass would delete this folder")
+    before = _tree(tmp_path)
+    info = SourceInfo("cam", "cam.mp4", "video", 25.0, 10, 4, 4)
+    with pytest.raises(OutputError, match="mine.txt"):
+        DirectorySink(out, force=True).begin([info], {}, resume=False)
+    assert _tree(tmp_path) == before
+
+
+def test_force_keeps_a_file_changed_since_the_run_wrote_it(
+    finished_run, tmp_path, weights_dir, capsys
+):
+    run = _copy_run(finished_run, tmp_path)
+    args = ["track", finished_run[1], "--out", str(run), "--weights", str(weights_dir)]
+    args += ["--max-frames", "4", "--quiet", "--force"]
+    (run / "camA.csv").write_text((run / "camA.csv").read_text() + "my edit\n")
+    before = _tree(run.parent)
+    assert main(args) == 2
+    assert "camA.csv (changed since jaxface wrote it)" in capsys.readouterr().err
+    assert _tree(run.parent) == before
+    # as the run left it, every file is provably the run's: --force starts again
+    shutil.rmtree(run.parent)
+    run = _copy_run(finished_run, tmp_path)
+    (run / "notes.txt").write_text("mine")
+    assert main(args) == 0
+    assert (run / "notes.txt").read_text() == "mine"
+    assert sum(1 for _ in open(run / "camA.csv")) > 0

@@ -381,6 +381,7 @@ def test_the_command_refuses_bad_segment_options_before_loading_models(tmp_path,
 
 
 def test_resume_refuses_another_jobs_folder(tmp_path):
+    from jaxface.rundir import claim_outputs, record_outputs
     from jaxface.scale.local import _prepare_folder
 
     out = tmp_path / "o"
@@ -392,6 +393,12 @@ def test_resume_refuses_another_jobs_folder(tmp_path):
         _prepare_folder(out, ["cam"], {"overlap": 6}, resume=False, force=False)
     (out / "cam.csv").write_text("")
     (out / "notes.txt").write_text("mine")
+    # files no jaxface run of this folder is known to have written are never deleted
+    with pytest.raises(OutputError, match="cam.csv"):
+        _prepare_folder(out, ["cam"], {"overlap": 6}, resume=False, force=True)
+    assert (out / "cam.csv").exists()
+    claim_outputs(out, ["cam.csv", SEGMENTS_DIR])  # as a run writes them
+    record_outputs(out)
     _prepare_folder(out, ["cam"], {"overlap": 6}, resume=False, force=True)
     # only jaxface outputs are removed
-    assert sorted(p.name for p in out.iterdir()) == ["notes.txt"]
+    assert sorted(p.name for p in out.iterdir()) == [".jaxface_manifest.json", "notes.txt"]

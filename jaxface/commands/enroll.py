@@ -7,11 +7,21 @@ skipped and reported, and the rest is enrolled:
 * photos with no face (at ``--min-score``) or with several faces;
 * a sub-folder whose name equals an earlier one ignoring case and surrounding spaces ('Obama' and 'obama '): the later
   one is skipped (names compare case-insensitively in the gallery);
+* a sub-folder named 'unknown' or like a group label of a run, 'unknown-<k>' (any case: jaxface.gallery.reserved_name):
+  those name faces below the threshold and groups of people not in the gallery, so such a person would merge with a
+  group;
 * a photo whose content (sha256) is already enrolled for someone else; one already enrolled for the same person is
   left as it is and counted, not reported as an error (re-running enrol on a folder only adds the new photos).
 
 An existing gallery is updated: new photos are added to the people it already has. A gallery made by another
-recogniser (variant, embedding size or weights) is refused with a message naming both.
+recogniser (variant, embedding size or weights) is refused with a message naming both, and so is one that holds a
+person under a reserved name (an older jaxface let 'unknown-<k>' through): ``--list`` and ``--remove`` still open it.
+
+``--from-run`` adds a run's faces in one transaction: when one of them is unusable (its stored embedding damaged),
+the error names it and nothing is added.
+
+Names and paths are printed with control and format characters escaped (U+202E as ``\\u202e``, ESC as ``\\x1b``:
+jaxface._text.displayable); the ``--report`` JSON keeps the exact strings.
 
 Exit status: 0 when at least one photo was enrolled (skips are reported as warnings on stderr) or when every photo
 was already enrolled; 1 when nothing could be enrolled, when a photo file could not be read (missing permission,
@@ -27,6 +37,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from jaxface._fs import write_text_atomically
+from jaxface._text import displayable
 from jaxface.commands.common import (
     add_max_pixels_argument,
     add_weights_argument,
@@ -127,25 +138,37 @@ def add_parser(sub) -> None:
     p.set_defaults(run=run)
 
 
+def say(text, file=None) -> None:
+    """Print one line for a person to read: names and paths in it have their control and format characters
+    escaped (:func:`jaxface._text.displayable`), so a folder name cannot move the cursor or reverse the line."""
+    print(displayable(text), file=file if file is not None else sys.stdout)
+
+
 def run_from_run(args) -> int:
     """``enroll --from-run OUTDIR --group LABEL --name NAME --gallery FILE`` (no frame is decoded)."""
     from jaxface.batch import BatchError, enroll_from_run
-    from jaxface.gallery import GalleryError
+    from jaxface.gallery import GalleryError, check_name
+    from jaxface.trackstore import StoreError
 
     if args.people_dir is not None:
-        print("error: give either PEOPLE_DIR or --from-run OUTDIR, not both", file=sys.stderr)
+        say("error: give either PEOPLE_DIR or --from-run OUTDIR, not both", sys.stderr)
         return 2
     if not args.group or not args.name or not args.name.strip():
-        print("error: --from-run needs --group LABEL and --name NAME", file=sys.stderr)
+        say("error: --from-run needs --group LABEL and --name NAME", sys.stderr)
         return 2
     try:
-        result = enroll_from_run(args.from_run, args.group, args.name.strip(), args.gallery)
-    except (BatchError, GalleryError, ValueError, OSError) as exc:
-        print(f"error: {exc}", file=sys.stderr)
+        name = check_name(args.name)
+    except GalleryError as exc:
+        say(f"error: --name: {exc}", sys.stderr)
         return 2
-    print(
+    try:
+        result = enroll_from_run(args.from_run, args.group, name, args.gallery)
+    except (BatchError, StoreError, GalleryError, ValueError, OSError) as exc:
+        say(f"error: {exc}", sys.stderr)
+        return 2
+    say(
         f"enrolled {result['added']} face(s) of {args.group} ({result['tracks']} track(s)) as "
-        f"{args.name.strip()} in {args.gallery}; {result['already_enrolled']} already there. Name the run "
+        f"{name} in {args.gallery}; {result['already_enrolled']} already there. Name the run "
         f"again with `jaxface relabel {args.from_run} --gallery {args.gallery}`"
     )
     return 0
@@ -188,6 +211,8 @@ def file_sha256(path: Path) -> str:
 
 def person_folders(people_dir: Path, report: EnrollReport) -> list[tuple[str, Path, list[Path]]]:
     """(name, folder, photo files) per usable person folder; everything else is reported as skipped."""
+    from jaxface.gallery import GalleryError, check_name
+
     people = []
     seen: dict[str, Path] = {}
     try:
@@ -210,8 +235,11 @@ def person_folders(people_dir: Path, report: EnrollReport) -> list[tuple[str, Pa
         if not name:
             report.skip(entry, "folder name is empty after trimming spaces")
             continue
-        if key == "unknown":
-            report.skip(entry, "'unknown' is reserved for unmatched faces; rename the folder")
+        # 'unknown', the group labels 'unknown-<k>', names with bytes that are not UTF-8
+        try:
+            check_name(name)
+        except GalleryError as exc:
+            report.skip(entry, f"{exc} (rename the folder)")
             continue
         if key in seen:
             report.skip(
@@ -333,19 +361,25 @@ def enroll_folder(
 
 
 def print_gallery(gallery, out=None) -> None:
+    """The gallery's contents, names escaped (:func:`say`); a person under a reserved name (from an older jaxface)
+    is marked, with how to remove them."""
+    from jaxface.gallery import reserved_name
+
     out = out if out is not None else sys.stdout
     info = gallery.summary()
-    print(
-        f"gallery {info['path']}: {info['num_people']} people, {info['num_photos']} photos",
-        file=out,
-    )
-    print(
+    say(f"gallery {info['path']}: {info['num_people']} people, {info['num_photos']} photos", out)
+    say(
         f"  recognizer {info.get('recognizer')} ({info.get('variant')}, {info.get('embedding_size')}-d), "
         f"threshold {info['threshold_in_use']:.3f}, created {info.get('created_at')}",
-        file=out,
+        out,
     )
     for person in info["people"]:
-        print(f"  {person['name']}: {person['photos']} photo(s)", file=out)
+        mark = (
+            " (reserved name: runs refuse this gallery until it is removed with --remove)"
+            if reserved_name(person["name"])
+            else ""
+        )
+        say(f"  {person['name']}: {person['photos']} photo(s){mark}", out)
 
 
 def run(args) -> int:
@@ -356,31 +390,32 @@ def run(args) -> int:
     if args.from_run is not None:
         return run_from_run(args)
     if args.group is not None or args.name is not None:
-        print("error: --group and --name go with --from-run OUTDIR", file=sys.stderr)
+        say("error: --group and --name go with --from-run OUTDIR", sys.stderr)
         return 2
     if args.list or args.remove:
         try:
-            gallery = Gallery.open(args.gallery, read_only=not args.remove)
+            # a gallery holding reserved names (an older jaxface's) can still be listed and cleaned
+            gallery = Gallery.open(args.gallery, read_only=not args.remove, allow_reserved=True)
         except GalleryError as exc:
-            print(f"error: {exc}", file=sys.stderr)
+            say(f"error: {exc}", sys.stderr)
             return 2
         with gallery:
             for name in args.remove:
                 if gallery.person_name(name) is None:
-                    print(f"warning: no person named {name!r} in {args.gallery}", file=sys.stderr)
+                    say(f"warning: no person named {name!r} in {args.gallery}", sys.stderr)
                     continue
-                print(f"removed {name}: {gallery.remove_person(name)} photo(s)")
+                say(f"removed {name}: {gallery.remove_person(name)} photo(s)")
             if args.list:
                 print_gallery(gallery)
         if args.people_dir is None:
             return 0
     if args.people_dir is None:
-        print("error: PEOPLE_DIR is required (or use --list / --remove)", file=sys.stderr)
+        say("error: PEOPLE_DIR is required (or use --list / --remove)", sys.stderr)
         return 2
     if not args.people_dir.is_dir():
-        print(
+        say(
             f"error: {args.people_dir} is not a folder (expected one sub-folder of photos per person)",
-            file=sys.stderr,
+            sys.stderr,
         )
         return 2
     try:
@@ -389,7 +424,7 @@ def run(args) -> int:
         limit = max_pixels(args)
         check_output_file(args.report, [], "--report")
     except ValueError as exc:
-        print(f"error: {exc}", file=sys.stderr)
+        say(f"error: {exc}", sys.stderr)
         return 2
     try:
         name = args.recognizer
@@ -406,7 +441,7 @@ def run(args) -> int:
             weights_dir(args), args.detector, DetectorConfig(min_score=args.min_score)
         )
     except (GalleryError, WeightsError, ValueError) as exc:
-        print(f"error: {exc}", file=sys.stderr)
+        say(f"error: {exc}", sys.stderr)
         return 2
     with gallery:
         report = enroll_folder(
@@ -420,13 +455,13 @@ def run(args) -> int:
         )
         for person, photos in report.enrolled.items():
             tag = " (new)" if person in report.new_people else " (added to existing person)"
-            print(f"enrolled {person}: {len(photos)} photo(s){tag}")
+            say(f"enrolled {person}: {len(photos)} photo(s){tag}")
         for path, reason in report.skipped:
-            print(f"warning: skipped {path}: {reason}", file=sys.stderr)
+            say(f"warning: skipped {path}: {reason}", sys.stderr)
         if report.already:
-            print(f"{len(report.already)} photo(s) were already enrolled (unchanged)")
+            say(f"{len(report.already)} photo(s) were already enrolled (unchanged)")
         info = gallery.summary()
-        print(
+        say(
             f"gallery {args.gallery}: {info['num_people']} people, {info['num_photos']} photos "
             f"({report.num_enrolled} enrolled now, {len(report.skipped)} skipped)"
         )
@@ -435,16 +470,16 @@ def run(args) -> int:
         try:
             write_text_atomically(args.report, json.dumps(report.to_json(), indent=2))
         except OSError as exc:
-            print(f"error: could not write {args.report}: {exc}", file=sys.stderr)
+            say(f"error: could not write {args.report}: {exc}", sys.stderr)
             failed += 1
     if report.num_enrolled == 0 and (report.skipped or not report.already):
-        print("error: nothing was enrolled", file=sys.stderr)
+        say("error: nothing was enrolled", sys.stderr)
         return 1
     if report.unreadable:
-        print(
+        say(
             f"error: {len(report.unreadable)} file(s) or folder(s) could not be read: "
             + ", ".join(report.unreadable),
-            file=sys.stderr,
+            sys.stderr,
         )
         return 1
     return 1 if failed else 0

@@ -3,7 +3,6 @@ not done yet, one task after another in this process, merge (docs/scale.md). The
 (:mod:`jaxface.scale.ray_engine`) shares its folder rules and job record: either can ``--resume`` the other's."""
 
 import json
-import shutil
 import sys
 import time
 from dataclasses import asdict
@@ -13,8 +12,10 @@ from jaxface._fs import write_text_atomically
 from jaxface.rundir import (
     CHECKPOINT_DIR,
     JOB_FILE,
+    MANIFEST_FILE,
     ONLINE_DIR,
     PENDING_DIR,
+    RAY_STATE_DIR,
     REPORT_FILE,
     RESERVE_FILE,
     SEGMENTS_DIR,
@@ -26,6 +27,9 @@ from jaxface.rundir import (
     OutputError,
     ResumeError,
     RunFolderError,
+    claim_outputs,
+    clear_for_force,
+    csv_name,
     read_json,
     summary_text,
 )
@@ -95,10 +99,13 @@ def _prepare_folder(
         probe.unlink()
     except OSError as exc:
         raise OutputError(f"cannot write to output folder {out}: {exc.strerror or exc}") from exc
-    entries = sorted(p.name for p in out.iterdir())
+    entries = sorted(p.name for p in out.iterdir() if p.name != MANIFEST_FILE)
     job_file = out / SEGMENTS_DIR / JOB_FILE
+    # what this job (its segments, merge and batch pass) writes in OUTDIR
+    planned_names = [*_TOP_OUTPUTS, *_TOP_DIRS, RAY_STATE_DIR] + [csv_name(n) for n in names]
     if resume:
         if not entries:
+            claim_outputs(out, planned_names)
             return
         try:
             earlier = read_json(job_file, what="segmented job's record")
@@ -114,6 +121,7 @@ def _prepare_folder(
                 + "; ".join(problems[:8])
                 + ". Resume with the same inputs and options, or start again with --force"
             )
+        claim_outputs(out, planned_names)
         return
     if entries:
         if not force:
@@ -124,22 +132,11 @@ def _prepare_folder(
                 f"output folder {out} is not empty ({listing}): continue its run with --resume, replace its "
                 "jaxface outputs with --force, or choose another folder"
             )
-        victims = [out / n for n in _TOP_OUTPUTS] + [
-            out / f"{n}.{x}" for n in names for x in ("csv", "mp4")
-        ]
-        removed = 0
-        for v in victims:
-            if (v.is_file() or v.is_symlink()) and not guard.protects(v):
-                v.unlink()
-                removed += 1
-        for d in _TOP_DIRS:
-            if (out / d).is_symlink():  # the link goes, never what it points to
-                (out / d).unlink()
-                removed += 1
-            elif (out / d).is_dir() and not guard.holds_input(out / d):
-                shutil.rmtree(out / d)
-                removed += 1
-        print(f"note: --force: removed {removed} jaxface output(s) from {out}", file=sys.stderr)
+        removed = clear_for_force(out, guard, planned_names)
+        print(
+            f"note: --force: removed {len(removed)} jaxface output(s) from {out}", file=sys.stderr
+        )
+    claim_outputs(out, planned_names)
 
 
 def run_segmented(

@@ -54,6 +54,7 @@ from jaxface.rundir import (
     load_summary,
     member,
     read_json,
+    record_outputs,
     strict_json,
 )
 from jaxface.runner import (
@@ -626,4 +627,5 @@ def merge_segments(
             if opened is not None:
                 opened.close()
     report["merge_s"] = round(time.perf_counter() - t0, 3)
+    record_outputs(out)  # the merged files: what a later --force may delete
     return report
