@@ -1177,6 +1177,7 @@ def run_job(
     except BaseException:
         guard.__exit__(None, None, None)
         raise
+    _warn_memory(infos)
     for info in infos:
         if getattr(info, "note", None):
             print(f"note: {info.note}", file=sys.stderr)
@@ -1431,6 +1432,27 @@ def run_job(
         if status == "interrupted":
             print(f"interrupted after {step} steps", file=sys.stderr)
         return report
+
+
+# frames one camera holds at once: the reader's queue (CameraReader, 8), the step's batch and the writer's
+FRAMES_HELD_PER_CAMERA = 10
+
+
+def _warn_memory(infos) -> None:
+    """Say so before the first step when the cameras' frames alone would take more than half of this machine's
+    memory (every camera of a step is decoded, queued and batched at once: docs/scale.md for other ways)."""
+    need = sum(FRAMES_HELD_PER_CAMERA * i.height * i.width * 3 for i in infos)
+    try:
+        total = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+    except (AttributeError, ValueError, OSError):
+        return
+    if need > total / 2:
+        print(
+            f"warning: {len(infos)} cameras: their frames alone take about {need / 2**30:.1f} GiB, more than half "
+            f"of this machine's {total / 2**30:.1f} GiB; run fewer cameras per job, or segments with "
+            "--cameras-per-task (docs/scale.md)",
+            file=sys.stderr,
+        )
 
 
 def _check_job_arguments(inputs, names, fps, max_frames) -> None:

@@ -82,6 +82,11 @@ class VideoSource(FrameSource):
         import cv2
 
         self._cv2 = cv2
+        if path.exists() and not path.is_file():
+            raise SourceError(
+                f"{path}: not a regular file (a FIFO, socket or device); a camera is a video file or a folder of "
+                "frames"
+            )
         if not path.is_file():
             raise SourceError(f"{path}: no such video file")
         if path.stat().st_size == 0:

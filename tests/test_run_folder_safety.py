@@ -333,3 +333,27 @@ def test_force_keeps_a_file_changed_since_the_run_wrote_it(
     assert main(args) == 0
     assert (run / "notes.txt").read_text() == "mine"
     assert sum(1 for _ in open(run / "camA.csv")) > 0
+
+
+# ---- inputs that are not files, and more cameras than memory (item 12) ---------------------------------------------
+def test_a_fifo_or_device_input_is_named_as_such(tmp_path):
+    from jaxface.video import SourceError, open_source
+
+    os.mkfifo(tmp_path / "cam.mp4")  # opening it for reading would block forever
+    for path in (tmp_path / "cam.mp4", Path("/dev/zero")):
+        with pytest.raises(SourceError, match="not a regular file"):
+            open_source(str(path), "cam")
+    with pytest.raises(SourceError, match="no such file"):
+        open_source(str(tmp_path / "missing.mp4"), "cam")
+
+
+def test_more_cameras_than_memory_is_said_before_the_first_step(capsys):
+    from jaxface.runner import _warn_memory
+
+    _warn_memory([SourceInfo(f"c{k}", f"c{k}", "video", 25.0, 10, 240, 320) for k in range(4)])
+    assert capsys.readouterr().err == ""
+    total = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+    side = int((total / 200 / 10 / 3) ** 0.5) + 8  # 200 cameras whose frames take all of memory
+    _warn_memory([SourceInfo(f"c{k}", f"c{k}", "video", 25.0, 10, side, side) for k in range(200)])
+    err = capsys.readouterr().err
+    assert "200 cameras" in err and "--cameras-per-task" in err
