@@ -436,10 +436,6 @@ class FacePipeline:
             )
         self.timings = defaultdict(float)
         self.idnet = None
-        # the track store's hook (jaxface.trackstore.StoreSink): called with (step, [(camera, track id, detection
-        # index)], embeddings (N, D), host detections) after every recognition; while set, faces are embedded even
-        # without a gallery
-        self.on_recognition = None
         if config.idnet is not None:
             try:
                 self.idnet = load_idnet(config.idnet)
@@ -602,9 +598,13 @@ class FacePipeline:
         identities: TrackIdentities,
         camera_valid: np.ndarray,
         detector_ran: bool,
+        on_recognition=None,
     ) -> int:
-        """Embed and match the faces whose tracks need recognition on this step; returns how many were embedded."""
-        hook = getattr(self, "on_recognition", None)
+        """Embed and match the faces whose tracks need recognition on this step; returns how many were embedded.
+        ``on_recognition(step, [(camera, track id, detection index)], embeddings (N, D), host detections)``: the
+        sink's :meth:`~jaxface.runner.Sink.add_recognitions` (the track store's); with it, faces are embedded even
+        without a gallery."""
+        hook = on_recognition
         if not detector_ran or (self.gallery is None and hook is None):
             return 0
         full = step_index % self.config.recognize_every == 0
@@ -704,8 +704,11 @@ class FacePipeline:
         frame_numbers,
         camera_valid,
         scale_back: np.ndarray,
+        on_tentative=None,
     ) -> list[list[TrackRow]]:
-        """The reported rows of every camera for this step (boxes mapped back to input pixels)."""
+        """The reported rows of every camera for this step (boxes mapped back to input pixels).
+        ``on_tentative(step, rows per camera)``: the sink's :meth:`~jaxface.runner.Sink.add_tentative`, given the
+        boxes of the tracks not reported yet (:meth:`tentative_rows`)."""
         out = []
         for c in range(tracks.ids.shape[0]):
             rows = []
@@ -730,8 +733,7 @@ class FacePipeline:
             # a camera without a frame kept its tracker state: none of its tracks ended
             if camera_valid[c]:
                 identities.forget_dead(c, {int(i) for i in tracks.ids[c][tracks.alive[c]]})
-        # the track store's hook (jaxface.trackstore.StoreSink.add_tentative)
-        hook = getattr(self, "on_tentative", None)
+        hook = on_tentative
         if hook is not None and detections is not None:
             hook(
                 identities.step,

@@ -16,8 +16,9 @@ Output folder layout (documented in docs/outputs.md; the names are jaxface.rundi
 * ``.jaxface_reserve``: a few MB held while the job runs and deleted on a write failure, so the final ``failed``
   summary still fits on a full disk.
 
-Sink interface: :func:`run_job` drives any object with these methods, called in this order (``MemorySink`` keeps
-rows in memory, ``DirectorySink`` writes the folder above; a track store can be one more sink, or wrap one):
+Sink interface (:class:`Sink`, a ``typing.Protocol``): :func:`run_job` drives any object with these methods, called
+in this order (``MemorySink`` keeps rows in memory, ``DirectorySink`` writes the folder above, the track store's
+``StoreSink`` wraps one and also has the two methods of :class:`RecordingSink`):
 
 * ``begin(infos, meta, resume) -> (checkpoint_meta, tracker_arrays) | None``: once, before any frame. ``infos`` are
   the opened cameras' :class:`~jaxface.video.SourceInfo`, ``meta`` the run metadata (``meta["fingerprint"]`` says
@@ -28,6 +29,9 @@ rows in memory, ``DirectorySink`` writes the folder above; a track store can be 
 * ``error(camera, message, fatal)``: a problem of one camera (``"*"``: the job); fatal when the camera stopped.
 * ``checkpoint(step, state, identities)``: everything up to ``step`` steps is written; make it resumable.
 * ``finish(status, report)``: once, last, also after failures: ``status`` is complete / interrupted / failed.
+* optional (:class:`RecordingSink`): ``add_recognitions(step, keys, embeddings, detections)`` after every step's
+  recognitions (then faces are embedded even without a gallery) and ``add_tentative(step, rows)`` with the boxes of
+  the tracks not reported yet; run_job passes them to the pipeline explicitly, in job camera indices.
 """
 
 import errno
@@ -43,7 +47,7 @@ import threading
 import time
 from dataclasses import asdict
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Protocol
 
 import numpy as np
 
@@ -117,6 +121,28 @@ _FIXED_OUTPUTS = (
 
 # the folders a job (its batch pass, segments, Ray) writes inside OUTDIR besides the checkpoint's
 _JOB_DIRS = (PENDING_DIR, ONLINE_DIR, f"{ONLINE_DIR}.final", SEGMENTS_DIR)
+
+
+class Sink(Protocol):
+    """What :func:`run_job` writes to (the module docstring says when each is called)."""
+
+    def begin(self, infos, meta: dict, resume: bool): ...
+
+    def write(self, c: int, rows: list[TrackRow], frame=None, scale: float = 1.0) -> None: ...
+
+    def error(self, camera: str, message: str, fatal: bool) -> None: ...
+
+    def checkpoint(self, step: int, state, identities) -> None: ...
+
+    def finish(self, status: str, report: dict) -> None: ...
+
+
+class RecordingSink(Sink, Protocol):
+    """A sink that also keeps every recognition and the boxes of tracks not reported yet (the track store)."""
+
+    def add_recognitions(self, step: int, keys, embeddings, detections) -> None: ...
+
+    def add_tentative(self, step: int, rows) -> None: ...
 
 
 def _open_for_write(path: Path, mode: str):
@@ -1050,50 +1076,36 @@ class _GroupIdentities:
         return getattr(self._inner, name)
 
 
-class _GroupHooks:
-    """While a group's recognise/rows_for_step run, the pipeline's hooks (the track store's ``on_recognition`` and
-    ``on_tentative``) get job camera indices and job-wide arrays, as with one batch of all cameras."""
+def _group_callbacks(sink, cams: list[int], num: int):
+    """The sink's ``add_recognitions`` and ``add_tentative`` (None where it has none) for one camera group's
+    recognise/rows_for_step: they get job camera indices and job-wide arrays, as with one batch of all cameras."""
+    rec = getattr(sink, "add_recognitions", None)
+    tent = getattr(sink, "add_tentative", None)
+    if cams == list(range(num)):
+        return rec, tent
+    group_rec = group_tent = None
+    if rec is not None:
 
-    def __init__(self, pipe: "FacePipeline", cams: list[int], num: int):
-        self.pipe, self.cams, self.num = pipe, cams, num
-        self.saved: dict = {}
-
-    def __enter__(self):
-        cams, num = self.cams, self.num
-        if cams == list(range(num)):
-            return self
-        rec = getattr(self.pipe, "on_recognition", None)
-        if rec is not None:
-            self.saved["on_recognition"] = rec
-            self.pipe.on_recognition = lambda step, keys, emb, dets: rec(
-                step,
-                [(cams[c], t, d) for c, t, d in keys],
-                emb,
-                _scatter_cameras(dets, cams, num),
+        def group_rec(step, keys, emb, dets):
+            return rec(
+                step, [(cams[c], t, d) for c, t, d in keys], emb, _scatter_cameras(dets, cams, num)
             )
-        tent = getattr(self.pipe, "on_tentative", None)
-        if tent is not None:
-            self.saved["on_tentative"] = tent
 
-            def tentative(step, rows):
-                full = [[] for _ in range(num)]
-                for k, r in enumerate(rows):
-                    full[cams[k]] = r
-                return tent(step, full)
+    if tent is not None:
 
-            self.pipe.on_tentative = tentative
-        return self
+        def group_tent(step, rows):
+            full = [[] for _ in range(num)]
+            for k, r in enumerate(rows):
+                full[cams[k]] = r
+            return tent(step, full)
 
-    def __exit__(self, *exc):
-        for name, hook in self.saved.items():
-            setattr(self.pipe, name, hook)
-        return False
+    return group_rec, group_tent
 
 
 def run_job(
     pipe: "FacePipeline",
     inputs: list,
-    sink,
+    sink: Sink,
     names: list[str] | None = None,
     fps: float | None = None,
     progress: bool | None = None,
@@ -1219,6 +1231,8 @@ def run_job(
         # one tracker state per group (job-wide again for checkpoints), identities seen with group camera numbers
         states = [_slice_state(state, cams) for _, cams in groups]
         views = [_GroupIdentities(identities, cams) for _, cams in groups]
+        # the sink's optional add_recognitions / add_tentative (the track store's), per group in job cameras
+        callbacks = [_group_callbacks(sink, cams, num) for _, cams in groups]
         committed = list(
             states
         )  # the states after the last step processed to the end (see the loop)
@@ -1352,13 +1366,26 @@ def run_job(
                 for g, frames_device, tracks, dets in fetched:
                     cams = groups[g][1]
                     group_valid = valid[cams]
-                    with _GroupHooks(pipe, cams, num):
-                        recognised += pipe.recognise(
-                            frames_device, step, tracks, dets, views[g], group_valid, detector_ran
-                        )
-                        rows = pipe.rows_for_step(
-                            tracks, dets, views[g], numbers[cams], group_valid, scale_back[cams]
-                        )
+                    on_rec, on_tent = callbacks[g]
+                    recognised += pipe.recognise(
+                        frames_device,
+                        step,
+                        tracks,
+                        dets,
+                        views[g],
+                        group_valid,
+                        detector_ran,
+                        on_recognition=on_rec,
+                    )
+                    rows = pipe.rows_for_step(
+                        tracks,
+                        dets,
+                        views[g],
+                        numbers[cams],
+                        group_valid,
+                        scale_back[cams],
+                        on_tentative=on_tent,
+                    )
                     for k, c in enumerate(cams):
                         if valid[c]:
                             sink.write(c, rows[k], raw[c], 1.0 / float(scale_back[c][0]))

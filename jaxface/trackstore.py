@@ -221,8 +221,14 @@ class StoreSink:
             0.0  # time spent writing the store during the job (recognitions, thumbnails, commits)
         )
 
-    def __getattr__(self, name):  # checkpoint_every, errors, summary, ... of the wrapped sink
-        return getattr(self.inner, name)
+    # what run_job and the task sink read of the wrapped DirectorySink
+    @property
+    def checkpoint_every(self) -> int:
+        return self.inner.checkpoint_every
+
+    @property
+    def errors(self) -> list:
+        return self.inner.errors
 
     @property
     def path(self) -> Path:
@@ -293,9 +299,6 @@ class StoreSink:
                     for c, i in enumerate(infos)
                 ],
             )
-        self.pipe.on_recognition = self.add_recognitions
-        if self.tentative:
-            self.pipe.on_tentative = self.add_tentative
         return restored
 
     def _resume_tentative(self, step: int) -> None:
@@ -441,8 +444,6 @@ class StoreSink:
             del self._best[key]
 
     def finish(self, status: str, report: dict):
-        self.pipe.on_recognition = None
-        self.pipe.on_tentative = None
         report["store_s"] = round(self.store_s, 3)
         self.inner.finish(status, report)
         if self.db is None:

@@ -284,12 +284,15 @@ def test_interrupted_run_resumes_to_the_same_result(weights_dir, ytf_setup, tmp_
 
 
 def test_fresh_run_discards_an_earlier_runs_checkpoint(tmp_path):
+    from jaxface.rundir import claim_outputs
     from jaxface.runner import CHECKPOINT_DIR, DirectorySink
     from jaxface.video import SourceInfo
 
     stale = tmp_path / CHECKPOINT_DIR
     stale.mkdir()
     (stale / "checkpoint.json").write_text("{}")
+    # the earlier run's manifest lists it (else --force refuses)
+    claim_outputs(tmp_path, [CHECKPOINT_DIR])
     sink = DirectorySink(tmp_path, force=True)  # without force a non-empty folder is refused
     info = SourceInfo("cam", "cam.mp4", "video", 25.0, 10, 4, 4)
     assert sink.begin([info], {}, resume=False) is None

@@ -205,9 +205,9 @@ def _job(weights_dir, inputs, out, record=None, **kwargs):
     if record is not None:  # every step's tracker outputs, as rows_for_step sees them
         original = pipe.rows_for_step
 
-        def rows_for_step(tracks, detections, identities, numbers, valid, scale_back):
+        def rows_for_step(tracks, detections, identities, numbers, valid, scale_back, **kw):
             record.append((tracks, detections, np.array(numbers), np.array(valid), scale_back))
-            return original(tracks, detections, identities, numbers, valid, scale_back)
+            return original(tracks, detections, identities, numbers, valid, scale_back, **kw)
 
         pipe.rows_for_step = rows_for_step
     every = kwargs.pop("checkpoint_every", 100)

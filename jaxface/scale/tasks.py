@@ -12,8 +12,8 @@ CSV, its track store, its ``DONE.json`` with that segment's fingerprint), so tha
   camera per task, the engines' behaviour before tasks). A job of one camera gets one segment per task, run by
   :func:`jaxface.scale.segments.run_segment` exactly as before.
 * :func:`run_task`: the task's run_job with a :class:`TaskSink`, which forwards each camera's begin / write / error /
-  checkpoint / finish and the track store's hooks (``pipe.on_recognition``, ``pipe.on_tentative``: camera indices
-  remapped) to that camera's own DirectorySink + track store, then writes each completed camera's ``DONE.json``.
+  checkpoint / finish and the track store's ``add_recognitions`` / ``add_tentative`` (camera indices remapped) to
+  that camera's own DirectorySink + track store, then writes each completed camera's ``DONE.json``.
   Each camera runs at the scale one run of the whole camera chooses (``_camera_scale`` of jaxface.scale.segments,
   decided for the task's cameras in one batched probe). A camera that cannot be opened gets a failed segment (no
   ``DONE.json``); a bad frame or a camera whose decoding stops is reported in that camera's segment, as with one
@@ -196,7 +196,6 @@ class TaskSink:
         if resume:
             raise ValueError("a task's segments are run afresh (resume is per segment)")
         self.meta = meta
-        hooks = {}
         for info in infos:
             k = self.by_name[info.name]
             # the camera's store sizes its boxes from its processing size in the metadata, as in a one-camera
@@ -205,18 +204,14 @@ class TaskSink:
             self.began[k] = True
             self.opened.append(self.stores[k])
             self.opened_k.append(k)
-            for hook in ("on_recognition", "on_tentative"):
-                if getattr(self.pipe, hook, None) is not None:
-                    hooks[hook] = True
         for k, store in enumerate(self.stores):
             if not self.began[k]:  # could not be opened: run_job reports it (error, then finish)
                 store.begin([], self._meta_for(meta, k), False)
                 self.began[k] = True
-        self.pipe.on_recognition = self._on_recognition if hooks.get("on_recognition") else None
-        self.pipe.on_tentative = self._on_tentative if hooks.get("on_tentative") else None
         return None
 
-    def _on_recognition(self, step, keys, embeddings, detections) -> None:
+    def add_recognitions(self, step, keys, embeddings, detections) -> None:
+        """The Sink method: each camera's recognitions go to its own store, in its own camera index 0."""
         by_camera: dict[int, list[int]] = defaultdict(list)
         for n, (c, _t, _d) in enumerate(keys):
             by_camera[c].append(n)
@@ -229,7 +224,8 @@ class TaskSink:
                 _camera_slice(detections, c),
             )
 
-    def _on_tentative(self, step, rows) -> None:
+    def add_tentative(self, step, rows) -> None:
+        """The Sink method: each camera's tentative boxes go to its own store."""
         for c, cam_rows in enumerate(rows):
             if c < len(self.opened):
                 self.opened[c].add_tentative(step, [cam_rows])
@@ -285,8 +281,6 @@ class TaskSink:
                 rep["status"] = "failed"
                 first_error = first_error or exc
             self.reports.append(rep)
-        self.pipe.on_recognition = None
-        self.pipe.on_tentative = None
         if first_error is not None:
             raise first_error
 
