@@ -1,5 +1,6 @@
 """Small file-system helpers shared by the writers that must survive a kill (weights folders, job checkpoints)."""
 
+import hashlib
 import os
 import tempfile
 from pathlib import Path
@@ -58,3 +59,14 @@ def write_bytes_atomically(path: Path, data: bytes) -> None:
 def write_text_atomically(path: Path, text: str) -> None:
     """:func:`write_bytes_atomically` of ``text`` as UTF-8."""
     write_bytes_atomically(path, text.encode("utf-8"))
+
+
+def file_sha256(path, follow_links: bool = True) -> str:
+    """The sha256 (hex) of a file, read in 1 MiB chunks; ``follow_links=False`` refuses a symbolic link at the last
+    component (OSError ELOOP), as for the files of a run folder. The one file digest of the package."""
+    flags = os.O_RDONLY | (0 if follow_links else getattr(os, "O_NOFOLLOW", 0))
+    h = hashlib.sha256()
+    with open(os.open(path, flags), "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()

@@ -37,6 +37,7 @@ from pathlib import Path
 
 import numpy as np
 
+from jaxface._fs import file_sha256
 from jaxface.gallery import (
     GROUP_PREFIX,
     UNKNOWN,
@@ -863,7 +864,7 @@ def _keep_online(out_dir: Path, csvs: list[str]) -> None:
 
 def _sha256(path: Path) -> str | None:
     try:
-        return hashlib.sha256(path.read_bytes()).hexdigest()
+        return file_sha256(path, follow_links=False)
     except OSError:
         return None
 

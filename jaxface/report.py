@@ -48,10 +48,17 @@ from pathlib import Path
 from jaxface._fs import write_text_atomically
 from jaxface._sqlite import sqlite_uri
 from jaxface._text import displayable
+from jaxface.rundir import (
+    MAX_SUMMARY_BYTES,
+    REPORT_FILE,
+    STORE_FILE,
+    SUMMARY_FILE,
+    RunFolderError,
+    read_limited,
+)
 
-REPORT_NAME = "report.html"
-SUMMARY_NAME = "summary.json"
-STORE_NAME = "tracks.db"
+# the run folder's names (jaxface.rundir), under the names this module has always exported
+REPORT_NAME, SUMMARY_NAME, STORE_NAME = REPORT_FILE, SUMMARY_FILE, STORE_FILE
 
 MAX_THUMBS_PER_LABEL = 6
 MAX_THUMB_BYTES = 64 * 1024
@@ -219,16 +226,21 @@ def _group_number(label: str) -> int | None:
 
 def load_summary(path: Path) -> dict:
     """summary.json as a dict; ReportError naming the file and the problem otherwise."""
-    try:
-        text = path.read_text(encoding="utf-8")
+    try:  # bounded, a regular file, not through a link (a run folder is untrusted input)
+        raw = read_limited(path, MAX_SUMMARY_BYTES, "summary")
+        text = raw.decode("utf-8")
     except FileNotFoundError:
         raise ReportError(
             f"{path}: not found (expected the summary.json of a jaxface run)"
         ) from None
+    except RunFolderError as exc:
+        raise ReportError(str(exc)) from None
     except (OSError, UnicodeDecodeError) as exc:
         raise ReportError(f"{path}: cannot be read: {exc}") from exc
     try:
         data = json.loads(text)
+    except RecursionError:
+        raise ReportError(f"{path}: nested too deeply to be jaxface's") from None
     except json.JSONDecodeError as exc:
         raise ReportError(f"{path}: not valid JSON ({exc})") from exc
     if not isinstance(data, dict):

@@ -13,7 +13,6 @@ symbolic links to an input count too, or a path inside an input folder).
 
 import csv
 import errno
-import hashlib
 import json
 import math
 import os
@@ -23,7 +22,7 @@ from pathlib import Path, PurePosixPath
 
 import numpy as np
 
-from jaxface._fs import write_text_atomically
+from jaxface._fs import file_sha256, write_text_atomically
 from jaxface._text import spreadsheet_safe
 
 # ---- names -----------------------------------------------------------------------------------------------------
@@ -505,11 +504,7 @@ def record_outputs(out_dir: str | Path) -> None:
 
 
 def _file_sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb", opener=lambda p, f: open_nofollow(p, f)) as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
+    return file_sha256(path, follow_links=False)
 
 
 def clear_for_force(out_dir: str | Path, guard: "InputGuard", planned) -> list[str]:

@@ -30,13 +30,12 @@ unusable arguments (missing folder, unusable or incompatible gallery, missing we
 --threshold outside [-1, 1] or NaN, report folder missing).
 """
 
-import hashlib
 import json
 import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from jaxface._fs import write_text_atomically
+from jaxface._fs import file_sha256, write_text_atomically
 from jaxface._text import displayable
 from jaxface.commands.common import (
     add_max_pixels_argument,
@@ -203,10 +202,6 @@ class EnrollReport:
             "num_skipped": len(self.skipped),
             "num_unreadable": len(self.unreadable),
         }
-
-
-def file_sha256(path: Path) -> str:
-    return hashlib.sha256(path.read_bytes()).hexdigest()
 
 
 def person_folders(people_dir: Path, report: EnrollReport) -> list[tuple[str, Path, list[Path]]]:

@@ -23,7 +23,6 @@ Videos are read frame-exactly without seeking: frames before a segment's start a
 (``.h265``) have no index. Frame folders are exact by construction (one file per frame, natural name order).
 """
 
-import hashlib
 import json
 import math
 import shutil
@@ -35,7 +34,7 @@ from pathlib import Path
 
 import numpy as np
 
-from jaxface._fs import write_text_atomically
+from jaxface._fs import file_sha256, write_text_atomically
 from jaxface._sqlite import sqlite_uri
 from jaxface.batch import BatchError, finalize
 from jaxface.rundir import (
@@ -249,11 +248,7 @@ def segment_fingerprint(pipe, seg: Segment, fps=None) -> dict:
 
 
 def _sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
+    return file_sha256(path, follow_links=False)
 
 
 def _segment_files(seg: Segment) -> list[str]:
