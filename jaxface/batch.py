@@ -723,47 +723,11 @@ def finalize(
         batch_id = uuid.uuid4().hex
         files = []
         pending = out_dir / PENDING_DIR
-        final_sha: dict[str, str] = {}
         if not online and keep_online:
             _keep_online(out_dir, [info["csv"] for info in cameras.values()])
         if not online:
             pending.mkdir()
-            builder = SummaryBuilder()
-            for cam, info in cameras.items():
-                src = out_dir / info["csv"]
-                lines = []
-                with open(src, encoding="utf-8") as f:
-                    for number, line in with_early_rows(f, early.get(cam)):
-                        fields = _parse(line, src, number)
-                        d = decisions[(cam, int(fields[1]))]
-                        lines.append(with_identity(fields, d.identity, d.similarity))
-                        builder.add(
-                            cam,
-                            info.get("fps") or 25.0,
-                            _Row(int(fields[0]), int(fields[1]), d.identity),
-                        )
-                text = "".join(lines)
-                _fsync_write(pending / info["csv"], text)
-                files.append(info["csv"])
-                final_sha[info["csv"]] = hashlib.sha256(text.encode("utf-8")).hexdigest()
-            if (
-                keep_online
-            ):  # which final CSVs may be swapped back on --resume (not ones edited since)
-                _fsync_write(out_dir / ONLINE_DIR / FINAL_MANIFEST, json.dumps(final_sha))
-            people = builder.to_json({c: i.get("fps") or 25.0 for c, i in cameras.items()})
-            summary["identities"] = {
-                k: v for k, v in people.items() if not k.startswith(GROUP_PREFIX)
-            }
-            summary["groups"] = {
-                k: v
-                for k, v in sorted(
-                    people.items(),
-                    key=lambda kv: (
-                        int(kv[0][len(GROUP_PREFIX) :]) if kv[0].startswith(GROUP_PREFIX) else 0
-                    ),
-                )
-                if k.startswith(GROUP_PREFIX)
-            }
+            files += _write_final_csvs(out_dir, cameras, decisions, early, summary, keep_online)
         info = {
             "names": "online" if online else "final",
             "id": batch_id,
@@ -777,18 +741,7 @@ def finalize(
             "vote_max_yaw_deg": max_yaw,
             "clustering": "scipy.cluster.hierarchy average linkage, cosine distance, cannot-link by co-occurrence",
             "groups_take_names_from_run": name_groups,
-            "tracks_named_from_run": sum(d.named_from_run for d in decisions.values()),
-            "tracks": len(decisions),
-            "named_tracks": sum(
-                1
-                for d in decisions.values()
-                if d.identity not in ("", UNKNOWN) and not d.identity.startswith(GROUP_PREFIX)
-            ),
-            "groups": len(
-                {d.identity for d in decisions.values() if d.identity.startswith(GROUP_PREFIX)}
-            ),
-            "recognitions": sum(len(e.steps) for e in evidence.values()),
-            "early_rows": sum(len(v) for rows in early.values() for v in rows.values()),
+            **_decision_counts(decisions, evidence, early),
             "elapsed_s": round(time.perf_counter() - t0, 3),
         }
         if not online:
@@ -796,51 +749,7 @@ def finalize(
             _fsync_write(pending / SUMMARY_FILE, summary_text(summary))
             files.append(SUMMARY_FILE)
             _fsync_write(pending / BATCH_PLAN, json.dumps({"id": batch_id, "files": files}))
-        # best first by face quality x exposure (a dark crop shows little even of a good face; the names and
-        # groups never use exposure)
-        thumbs = sorted(
-            db.execute("SELECT rowid, camera, track_id, quality, step, jpeg FROM thumbnails"),
-            key=lambda r: (
-                r[1],
-                r[2],
-                -float(r[3] or 0.0) * max(thumbnail_exposure(r[5]), 0.01),
-                r[4],
-            ),
-        )
-        with db:  # the commit point
-            db.execute("DELETE FROM tracks")
-            db.executemany(
-                "INSERT INTO tracks VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
-                [
-                    (
-                        cam,
-                        tid,
-                        csv_tracks.first[(cam, tid)],
-                        csv_tracks.last[(cam, tid)],
-                        csv_tracks.rows[(cam, tid)],
-                        d.online_identity,
-                        d.identity,
-                        d.similarity,
-                        len(evidence[(cam, tid)].steps) if (cam, tid) in evidence else 0,
-                        max(evidence[(cam, tid)].quality) if (cam, tid) in evidence else None,
-                    )
-                    for (cam, tid), d in decisions.items()
-                ],
-            )
-            ranks, drop, seen = [], [], defaultdict(int)
-            for rowid, cam, tid, *_ in thumbs:
-                r = seen[(cam, tid)]
-                seen[(cam, tid)] += 1
-                if r < THUMBNAILS_PER_TRACK and (cam, tid) in decisions:
-                    ranks.append((r, rowid))
-                else:
-                    drop.append((rowid,))
-            db.executemany("UPDATE thumbnails SET rank = ? WHERE rowid = ?", ranks)
-            db.executemany("DELETE FROM thumbnails WHERE rowid = ?", drop)
-            db.executemany(
-                "INSERT OR REPLACE INTO meta(key, value) VALUES (?, ?)",
-                [("batch_id", batch_id), ("batch", json.dumps(info))],
-            )
+        _commit_store(db, decisions, evidence, csv_tracks, batch_id, info)
     finally:
         db.close()
     if not online:
@@ -848,6 +757,110 @@ def finalize(
     _write_report(out_dir)
     record_outputs(out_dir)  # the final files: what a later --force may delete
     return info
+
+
+def _write_final_csvs(out_dir, cameras, decisions, early, summary, keep_online) -> list[str]:
+    """Each camera's CSV with the final labels (and the early rows) into PENDING_DIR, and the summary's
+    identities and groups from them; returns the files written there (the batch pass's plan)."""
+    pending = out_dir / PENDING_DIR
+    files, final_sha = [], {}
+    builder = SummaryBuilder()
+    for cam, info in cameras.items():
+        src = out_dir / info["csv"]
+        lines = []
+        with open(src, encoding="utf-8") as f:
+            for number, line in with_early_rows(f, early.get(cam)):
+                fields = _parse(line, src, number)
+                d = decisions[(cam, int(fields[1]))]
+                lines.append(with_identity(fields, d.identity, d.similarity))
+                builder.add(
+                    cam, info.get("fps") or 25.0, _Row(int(fields[0]), int(fields[1]), d.identity)
+                )
+        text = "".join(lines)
+        _fsync_write(pending / info["csv"], text)
+        files.append(info["csv"])
+        final_sha[info["csv"]] = hashlib.sha256(text.encode("utf-8")).hexdigest()
+    if keep_online:  # which final CSVs may be swapped back on --resume (not ones edited since)
+        _fsync_write(out_dir / ONLINE_DIR / FINAL_MANIFEST, json.dumps(final_sha))
+    people = builder.to_json({c: i.get("fps") or 25.0 for c, i in cameras.items()})
+    summary["identities"] = {k: v for k, v in people.items() if not k.startswith(GROUP_PREFIX)}
+    summary["groups"] = {
+        k: v
+        for k, v in sorted(
+            people.items(),
+            key=lambda kv: int(kv[0][len(GROUP_PREFIX) :]) if kv[0].startswith(GROUP_PREFIX) else 0,
+        )
+        if k.startswith(GROUP_PREFIX)
+    }
+    return files
+
+
+def _decision_counts(decisions, evidence, early) -> dict:
+    """The counts of the batch pass's report: tracks, names, groups, recognitions, early rows."""
+    return {
+        "tracks_named_from_run": sum(d.named_from_run for d in decisions.values()),
+        "tracks": len(decisions),
+        "named_tracks": sum(
+            1
+            for d in decisions.values()
+            if d.identity not in ("", UNKNOWN) and not d.identity.startswith(GROUP_PREFIX)
+        ),
+        "groups": len(
+            {d.identity for d in decisions.values() if d.identity.startswith(GROUP_PREFIX)}
+        ),
+        "recognitions": sum(len(e.steps) for e in evidence.values()),
+        "early_rows": sum(len(v) for rows in early.values() for v in rows.values()),
+    }
+
+
+def _commit_store(db, decisions, evidence, csv_tracks, batch_id: str, info: dict) -> None:
+    """The store's commit point: the ``tracks`` table, each track's best thumbnails ranked (the rest dropped) and
+    the batch id that makes the pending files final (:func:`recover`)."""
+    # best first by face quality x exposure (a dark crop shows little even of a good face; the names and groups
+    # never use exposure)
+    thumbs = sorted(
+        db.execute("SELECT rowid, camera, track_id, quality, step, jpeg FROM thumbnails"),
+        key=lambda r: (
+            r[1],
+            r[2],
+            -float(r[3] or 0.0) * max(thumbnail_exposure(r[5]), 0.01),
+            r[4],
+        ),
+    )
+    with db:  # the commit point
+        db.execute("DELETE FROM tracks")
+        db.executemany(
+            "INSERT INTO tracks VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+            [
+                (
+                    cam,
+                    tid,
+                    csv_tracks.first[(cam, tid)],
+                    csv_tracks.last[(cam, tid)],
+                    csv_tracks.rows[(cam, tid)],
+                    d.online_identity,
+                    d.identity,
+                    d.similarity,
+                    len(evidence[(cam, tid)].steps) if (cam, tid) in evidence else 0,
+                    max(evidence[(cam, tid)].quality) if (cam, tid) in evidence else None,
+                )
+                for (cam, tid), d in decisions.items()
+            ],
+        )
+        ranks, drop, seen = [], [], defaultdict(int)
+        for rowid, cam, tid, *_ in thumbs:
+            r = seen[(cam, tid)]
+            seen[(cam, tid)] += 1
+            if r < THUMBNAILS_PER_TRACK and (cam, tid) in decisions:
+                ranks.append((r, rowid))
+            else:
+                drop.append((rowid,))
+        db.executemany("UPDATE thumbnails SET rank = ? WHERE rowid = ?", ranks)
+        db.executemany("DELETE FROM thumbnails WHERE rowid = ?", drop)
+        db.executemany(
+            "INSERT OR REPLACE INTO meta(key, value) VALUES (?, ?)",
+            [("batch_id", batch_id), ("batch", json.dumps(info))],
+        )
 
 
 def _keep_online(out_dir: Path, csvs: list[str]) -> None:

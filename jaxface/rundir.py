@@ -272,6 +272,12 @@ def csv_fields(line: str) -> list[str] | None:
     return fields if len(fields) == CSV_FIELDS else None
 
 
+def with_track_id(line: str, frame: int, track_id: int) -> str:
+    """A CSV line (as :func:`format_row` wrote it) with another frame and track id, the rest unchanged: the merge
+    of time segments renumbers tracks without parsing the boxes again."""
+    return f"{frame},{track_id},{line.split(',', 2)[2]}"
+
+
 def with_identity(fields: list[str], identity: str, similarity: float) -> str:
     """The CSV line of ``fields`` (:func:`csv_fields`) with another identity and similarity, as :func:`format_row`
     writes them: the batch pass renames rows without touching their boxes."""

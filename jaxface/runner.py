@@ -45,13 +45,16 @@ import socket
 import sys
 import threading
 import time
-from dataclasses import asdict
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Protocol
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 
 import jaxface
+import tracking
 from jaxface._fs import fsync_dir
 from jaxface.detector import letterbox
 from jaxface.rundir import (
@@ -941,9 +944,6 @@ def probe_face_heights(pipe: "FacePipeline", sources, scale: float = 1.0) -> lis
     AUTO_SCALE_PROBE_FRAMES frames at ``scale``. ``sources`` of one canvas bucket run as one batch with a throwaway
     tracker state, so cameras that keep this scale reuse the program. Unreadable frames are left out (the job reports
     them); a camera whose frames cannot be read at all gives no heights."""
-    import jax
-    import jax.numpy as jnp
-
     hws = [processed_hw(s.info.height, s.info.width, scale) for s in sources]
     canvas_hw = (max(canvas_bucket(hw)[0] for hw in hws), max(canvas_bucket(hw)[1] for hw in hws))
     mean = pipe.detector.model_config.mean_bgr
@@ -1102,6 +1102,324 @@ def _group_callbacks(sink, cams: list[int], num: int):
     return group_rec, group_tent
 
 
+@dataclass
+class _Cameras:
+    """The job's opened cameras and how each is processed (decided before the sink begins: the fingerprint and
+    the run metadata hold them)."""
+
+    sources: list
+    open_errors: list  # (name, message) of the inputs that could not be opened
+    infos: list
+    scales: list[float]
+    processing: (
+        dict  # run metadata: each camera's scale, its rule, processed size and canvas; the groups
+    )
+    proc_hw: list  # each camera's processed (height, width)
+    groups: list  # (canvas hw, [camera index]) per canvas group (camera_groups)
+    scale_back: np.ndarray  # (C, 4) processed -> input pixels, for the rows' boxes
+
+
+def _open_cameras(pipe, inputs, names, fps, scales) -> _Cameras:
+    """Open every input (those that cannot be opened are kept as errors), choose each camera's scale (probed when
+    automatic) and group the cameras by canvas."""
+    sources, open_errors = [], []
+    for item, name in zip(inputs, names):
+        try:
+            sources.append(open_source(item, name, fps))
+        except SourceError as exc:
+            open_errors.append((name, str(exc)))
+    infos = [s.info for s in sources]
+    if scales is None:
+        scales, processing = camera_scales(pipe, sources)
+    else:
+        opened = {s.info.name for s in sources}
+        scales = [float(sc) for sc, n in zip(scales, names) if n in opened]
+        processing = {
+            "cameras": {
+                s.info.name: {"scale": sc, "rule": "given"} for s, sc in zip(sources, scales)
+            }
+        }
+    proc_hw = [processed_hw(i.height, i.width, sc) for i, sc in zip(infos, scales)]
+    groups = camera_groups(proc_hw)
+    for i, hw in zip(infos, proc_hw):
+        processing["cameras"][i.name].update(processed_size=[hw[1], hw[0]])
+        processing["cameras"][i.name].update(canvas=list(canvas_bucket(hw))[::-1])
+    processing["groups"] = [[infos[c].name for c in cams] for _, cams in groups]
+    # boxes are computed on resized frames; outputs go back to input pixels
+    scale_back = np.array(
+        [
+            [i.width / w, i.height / h, i.width / w, i.height / h]
+            for i, (h, w) in zip(infos, proc_hw)
+        ],
+        np.float32,
+    ).reshape(-1, 4)
+    return _Cameras(sources, open_errors, infos, scales, processing, proc_hw, groups, scale_back)
+
+
+def _job_meta(pipe, inputs, names, fps, cams: _Cameras) -> dict:
+    """The run metadata the sink records (versions, models, processing) with the job's fingerprint."""
+    fingerprint = job_fingerprint(pipe, inputs, names, fps)
+    fingerprint["scales"] = {i.name: sc for i, sc in zip(cams.infos, cams.scales)}
+    return {
+        "jaxface": jaxface.__version__,
+        "jax": jax.__version__,
+        "backend": jax.default_backend(),
+        "devices": jax.local_device_count(),  # the camera axis is split over them (jaxface.camera_sharding)
+        **pipeline_metadata(pipe),
+        "processing": cams.processing,
+        "started": time.strftime("%Y-%m-%dT%H:%M:%S"),
+        "fingerprint": fingerprint,
+    }
+
+
+def _announce(pipe, sink, cams: _Cameras) -> None:
+    """What the user should know before the first step: memory, notes, automatic scales, unopenable cameras."""
+    _warn_memory(cams.infos)
+    for info in cams.infos:
+        if getattr(info, "note", None):
+            print(f"note: {info.note}", file=sys.stderr)
+    for info, sc in zip(cams.infos, cams.scales):
+        if sc != 1.0 and pipe.config.scale is None:
+            why = cams.processing["cameras"][info.name]["rule"].removeprefix("auto: ")
+            print(
+                f"note: {info.name}: processed at scale {sc:g} ({why}; --scale fixes it)",
+                file=sys.stderr,
+            )
+    for name, message in cams.open_errors:
+        print(f"error: {message}", file=sys.stderr)
+        sink.error(name, message, True)
+
+
+class _Loop:
+    """The steps of one job, as named stages: **read** (the next frame of every camera, decoded ahead by the
+    readers and letterboxed per canvas group), **step** (the compiled detect + SORT, or the Kalman prediction, of
+    every group, dispatched one step ahead so the device works while the host writes), **recognise** (align and
+    embed the tracks that need a name, match them, feed the identities), **write** (each camera's rows to the
+    sink) and the periodic checkpoint. Tracking never depends on recognition, so dispatching ahead changes no row."""
+
+    def __init__(self, pipe, sink, cams: _Cameras, restored, progress, max_frames):
+        self.pipe, self.sink, self.cams, self.max_frames = pipe, sink, cams, max_frames
+        self.num = num = len(cams.sources)
+        self.mean = pipe.detector.model_config.mean_bgr
+        self.start = 0
+        state = pipe.init_state(num)
+        self.identities = pipe.new_identities()
+        if restored is not None:
+            ck, arrays = restored
+            self.start = int(ck["step"])
+            state = tracking.SortState(**{k: jnp.asarray(arrays[k]) for k in state._fields})
+            self.identities = pipe.restore_identities(ck["identities"])
+        self.initial_state = state
+        self.fresh = (
+            restored is None
+        )  # a fresh run checkpoints its step 0 (--resume after an early stop)
+        groups = cams.groups
+        # one tracker state per group (job-wide again for checkpoints), identities seen with group camera numbers
+        self.states = [_slice_state(state, g_cams) for _, g_cams in groups]
+        self.views = [_GroupIdentities(self.identities, g_cams) for _, g_cams in groups]
+        # the sink's optional add_recognitions / add_tentative (the track store's), per group in job cameras
+        self.callbacks = [_group_callbacks(sink, g_cams, num) for _, g_cams in groups]
+        self.committed = list(self.states)  # the states after the last step processed to the end
+        self.readers = [
+            CameraReader(s, start=self.start, transform=self._resizer(c))
+            for c, s in enumerate(cams.sources)
+        ]
+        self.active = [True] * num
+        self.failed_cameras: set[int] = set()
+        total = max((i.num_frames or 0) for i in cams.infos) or None
+        self.bar = Progress(total, sys.stderr.isatty() if progress is None else progress)
+        self.camera_frames = 0
+        self.step_index = self.start
+        self.first_step_s = None
+        self.recognised = 0
+        self.t_start = time.perf_counter()
+
+    def _resizer(self, c):
+        cams = self.cams
+        if cams.proc_hw[c] == (cams.infos[c].height, cams.infos[c].width):
+            return None
+        hw = cams.proc_hw[c]
+        return lambda f: resize_frame(f, hw)
+
+    # ---- read ----
+    def read(self):
+        """The next step's frames: per group its canvas and sizes, and per camera its frame number, validity and
+        frame. Problems are collected with the batch and reported when it is processed, so a checkpoint never
+        holds an error of a step it does not contain."""
+        num, cams = self.num, self.cams
+        frames, numbers, valid, raw = (
+            [],
+            np.zeros(num, np.int64),
+            np.zeros(num, bool),
+            [None] * num,
+        )
+        problems = []
+        for c, r in enumerate(self.readers):
+            frame = None
+            if self.active[c]:
+                item = r.next()
+                if item is None:
+                    self.active[c] = False
+                else:
+                    index, frame, error = item
+                    if frame is not None and frame.shape != (*cams.proc_hw[c], 3):
+                        # the readers check sizes already; this guard keeps any odd frame off the canvas
+                        error = f"{cams.infos[c].path} frame {index + 1}: shape {frame.shape}, expected {(*cams.proc_hw[c], 3)}; skipped"
+                        frame = None
+                    if error is not None:
+                        problems.append((c, error, frame is None and index < 0))
+                    if frame is not None:
+                        numbers[c] = index + 1
+                        valid[c] = True
+            frames.append(frame if frame is not None else np.zeros((1, 1, 3), np.uint8))
+            raw[c] = frame
+        canvases = [
+            letterbox([frames[c] for c in g_cams], hw, self.mean) for hw, g_cams in cams.groups
+        ]
+        return canvases, numbers, valid, raw, problems
+
+    def report_problems(self, problems) -> None:
+        for c, error, fatal in problems:
+            print(f"warning: {error}", file=sys.stderr)
+            self.sink.error(self.cams.infos[c].name, error, fatal)
+            if "decoding stopped" in error or fatal:
+                self.failed_cameras.add(c)
+
+    # ---- step ----
+    def launch(self, at_step, canvases, valid):
+        """Dispatch step ``at_step``'s compiled detect + SORT (or Kalman prediction) for every group with a frame;
+        advances ``states``. Returns (group, device frames, tracks, detections) per launched group."""
+        pipe, out = self.pipe, []
+        for g, ((_, g_cams), (canvas, sizes)) in enumerate(zip(self.cams.groups, canvases)):
+            group_valid = valid[g_cams]
+            if not group_valid.any():
+                continue  # a group whose cameras all ended or all lost this frame costs nothing
+            if at_step % pipe.config.detect_every == 0:
+                frames_device = pipe.frames_to_device(canvas)
+                self.states[g], o = pipe._detect_track(
+                    frames_device, jnp.asarray(sizes), jnp.asarray(group_valid), self.states[g]
+                )
+                out.append((g, frames_device, o.tracks, o.detections))
+            else:
+                # prediction only: nothing reads the frames (recognise needs a detection step)
+                self.states[g], tracks_dev = pipe._predict_track(self.states[g], group_valid)
+                out.append((g, None, tracks_dev, None))
+        return out
+
+    # ---- recognise and write ----
+    def recognise_and_write(self, step, fetched, numbers, valid, raw, detector_ran) -> None:
+        """Per launched group: the faces that need recognition embedded and matched, the rows of every camera
+        with a frame written to the sink."""
+        pipe, cams = self.pipe, self.cams
+        self.identities.step = step
+        for g, frames_device, tracks, dets in fetched:
+            g_cams = cams.groups[g][1]
+            group_valid = valid[g_cams]
+            on_rec, on_tent = self.callbacks[g]
+            self.recognised += pipe.recognise(
+                frames_device,
+                step,
+                tracks,
+                dets,
+                self.views[g],
+                group_valid,
+                detector_ran,
+                on_recognition=on_rec,
+            )
+            rows = pipe.rows_for_step(
+                tracks,
+                dets,
+                self.views[g],
+                numbers[g_cams],
+                group_valid,
+                cams.scale_back[g_cams],
+                on_tentative=on_tent,
+            )
+            for k, c in enumerate(g_cams):
+                if valid[c]:
+                    self.sink.write(c, rows[k], raw[c], 1.0 / float(cams.scale_back[c][0]))
+
+    def run(self, guard) -> tuple[str, bool]:
+        """Every step until the cameras end, ``max_frames`` or an interrupt; returns (status, clean stop)."""
+        pipe, sink, max_frames = self.pipe, self.sink, self.max_frames
+        status, clean_stop = "complete", False
+        if self.fresh:
+            sink.checkpoint(self.step_index, self.initial_state, self.identities)  # step 0
+        ahead = None  # (step, launched) dispatched early
+        batch = self.read()
+        while any(self.active) and (max_frames is None or self.step_index < max_frames):
+            step = self.step_index
+            if guard.is_set():
+                return "interrupted", True
+            canvases, numbers, valid, raw, problems = batch
+            self.report_problems(problems)
+            if not valid.any():
+                if not any(self.active):
+                    break
+                batch = self.read()
+                self.step_index += 1
+                continue
+            t0 = time.perf_counter()
+            detector_ran = step % pipe.config.detect_every == 0
+            launched = ahead[1] if ahead is not None and ahead[0] == step else None
+            if launched is None:
+                launched = self.launch(step, canvases, valid)
+            ahead = None
+            self.committed = list(self.states)  # (futures of) the states after this step
+            batch = self.read()  # decode/assemble the next step while the device works
+            next_valid = batch[2]
+            if next_valid.any() and (max_frames is None or step + 1 < max_frames):
+                ahead = (step + 1, self.launch(step + 1, batch[0], next_valid))
+            fetched = [
+                (g, frames_device, jax.device_get(t), None if d is None else jax.device_get(d))
+                for g, frames_device, t, d in launched
+            ]
+            pipe.timings["detect_track_s"] += time.perf_counter() - t0
+            self.recognise_and_write(step, fetched, numbers, valid, raw, detector_ran)
+            self.camera_frames += int(valid.sum())
+            if self.first_step_s is None:
+                self.first_step_s = time.perf_counter() - self.t_start
+            self.step_index += 1
+            self.bar.update(self.step_index, self.camera_frames)
+            if self.step_index % getattr(sink, "checkpoint_every", 10**12) == 0:
+                sink.checkpoint(
+                    self.step_index,
+                    _merge_states(self.committed, self.cams.groups, self.num),
+                    self.identities,
+                )
+        if guard.is_set():  # came during the last step
+            return "interrupted", True
+        return status, clean_stop
+
+    def close(self) -> None:
+        for r in self.readers:
+            r.close()
+        self.bar.close()
+
+    def report(self, status: str, elapsed: float, state) -> dict:
+        """run_job's report (and the summary's run fields)."""
+        steady = elapsed - (self.first_step_s or 0.0)
+        num, frames = self.num, self.camera_frames
+        return {
+            "status": status,
+            "steps": self.step_index,
+            "camera_frames": frames,
+            "faces_embedded": self.recognised,
+            "elapsed_s": round(elapsed, 3),
+            "first_step_s": round(self.first_step_s or 0.0, 3),
+            "camera_frames_per_s": round(frames / elapsed, 2) if elapsed > 0 else None,
+            "steady_camera_frames_per_s": round((frames - num) / steady, 2)
+            if steady > 0 and frames > num
+            else None,
+            "timings_s": {k: round(v, 3) for k, v in self.pipe.timings.items()},
+            "errors": len(getattr(self.sink, "errors", [])),
+            "failed_cameras": sorted(self.cams.infos[c].name for c in self.failed_cameras)
+            + [n for n, _ in self.cams.open_errors],
+            "tracker_dropped_detections": int(np.asarray(state.dropped_detections).sum()),
+            "ended": time.strftime("%Y-%m-%dT%H:%M:%S"),
+        }
+
+
 def run_job(
     pipe: "FacePipeline",
     inputs: list,
@@ -1128,11 +1446,6 @@ def run_job(
     number or ``max_frames`` is not an integer >= 1; and what ``sink.begin`` raises (OutputError, ResumeError).
     SIGINT while it runs stops it after the current step with status ``interrupted`` (main thread only).
     """
-    import jax
-    import jax.numpy as jnp
-
-    import tracking
-
     _check_job_arguments(inputs, names, fps, max_frames)
     if scales is not None and (
         len(scales) != len(inputs)
@@ -1142,262 +1455,34 @@ def run_job(
         )
     ):
         raise JobError(f"scales: expected one factor in [0.05, 4] per input, got {scales!r}")
-    cfg = pipe.config
     names = names or camera_names(
         [str(i) if isinstance(i, (str, Path)) else f"camera{k}" for k, i in enumerate(inputs)]
     )
-    sources = []
-    open_errors = []
-    for item, name in zip(inputs, names):
-        try:
-            sources.append(open_source(item, name, fps))
-        except SourceError as exc:
-            open_errors.append((name, str(exc)))
-    infos = [s.info for s in sources]
-    # each camera's scale (probed when automatic) and canvas bucket, before the sink: the fingerprint holds them
-    if scales is None:
-        scales, processing = camera_scales(pipe, sources)
-    else:
-        opened = {s.info.name for s in sources}
-        scales = [float(sc) for sc, n in zip(scales, names) if n in opened]
-        processing = {
-            "cameras": {
-                s.info.name: {"scale": sc, "rule": "given"} for s, sc in zip(sources, scales)
-            }
-        }
-    proc_hw = [processed_hw(i.height, i.width, sc) for i, sc in zip(infos, scales)]
-    groups = camera_groups(proc_hw)
-    for i, hw in zip(infos, proc_hw):
-        processing["cameras"][i.name].update(processed_size=[hw[1], hw[0]])
-        processing["cameras"][i.name].update(canvas=list(canvas_bucket(hw))[::-1])
-    processing["groups"] = [[infos[c].name for c in cams] for _, cams in groups]
-    fingerprint = job_fingerprint(pipe, inputs, names, fps)
-    fingerprint["scales"] = {i.name: sc for i, sc in zip(infos, scales)}
-    meta = {
-        "jaxface": jaxface.__version__,
-        "jax": jax.__version__,
-        "backend": jax.default_backend(),
-        "devices": jax.local_device_count(),  # the camera axis is split over them (jaxface.camera_sharding)
-        **pipeline_metadata(pipe),
-        "processing": processing,
-        "started": time.strftime("%Y-%m-%dT%H:%M:%S"),
-        "fingerprint": fingerprint,
-    }
+    cams = _open_cameras(pipe, inputs, names, fps, scales)
+    meta = _job_meta(pipe, inputs, names, fps, cams)
     guard = _InterruptGuard().__enter__()  # from here on, Ctrl-C only sets the flag
     try:
-        restored = sink.begin(infos, meta, resume)  # meta: each camera's processing size
+        restored = sink.begin(cams.infos, meta, resume)  # meta: each camera's processing size
     except BaseException:
         guard.__exit__(None, None, None)
         raise
-    _warn_memory(infos)
-    for info in infos:
-        if getattr(info, "note", None):
-            print(f"note: {info.note}", file=sys.stderr)
-    for info, sc in zip(infos, scales):
-        if sc != 1.0 and cfg.scale is None:
-            why = processing["cameras"][info.name]["rule"].removeprefix("auto: ")
-            print(
-                f"note: {info.name}: processed at scale {sc:g} ({why}; --scale fixes it)",
-                file=sys.stderr,
-            )
-    for name, message in open_errors:
-        print(f"error: {message}", file=sys.stderr)
-        sink.error(name, message, True)
-    if not sources:
+    _announce(pipe, sink, cams)
+    if not cams.sources:
         try:
             sink.finish("failed", {"frames": 0})
         finally:
             guard.__exit__(None, None, None)
-        return {"steps": 0, "camera_frames": 0, "errors": len(open_errors), "status": "failed"}
-
+        return {"steps": 0, "camera_frames": 0, "errors": len(cams.open_errors), "status": "failed"}
     try:  # until the loop below owns the guard
-        num = len(sources)
-        mean = pipe.detector.model_config.mean_bgr
-
-        def resizer(c):
-            if proc_hw[c] == (infos[c].height, infos[c].width):
-                return None
-            hw = proc_hw[c]
-            return lambda f: resize_frame(f, hw)
-
-        start = 0
-        state = pipe.init_state(num)
-        identities = pipe.new_identities()
-        if restored is not None:
-            ck, arrays = restored
-            start = int(ck["step"])
-            state = tracking.SortState(**{k: jnp.asarray(arrays[k]) for k in state._fields})
-            identities = pipe.restore_identities(ck["identities"])
-        # one tracker state per group (job-wide again for checkpoints), identities seen with group camera numbers
-        states = [_slice_state(state, cams) for _, cams in groups]
-        views = [_GroupIdentities(identities, cams) for _, cams in groups]
-        # the sink's optional add_recognitions / add_tentative (the track store's), per group in job cameras
-        callbacks = [_group_callbacks(sink, cams, num) for _, cams in groups]
-        committed = list(
-            states
-        )  # the states after the last step processed to the end (see the loop)
-        readers = [
-            CameraReader(s, start=start, transform=resizer(c)) for c, s in enumerate(sources)
-        ]
-        # boxes are computed on resized frames; outputs go back to input pixels
-        scale_back = np.array(
-            [
-                [i.width / w, i.height / h, i.width / w, i.height / h]
-                for i, (h, w) in zip(infos, proc_hw)
-            ],
-            np.float32,
-        )
-        active = [True] * num
-        failed_cameras = set()
-        total = max((i.num_frames or 0) for i in infos) or None
-        bar = Progress(total, sys.stderr.isatty() if progress is None else progress)
-        camera_frames = 0
-        step = start
-        status = "complete"
-        t_start = time.perf_counter()
-        first_step_s = None
-        recognised = 0
-
-        def gather():
-            """The next step's frames: per group its canvas and sizes, and per camera its frame number, validity and
-            frame. Problems are collected with the batch and reported when it is processed, so a checkpoint never
-            holds an error of a step it does not contain."""
-            frames, numbers, valid, raw = (
-                [],
-                np.zeros(num, np.int64),
-                np.zeros(num, bool),
-                [None] * num,
-            )
-            problems = []
-            for c, r in enumerate(readers):
-                frame = None
-                if active[c]:
-                    item = r.next()
-                    if item is None:
-                        active[c] = False
-                    else:
-                        index, frame, error = item
-                        if frame is not None and frame.shape != (*proc_hw[c], 3):
-                            # the readers check sizes already; this guard keeps any odd frame off the canvas
-                            error = f"{infos[c].path} frame {index + 1}: shape {frame.shape}, expected {(*proc_hw[c], 3)}; skipped"
-                            frame = None
-                        if error is not None:
-                            problems.append((c, error, frame is None and index < 0))
-                        if frame is not None:
-                            numbers[c] = index + 1
-                            valid[c] = True
-                frames.append(frame if frame is not None else np.zeros((1, 1, 3), np.uint8))
-                raw[c] = frame
-            canvases = [letterbox([frames[c] for c in cams], hw, mean) for hw, cams in groups]
-            return canvases, numbers, valid, raw, problems
-
-        def report_problems(problems):
-            for c, error, fatal in problems:
-                print(f"warning: {error}", file=sys.stderr)
-                sink.error(infos[c].name, error, fatal)
-                if "decoding stopped" in error or fatal:
-                    failed_cameras.add(c)
+        loop = _Loop(pipe, sink, cams, restored, progress, max_frames)
     except BaseException:
         guard.__exit__(None, None, None)
         raise
-
-    clean_stop = False  # stopped between steps (interrupt flag): everything written belongs to finished steps
+    status, clean_stop = "complete", False
     # the SIGINT handler stays until the summary is written, and goes whatever happens
     with guard:
         try:
-            if restored is None:  # step 0: --resume after an early stop starts from here
-                sink.checkpoint(step, state, identities)
-
-            def launch(at_step, canvases, valid):
-                """Dispatch step ``at_step``'s compiled detect + SORT (or Kalman prediction) for every group with a
-                frame; advances ``states``. Returns (group, device frames, tracks, detections) per launched group."""
-                out = []
-                for g, ((_, cams), (canvas, sizes)) in enumerate(zip(groups, canvases)):
-                    group_valid = valid[cams]
-                    if not group_valid.any():
-                        continue  # a group whose cameras all ended or all lost this frame costs nothing
-                    if at_step % cfg.detect_every == 0:
-                        frames_device = pipe.frames_to_device(canvas)
-                        states[g], o = pipe._detect_track(
-                            frames_device, jnp.asarray(sizes), jnp.asarray(group_valid), states[g]
-                        )
-                        out.append((g, frames_device, o.tracks, o.detections))
-                    else:
-                        # prediction only: nothing reads the frames (recognise needs a detection step)
-                        states[g], tracks_dev = pipe._predict_track(states[g], group_valid)
-                        out.append((g, None, tracks_dev, None))
-                return out
-
-            # the tracker states after the last step processed to the end (``states`` may be one step ahead: the
-            # next step's detection is dispatched before this step's faces are embedded and its rows written, so
-            # the device works on it meanwhile; tracking never depends on recognition, so the rows are the same)
-            ahead = None  # (step, launched) dispatched early
-            batch = gather()
-            while any(active) and (max_frames is None or step < max_frames):
-                if guard.is_set():
-                    status, clean_stop = "interrupted", True
-                    break
-                canvases, numbers, valid, raw, problems = batch
-                report_problems(problems)
-                if not valid.any():
-                    if not any(active):
-                        break
-                    batch = gather()
-                    step += 1
-                    continue
-                t0 = time.perf_counter()
-                detector_ran = step % cfg.detect_every == 0
-                if ahead is not None and ahead[0] == step:
-                    launched = ahead[1]
-                else:
-                    launched = launch(step, canvases, valid)
-                ahead = None
-                committed = list(states)  # (futures of) the states after this step
-                batch = gather()  # decode/assemble the next step while the device works
-                next_valid = batch[2]
-                if next_valid.any() and (max_frames is None or step + 1 < max_frames):
-                    ahead = (step + 1, launch(step + 1, batch[0], next_valid))
-                fetched = [
-                    (g, frames_device, jax.device_get(t), None if d is None else jax.device_get(d))
-                    for g, frames_device, t, d in launched
-                ]
-                pipe.timings["detect_track_s"] += time.perf_counter() - t0
-                identities.step = step
-                for g, frames_device, tracks, dets in fetched:
-                    cams = groups[g][1]
-                    group_valid = valid[cams]
-                    on_rec, on_tent = callbacks[g]
-                    recognised += pipe.recognise(
-                        frames_device,
-                        step,
-                        tracks,
-                        dets,
-                        views[g],
-                        group_valid,
-                        detector_ran,
-                        on_recognition=on_rec,
-                    )
-                    rows = pipe.rows_for_step(
-                        tracks,
-                        dets,
-                        views[g],
-                        numbers[cams],
-                        group_valid,
-                        scale_back[cams],
-                        on_tentative=on_tent,
-                    )
-                    for k, c in enumerate(cams):
-                        if valid[c]:
-                            sink.write(c, rows[k], raw[c], 1.0 / float(scale_back[c][0]))
-                camera_frames += int(valid.sum())
-                if first_step_s is None:
-                    first_step_s = time.perf_counter() - t_start
-                step += 1
-                bar.update(step, camera_frames)
-                if step % getattr(sink, "checkpoint_every", 10**12) == 0:
-                    sink.checkpoint(step, _merge_states(committed, groups, num), identities)
-            if status == "complete" and guard.is_set():  # came during the last step
-                status, clean_stop = "interrupted", True
+            status, clean_stop = loop.run(guard)
         except KeyboardInterrupt:  # outside the main thread, or raised by a callee: may be mid-step
             status = "interrupted"
         except OSError as exc:
@@ -1409,20 +1494,18 @@ def run_job(
             Exception
         ) as exc:  # keep what was written and say what happened, then let the caller see it
             status = "failed"
-            message = f"processing failed at step {step}: {type(exc).__name__}: {exc}"
+            message = f"processing failed at step {loop.step_index}: {type(exc).__name__}: {exc}"
             print(f"error: {message}", file=sys.stderr)
             sink.error("*", message, True)
         finally:
-            for r in readers:
-                r.close()
-            bar.close()
-        elapsed = time.perf_counter() - t_start
+            loop.close()
+        elapsed = time.perf_counter() - loop.t_start
         # a clean stop is resumable from exactly here; an exception mid-step may leave that step half written, and
         # --resume restarts from the last periodic checkpoint instead
-        state = _merge_states(committed, groups, num)
+        state = _merge_states(loop.committed, cams.groups, loop.num)
         if status == "complete" or clean_stop:
             try:
-                sink.checkpoint(step, state, identities)
+                sink.checkpoint(loop.step_index, state, loop.identities)
             except OSError as exc:
                 status = "failed"
                 message = f"writing the checkpoint failed: {exc}"
@@ -1430,34 +1513,16 @@ def run_job(
                 sink.error("*", message, True)
         if (
             status == "complete" and guard.is_set()
-        ):  # during the final checkpoint: resumable, but still an interrupt
+        ):  # during the final checkpoint: still an interrupt
             status = "interrupted"
-        steady = elapsed - (first_step_s or 0.0)
-        report = {
-            "status": status,
-            "steps": step,
-            "camera_frames": camera_frames,
-            "faces_embedded": recognised,
-            "elapsed_s": round(elapsed, 3),
-            "first_step_s": round(first_step_s or 0.0, 3),
-            "camera_frames_per_s": round(camera_frames / elapsed, 2) if elapsed > 0 else None,
-            "steady_camera_frames_per_s": round((camera_frames - num) / steady, 2)
-            if steady > 0 and camera_frames > num
-            else None,
-            "timings_s": {k: round(v, 3) for k, v in pipe.timings.items()},
-            "errors": len(getattr(sink, "errors", [])),
-            "failed_cameras": sorted(infos[c].name for c in failed_cameras)
-            + [n for n, _ in open_errors],
-            "tracker_dropped_detections": int(np.asarray(state.dropped_detections).sum()),
-            "ended": time.strftime("%Y-%m-%dT%H:%M:%S"),
-        }
+        report = loop.report(status, elapsed, state)
         try:
             sink.finish(status, report)
         except OSError as exc:
             print(f"error: could not write the summary: {exc}", file=sys.stderr)
             report["status"] = "failed"
         if status == "interrupted":
-            print(f"interrupted after {step} steps", file=sys.stderr)
+            print(f"interrupted after {loop.step_index} steps", file=sys.stderr)
         return report
 
 

@@ -31,17 +31,18 @@ from jaxface.rundir import (
     clear_for_force,
     csv_name,
     read_json,
-    summary_text,
 )
 from jaxface.runner import _check_job_arguments, _differences, job_fingerprint, pipeline_metadata
 from jaxface.scale.segments import (
     DEFAULT_OVERLAP,
     DONE_FORMAT,
+    interrupted_report,
     is_done,
     job_alignment,
     merge_segments,
     plan_segments,
     segment_fingerprint,
+    write_interrupted_summary,
 )
 from jaxface.scale.tasks import plan_tasks, run_tasks_in_process
 from jaxface.video import camera_names
@@ -216,27 +217,13 @@ def run_segmented(
         ran += len(task.segments)
         if any(r.get("status") == "interrupted" for r in reports):
             seg = task.segments[0]
-            payload = {
-                "status": "interrupted",
-                "cameras": {},
-                "identities": {},
-                "errors": [],
-                "run": {
-                    "segments_planned": len(plan),
-                    "interrupted_segment": asdict(seg),
-                    "interrupted_task": [asdict(s) for s in task.segments],
-                    "note": "continue with the same command and --resume: finished segments are kept",
-                },
+            run = {
+                "segments_planned": len(plan),
+                "interrupted_segment": asdict(seg),
+                "interrupted_task": [asdict(s) for s in task.segments],
             }
-            write_text_atomically(out / SUMMARY_FILE, summary_text(payload))
-            return {
-                "status": "interrupted",
-                "steps": 0,
-                "camera_frames": 0,
-                "camera_frames_per_s": None,
-                "errors": 0,
-                "failed_cameras": [],
-            }
+            write_interrupted_summary(out, run)
+            return interrupted_report()
     elapsed = time.perf_counter() - t0
     report = merge_segments(
         pipeline_metadata(pipe),

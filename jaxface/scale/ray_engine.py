@@ -45,20 +45,20 @@ from jaxface.rundir import (
     JOB_FILE,
     RAY_STATE_DIR,
     SEGMENTS_DIR,
-    SUMMARY_FILE,
     JobError,
-    strict_json,
 )
 from jaxface.runner import pipeline_metadata
 from jaxface.scale.local import _prepare_folder, job_record
 from jaxface.scale.segments import (
     DEFAULT_OVERLAP,
+    interrupted_report,
     is_done,
     job_alignment,
     merge_segments,
     plan_segments,
     run_segment,
     segment_fingerprint,
+    write_interrupted_summary,
 )
 from jaxface.scale.tasks import plan_tasks, run_task
 from jaxface.video import camera_names, open_source
@@ -655,33 +655,18 @@ def run_with_ray(
             ray.shutdown()
     if status == "interrupted":
         finished = len(engine["segments"]) + len(done)
-        payload = {
-            "status": "interrupted",
-            "cameras": {},
-            "identities": {},
-            "errors": [],
-            "run": {
-                "segments_planned": len(segments),
-                "segments_done": finished,
-                "engine": _summarise(engine),
-                "note": "continue with the same command and --resume: finished segments are kept",
-            },
+        run = {
+            "segments_planned": len(segments),
+            "segments_done": finished,
+            "engine": _summarise(engine),
         }
-        write_text_atomically(out / SUMMARY_FILE, json.dumps(strict_json(payload), indent=2))
+        write_interrupted_summary(out, run)
         print(
             f"interrupted: {finished} of {len(segments)} segment(s) are done in {out / SEGMENTS_DIR}; "
             "nothing was merged yet",
             file=sys.stderr,
         )
-        return {
-            "status": "interrupted",
-            "steps": 0,
-            "camera_frames": 0,
-            "camera_frames_per_s": None,
-            "errors": 0,
-            "failed_cameras": [],
-            "engine": _summarise(engine),
-        }
+        return interrupted_report(engine=_summarise(engine))
     t0 = time.perf_counter()
     report = merge_segments(
         pipeline_metadata(pipe),

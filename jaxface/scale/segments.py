@@ -29,7 +29,7 @@ import shutil
 import sqlite3
 import sys
 import time
-from dataclasses import asdict, dataclass, replace
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -37,6 +37,7 @@ import numpy as np
 from jaxface._fs import file_sha256, write_text_atomically
 from jaxface._sqlite import sqlite_uri
 from jaxface.batch import BatchError, finalize
+from jaxface.gallery import Gallery
 from jaxface.rundir import (
     CSV_COLUMNS,
     CSV_FIELDS,
@@ -55,6 +56,8 @@ from jaxface.rundir import (
     read_json,
     record_outputs,
     strict_json,
+    summary_text,
+    with_track_id,
 )
 from jaxface.runner import (
     DirectorySink,
@@ -237,6 +240,33 @@ def segment_dir(out_dir, seg: Segment) -> Path:
         raise OutputError(str(exc)) from None
 
 
+def write_interrupted_summary(out_dir, run: dict) -> None:
+    """``OUTDIR/summary.json`` of a segmented run stopped before its merge (``run``: what is planned and done)."""
+    note = "continue with the same command and --resume: finished segments are kept"
+    payload = {
+        "status": "interrupted",
+        "cameras": {},
+        "identities": {},
+        "errors": [],
+        "run": {**run, "note": note},
+    }
+    write_text_atomically(Path(out_dir) / SUMMARY_FILE, summary_text(payload))
+
+
+def interrupted_report(**extra) -> dict:
+    """What a segmented driver (in process or on Ray) returns when it stopped before the merge: nothing was merged,
+    finished segments are kept for ``--resume``."""
+    return {
+        "status": "interrupted",
+        "steps": 0,
+        "camera_frames": 0,
+        "camera_frames_per_s": None,
+        "errors": 0,
+        "failed_cameras": [],
+        **extra,
+    }
+
+
 def segment_fingerprint(pipe, seg: Segment, fps=None) -> dict:
     """What decides a segment's outputs: the job's fingerprint for its camera (input, config, gallery, weights,
     version) and the segment itself."""
@@ -386,6 +416,193 @@ def _own(frame: int, seg: Segment, last: bool) -> bool:
     return frame > seg.own_start and (last or frame <= seg.own_stop)
 
 
+@dataclass
+class _Merged:
+    """What the merge gathers from the segment folders, camera after camera, before OUTDIR is written."""
+
+    errors: list  # the run's errors (dicts of summary.json)
+    failed_cameras: list
+    cameras_json: dict = field(default_factory=dict)  # camera -> its summary.json entry
+    run_meta: dict = field(default_factory=dict)
+    store_meta_rows: dict | None = None
+    camera_rows: list = field(default_factory=list)  # the store's cameras table
+    rows: dict = field(default_factory=dict)  # camera -> [(line, frame, id, identity)]
+    store_out: dict = field(default_factory=lambda: {t: [] for t in _STORE_TABLES})
+    seg_reports: list = field(default_factory=list)
+    boundaries: list = field(default_factory=list)
+    camera_frames: int = 0
+
+
+def _segment_errors(summary: dict | None, cam: str, merged: _Merged) -> None:
+    """A segment's errors into the run's (a bad frame in an overlap is reported by both segments: once)."""
+    seg_errors = (summary or {}).get("errors")
+    for e in seg_errors if isinstance(seg_errors, list) else []:
+        if not isinstance(e, dict):
+            continue
+        entry = {
+            "camera": e.get("camera", cam),
+            "error": e.get("error"),
+            "fatal": bool(e.get("fatal")),
+        }
+        if entry not in merged.errors:
+            merged.errors.append(entry)
+
+
+def _load_segment(out: Path, cam: str, seg: Segment, last: bool, merged: _Merged):
+    """One segment of camera ``cam``: (its stitching part, its CSV rows, its store tables), or three Nones when it
+    did not complete (reported in ``merged.errors``)."""
+    folder = segment_dir(out, seg)
+    done = read_done(out, seg)
+    summary = None
+    try:
+        summary = load_summary(folder)
+    except (OSError, RunFolderError):
+        pass
+    _segment_errors(summary, cam, merged)
+    if done is None:
+        status = (summary or {}).get("status", "not run")
+        merged.errors.append(
+            {
+                "camera": cam,
+                "error": f"{cam}: segment {seg.index} (frames {seg.own_start + 1}-{seg.own_stop}) did "
+                f"not complete (status {status}; {folder}); its frames are missing from the outputs",
+                "fatal": False,
+            }
+        )
+        merged.seg_reports.append({**asdict(seg), "status": status})
+        return None, None, None
+    lines, frames, ids, boxes, names = _read_segment_csv(folder / csv_name(cam))
+    rows = TrackRows.of(frames, ids, np.asarray(boxes, np.float64).reshape(-1, 4))
+    part = Part(rows, seg.start + 1, seg.own_start + 1, None if last else seg.own_stop + 1)
+    rep = done.get("report", {})
+    merged.seg_reports.append(
+        {
+            **asdict(seg),
+            "status": "complete",
+            "camera_frames": rep.get("camera_frames"),
+            "elapsed_s": rep.get("elapsed_s"),
+        }
+    )
+    # frames processed minus the leading overlap (owned by the segment before)
+    merged.camera_frames += max(0, int(rep.get("camera_frames") or 0) - (seg.own_start - seg.start))
+    if summary is not None:
+        if cam in summary.get("cameras", {}) and cam not in merged.cameras_json:
+            merged.cameras_json[cam] = summary["cameras"][cam]
+        if not merged.run_meta:
+            merged.run_meta = {
+                key: v for key, v in summary.get("run", {}).items() if key in _RUN_META
+            }
+    db = sqlite3.connect(sqlite_uri(folder / STORE_FILE, "ro"), uri=True)
+    try:
+        if merged.store_meta_rows is None:
+            merged.store_meta_rows = dict(db.execute("SELECT key, value FROM meta"))
+        for row in db.execute("SELECT * FROM cameras"):
+            if not any(r[0] == row[0] for r in merged.camera_rows):
+                merged.camera_rows.append((row[0], seg.camera_index, *row[2:]))
+        tables = {r[0] for r in db.execute("SELECT name FROM sqlite_master WHERE type='table'")}
+        got = {}
+        for table in _STORE_TABLES:
+            if table in tables:
+                cols = [r[1] for r in db.execute(f"PRAGMA table_info({table})")]
+                got[table] = (cols, db.execute(f"SELECT * FROM {table}").fetchall())
+    finally:
+        db.close()
+    return part, (lines, frames, ids, names), got
+
+
+def _merge_camera(
+    out: Path, cam: str, segs: list[Segment], merged: _Merged, iou_threshold, min_frames
+):
+    """Stitch one camera's segments: its rows (own frames, ids merged) and its store rows into ``merged``."""
+    parts, loaded, stores = [], [], []
+    for k, seg in enumerate(segs):
+        part, rows, got = _load_segment(out, cam, seg, k == len(segs) - 1, merged)
+        parts.append(part)
+        loaded.append(rows)
+        stores.append(got)
+    chain = chain_parts(parts, iou_threshold=iou_threshold, min_frames=min_frames)
+    for b in chain.boundaries:
+        merged.boundaries.append({"camera": cam, **b, "frame": b["frame"]})
+    lines_out = []
+    for k, (seg, got) in enumerate(zip(segs, loaded)):
+        if got is None:
+            continue
+        mapping, last = chain.id_maps[k], k == len(segs) - 1
+        for line, f, i, n in zip(*got):
+            if _own(f, seg, last):
+                lines_out.append((with_track_id(line, f, mapping[i]), f, mapping[i], n))
+        # the store: this segment's rows of its own frames, steps and frames absolute, ids merged (the
+        # jaxface.trackstore sink numbers frames from the job's steps, which start at the segment's start)
+        for table, (cols, rows) in stores[k].items():
+            ci, ti, si, fi = (cols.index(x) for x in ("camera", "track_id", "step", "frame"))
+            # the boxes held back before a track was confirmed (the batch pass adds those of reported tracks)
+            # are kept in the overlap too for a new track (one that continues none of the segment before):
+            # born there and confirmed after the boundary, its early rows are only here. Not after a gap (the
+            # missing segment's frames stay empty) and not for continued tracks (the earlier part has them).
+            warm = table == "tentative" and k > 0 and loaded[k - 1] is not None
+            continued = set(chain.stitches[k].mapping) if chain.stitches[k] is not None else set()
+            new = []
+            for row in rows:
+                row = list(row)
+                step = int(row[si]) + seg.start
+                if step < seg.own_start:
+                    inside = warm and row[ti] not in continued
+                else:
+                    inside = last or step < seg.own_stop
+                if row[ci] != cam or not inside or row[ti] not in mapping:
+                    continue
+                row[si], row[fi], row[ti] = step, step + 1, mapping[row[ti]]
+                new.append(tuple(row))
+            merged.store_out[table].append((cols, new))
+    merged.rows[cam] = lines_out
+
+
+def _write_merged_store(out: Path, merged: _Merged) -> None:
+    db = create_store(out / STORE_FILE, merged.store_meta_rows)
+    try:
+        with db:
+            db.executemany(
+                "INSERT OR REPLACE INTO cameras VALUES (?, ?, ?, ?, ?, ?, ?, ?)", merged.camera_rows
+            )
+            existing = {
+                r[0] for r in db.execute("SELECT name FROM sqlite_master WHERE type='table'")
+            }
+            for table in _STORE_TABLES:
+                if table not in existing:
+                    continue
+                for cols, rows in merged.store_out[table]:
+                    if rows:
+                        db.executemany(
+                            f"INSERT INTO {table} ({', '.join(cols)}) VALUES ({', '.join('?' * len(cols))})",
+                            rows,
+                        )
+    finally:
+        db.close()
+
+
+def _merged_batch_pass(
+    out: Path, pipe_meta: dict, gallery, final_names: bool, report, merged
+) -> None:
+    """The batch pass over the merged run (``final_names``; else the online names stay), with the job's gallery."""
+    g, opened = gallery, None
+    try:
+        if g is None and pipe_meta.get("gallery"):
+            g = opened = Gallery.open(
+                pipe_meta["gallery"], pipe_meta.get("recognizer"), read_only=True
+            )
+        report["batch"] = finalize(
+            out, gallery=g, threshold=pipe_meta.get("threshold"), online=not final_names
+        )
+    except (BatchError, StoreError, OSError, sqlite3.Error, ValueError) as exc:
+        message = f"the batch pass (final names, groups) failed: {exc}"
+        print(f"error: {message}; the outputs keep the online names", file=sys.stderr)
+        merged.errors.append({"camera": "*", "error": message, "fatal": False})
+        report["errors"] = len(merged.errors)
+    finally:
+        if opened is not None:
+            opened.close()
+
+
 def merge_segments(
     pipe_meta: dict,
     segments: list[Segment],
@@ -410,217 +627,52 @@ def merge_segments(
     out = Path(out_dir)
     iou_threshold = IOU_THRESHOLD if iou_threshold is None else iou_threshold
     min_frames = MIN_FRAMES if min_frames is None else min_frames
-    all_errors: list[dict] = [
-        {"camera": name, "error": message, "fatal": True} for name, message in (errors or [])
-    ]
-    failed_cameras = sorted({name for name, _ in (errors or [])})
+    merged = _Merged(
+        errors=[
+            {"camera": name, "error": message, "fatal": True} for name, message in (errors or [])
+        ],
+        failed_cameras=sorted({name for name, _ in (errors or [])}),
+    )
     by_camera: dict[str, list[Segment]] = {}
     for seg in sorted(segments, key=lambda s: (s.camera_index, s.index)):
         by_camera.setdefault(seg.camera, []).append(seg)
-    cameras_json: dict = {}
-    run_meta: dict = {}
-    store_meta_rows: dict | None = None
-    camera_rows: list = []
-    merged_rows: dict[str, list] = {}  # camera -> [(line, frame, id, identity)]
-    store_out: dict[str, list] = {t: [] for t in _STORE_TABLES}  # table -> [(columns, rows)]
-    seg_reports, boundaries = [], []
-    camera_frames = 0
-    summaries = SummaryBuilder()
     for cam, segs in by_camera.items():
-        parts, loaded, stores = [], [], []
-        for k, seg in enumerate(segs):
-            folder = segment_dir(out, seg)
-            done = read_done(out, seg)
-            summary = None
-            try:
-                summary = load_summary(folder)
-            except (OSError, RunFolderError):
-                pass
-            seg_errors = (summary or {}).get("errors")
-            for e in seg_errors if isinstance(seg_errors, list) else []:
-                if not isinstance(e, dict):
-                    continue
-                entry = {
-                    "camera": e.get("camera", cam),
-                    "error": e.get("error"),
-                    "fatal": bool(e.get("fatal")),
-                }
-                # a bad frame in an overlap is reported by both segments: once here
-                if entry not in all_errors:
-                    all_errors.append(entry)
-            if done is None:
-                status = (summary or {}).get("status", "not run")
-                all_errors.append(
-                    {
-                        "camera": cam,
-                        "error": f"{cam}: segment {seg.index} (frames {seg.own_start + 1}-{seg.own_stop}) did "
-                        f"not complete (status {status}; {folder}); its frames are missing from the outputs",
-                        "fatal": False,
-                    }
-                )
-                seg_reports.append({**asdict(seg), "status": status})
-                parts.append(None)
-                loaded.append(None)
-                stores.append(None)
-                continue
-            last = k == len(segs) - 1
-            lines, frames, ids, boxes, names = _read_segment_csv(folder / csv_name(cam))
-            rows = TrackRows.of(frames, ids, np.asarray(boxes, np.float64).reshape(-1, 4))
-            parts.append(
-                Part(rows, seg.start + 1, seg.own_start + 1, None if last else seg.own_stop + 1)
-            )
-            loaded.append((lines, frames, ids, names))
-            rep = done.get("report", {})
-            seg_reports.append(
-                {
-                    **asdict(seg),
-                    "status": "complete",
-                    "camera_frames": rep.get("camera_frames"),
-                    "elapsed_s": rep.get("elapsed_s"),
-                }
-            )
-            # frames processed minus the leading overlap (owned by the segment before)
-            camera_frames += max(
-                0, int(rep.get("camera_frames") or 0) - (seg.own_start - seg.start)
-            )
-            if summary is not None:
-                if cam in summary.get("cameras", {}) and cam not in cameras_json:
-                    cameras_json[cam] = summary["cameras"][cam]
-                if not run_meta:
-                    run_meta = {
-                        key: v for key, v in summary.get("run", {}).items() if key in _RUN_META
-                    }
-            db = sqlite3.connect(sqlite_uri(folder / STORE_FILE, "ro"), uri=True)
-            try:
-                if store_meta_rows is None:
-                    store_meta_rows = dict(db.execute("SELECT key, value FROM meta"))
-                for row in db.execute("SELECT * FROM cameras"):
-                    if not any(r[0] == row[0] for r in camera_rows):
-                        camera_rows.append((row[0], seg.camera_index, *row[2:]))
-                tables = {
-                    r[0] for r in db.execute("SELECT name FROM sqlite_master WHERE type='table'")
-                }
-                got = {}
-                for table in _STORE_TABLES:
-                    if table in tables:
-                        cols = [r[1] for r in db.execute(f"PRAGMA table_info({table})")]
-                        got[table] = (cols, db.execute(f"SELECT * FROM {table}").fetchall())
-                stores.append(got)
-            finally:
-                db.close()
-        chain = chain_parts(parts, iou_threshold=iou_threshold, min_frames=min_frames)
-        for b in chain.boundaries:
-            boundaries.append({"camera": cam, **b, "frame": b["frame"]})
-        lines_out = []
-        for k, (seg, got) in enumerate(zip(segs, loaded)):
-            if got is None:
-                continue
-            mapping, last = chain.id_maps[k], k == len(segs) - 1
-            for line, f, i, n in zip(*got):
-                if _own(f, seg, last):
-                    lines_out.append(
-                        (f"{f},{mapping[i]},{line.split(',', 2)[2]}", f, mapping[i], n)
-                    )
-            # the store: this segment's rows of its own frames, steps and frames absolute, ids merged (the
-            # jaxface.trackstore sink numbers frames from the job's steps, which start at the segment's start)
-            for table, (cols, rows) in stores[k].items():
-                ci, ti, si, fi = (cols.index(x) for x in ("camera", "track_id", "step", "frame"))
-                # the boxes held back before a track was confirmed (the batch pass adds those of reported tracks)
-                # are kept in the overlap too for a new track (one that continues none of the segment before):
-                # born there and confirmed after the boundary, its early rows are only here. Not after a gap (the
-                # missing segment's frames stay empty) and not for continued tracks (the earlier part has them).
-                warm = table == "tentative" and k > 0 and loaded[k - 1] is not None
-                continued = (
-                    set(chain.stitches[k].mapping) if chain.stitches[k] is not None else set()
-                )
-                new = []
-                for row in rows:
-                    row = list(row)
-                    step = int(row[si]) + seg.start
-                    if step < seg.own_start:
-                        inside = warm and row[ti] not in continued
-                    else:
-                        inside = last or step < seg.own_stop
-                    if row[ci] != cam or not inside or row[ti] not in mapping:
-                        continue
-                    row[si], row[fi], row[ti] = step, step + 1, mapping[row[ti]]
-                    new.append(tuple(row))
-                store_out[table].append((cols, new))
-        merged_rows[cam] = lines_out
+        _merge_camera(out, cam, segs, merged, iou_threshold, min_frames)
     # -- write OUTDIR --
-    for cam, rows in merged_rows.items():
-        write_text_atomically(out / f"{cam}.csv", "".join(line for line, *_ in rows))
-        fps = cameras_json.get(cam, {}).get("fps") or 25.0
+    summaries = SummaryBuilder()
+    for cam, rows in merged.rows.items():
+        write_text_atomically(out / csv_name(cam), "".join(line for line, *_ in rows))
+        fps = merged.cameras_json.get(cam, {}).get("fps") or 25.0
         for _line, f, i, n in rows:
             summaries.add(cam, fps, _Row(f, i, n))
     for cam in by_camera:
-        if cam not in cameras_json:
-            failed_cameras.append(cam)
+        if cam not in merged.cameras_json:
+            merged.failed_cameras.append(cam)
     status = "complete"
     report = {
         "status": status,
-        "segments": seg_reports,
-        "boundaries": boundaries,
-        "camera_frames": camera_frames,
-        "elapsed_s": round(sum(float(r.get("elapsed_s") or 0) for r in seg_reports), 3),
-        "errors": len(all_errors),
-        "failed_cameras": sorted(set(failed_cameras)),
+        "segments": merged.seg_reports,
+        "boundaries": merged.boundaries,
+        "camera_frames": merged.camera_frames,
+        "elapsed_s": round(sum(float(r.get("elapsed_s") or 0) for r in merged.seg_reports), 3),
+        "errors": len(merged.errors),
+        "failed_cameras": sorted(set(merged.failed_cameras)),
         "stitching": {"iou_threshold": iou_threshold, "min_frames": min_frames},
         **(extra or {}),
     }
-    if store_meta_rows is not None:
-        db = create_store(out / STORE_FILE, store_meta_rows)
-        try:
-            with db:
-                db.executemany(
-                    "INSERT OR REPLACE INTO cameras VALUES (?, ?, ?, ?, ?, ?, ?, ?)", camera_rows
-                )
-                existing = {
-                    r[0] for r in db.execute("SELECT name FROM sqlite_master WHERE type='table'")
-                }
-                for table in _STORE_TABLES:
-                    if table not in existing:
-                        continue
-                    for cols, rows in store_out[table]:
-                        if rows:
-                            db.executemany(
-                                f"INSERT INTO {table} ({', '.join(cols)}) VALUES ({', '.join('?' * len(cols))})",
-                                rows,
-                            )
-        finally:
-            db.close()
-    fps_by_camera = {c: (cameras_json.get(c, {}).get("fps") or 25.0) for c in merged_rows}
+    if merged.store_meta_rows is not None:
+        _write_merged_store(out, merged)
+    fps_by_camera = {c: (merged.cameras_json.get(c, {}).get("fps") or 25.0) for c in merged.rows}
     payload = {
         "status": status,
-        "cameras": {c: cameras_json[c] for c in by_camera if c in cameras_json},
+        "cameras": {c: merged.cameras_json[c] for c in by_camera if c in merged.cameras_json},
         "identities": summaries.to_json(fps_by_camera),
-        "errors": all_errors,
-        "run": {**run_meta, **report, "merge_s": round(time.perf_counter() - t0, 3)},
+        "errors": merged.errors,
+        "run": {**merged.run_meta, **report, "merge_s": round(time.perf_counter() - t0, 3)},
     }
-    write_text_atomically(
-        out / SUMMARY_FILE,
-        json.dumps(strict_json(payload), indent=2, allow_nan=False, default=str),
-    )
-    if store_meta_rows is not None:
-        g, opened = gallery, None
-        try:
-            if g is None and pipe_meta.get("gallery"):
-                from jaxface.gallery import Gallery
-
-                g = opened = Gallery.open(
-                    pipe_meta["gallery"], pipe_meta.get("recognizer"), read_only=True
-                )
-            report["batch"] = finalize(
-                out, gallery=g, threshold=pipe_meta.get("threshold"), online=not final_names
-            )
-        except (BatchError, StoreError, OSError, sqlite3.Error, ValueError) as exc:
-            message = f"the batch pass (final names, groups) failed: {exc}"
-            print(f"error: {message}; the outputs keep the online names", file=sys.stderr)
-            all_errors.append({"camera": "*", "error": message, "fatal": False})
-            report["errors"] = len(all_errors)
-        finally:
-            if opened is not None:
-                opened.close()
+    write_text_atomically(out / SUMMARY_FILE, summary_text(payload))
+    if merged.store_meta_rows is not None:
+        _merged_batch_pass(out, pipe_meta, gallery, final_names, report, merged)
     report["merge_s"] = round(time.perf_counter() - t0, 3)
     record_outputs(out)  # the merged files: what a later --force may delete
     return report
