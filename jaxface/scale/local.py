@@ -41,7 +41,7 @@ from jaxface.scale.segments import (
     job_alignment,
     merge_segments,
     plan_segments,
-    segment_fingerprint,
+    segment_fingerprints,
     write_interrupted_summary,
 )
 from jaxface.scale.tasks import plan_tasks, run_tasks_in_process
@@ -187,18 +187,13 @@ def run_segmented(
     _prepare_folder(out, names, record, resume, force, inputs=inputs)
     (out / SEGMENTS_DIR).mkdir(exist_ok=True)
     write_text_atomically(out / SEGMENTS_DIR / JOB_FILE, json.dumps(record, indent=1))
-    fingerprints: dict[str, dict] = {}
     t0 = time.perf_counter()
     kept = ran = 0
     if cameras_per_task is not None:
         plan_tasks([], 1, cameras_per_task)  # a bad value is refused before any work
-    seg_fps: dict = {}
+    seg_fps = segment_fingerprints(pipe, plan, fps)
     todo = []
     for seg in plan:
-        fp = fingerprints.get(seg.camera)
-        if fp is None:
-            fp = fingerprints[seg.camera] = segment_fingerprint(pipe, seg, fps)["job"]
-        seg_fps[(seg.camera, seg.index)] = {"job": fp, "segment": asdict(seg)}
         if resume and is_done(out, seg, seg_fps[(seg.camera, seg.index)]):
             kept += 1
         else:

@@ -57,7 +57,7 @@ from jaxface.scale.segments import (
     merge_segments,
     plan_segments,
     run_segment,
-    segment_fingerprint,
+    segment_fingerprints,
     write_interrupted_summary,
 )
 from jaxface.scale.tasks import plan_tasks, run_task
@@ -578,12 +578,7 @@ def run_with_ray(
         shutil.rmtree(out / RAY_STATE_DIR, ignore_errors=True)  # status files of an interrupted run
     (out / SEGMENTS_DIR).mkdir(exist_ok=True)
     write_text_atomically(out / SEGMENTS_DIR / JOB_FILE, json.dumps(record, indent=1))
-    per_camera: dict = {}
-    fingerprints = {}
-    for s in segments:
-        if s.camera not in per_camera:
-            per_camera[s.camera] = segment_fingerprint(pipe, s, fps)["job"]
-        fingerprints[(s.camera, s.index)] = {"job": per_camera[s.camera], "segment": asdict(s)}
+    fingerprints = segment_fingerprints(pipe, segments, fps)
     done = [s for s in segments if resume and is_done(out, s, fingerprints[(s.camera, s.index)])]
     todo = [s for s in segments if s not in done]
     tasks = plan_tasks(todo, workers, cameras_per_task, plan=segments)
@@ -615,58 +610,53 @@ def run_with_ray(
         "failed": [],
     }
     status = "complete"
-    ray = None
-    started_here = False
     try:
         if todo:
-            from jaxface.compile_cache import active_cache_dir, configured_cache_dir
-
-            cache_dir = active_cache_dir() or configured_cache_dir()
-            gpus = None if gpus_per_worker > 0 else 0
-            t0 = time.perf_counter()
-            ray, started_here = start_ray(
-                address, available_cpus(), gpus, object_store_mb, ray_temp_dir
-            )
-            engine["ray_start_s"] = round(time.perf_counter() - t0, 3)
-            engine["cluster"] = _check_cluster(
-                ray, workers, cpus_per_worker, gpus_per_worker, address
-            )
-            status = _run_on_actors(
-                ray,
+            status = _run_tasks_on_ray(
                 pipeline_kwargs,
                 out,
                 tasks,
                 fingerprints,
                 fps,
-                workers=min(workers, len(tasks)),
+                engine,
+                bar,
+                workers=workers,
                 cpus_per_worker=cpus_per_worker,
                 gpus_per_worker=gpus_per_worker,
+                address=address,
                 retries=retries,
-                cache_dir=cache_dir,
-                engine=engine,
-                bar=bar,
-                pin=worker_cpu_sets(min(workers, len(tasks)), cpus_per_worker)
-                if address is None
-                else None,
+                object_store_mb=object_store_mb,
+                ray_temp_dir=ray_temp_dir,
+                keep_ray=keep_ray,
             )
     finally:
         bar.close()
-        if ray is not None and started_here and not keep_ray:
-            ray.shutdown()
     if status == "interrupted":
-        finished = len(engine["segments"]) + len(done)
-        run = {
-            "segments_planned": len(segments),
-            "segments_done": finished,
-            "engine": _summarise(engine),
-        }
-        write_interrupted_summary(out, run)
-        print(
-            f"interrupted: {finished} of {len(segments)} segment(s) are done in {out / SEGMENTS_DIR}; "
-            "nothing was merged yet",
-            file=sys.stderr,
-        )
-        return interrupted_report(engine=_summarise(engine))
+        return _interrupted(out, segments, done, engine)
+    return _merge(pipe, segments, out, online, open_errors, engine, t_start)
+
+
+def _interrupted(out: Path, segments, done, engine: dict) -> dict:
+    """Stopped before the merge: the summary and report of an interrupted run (finished segments are kept)."""
+    finished = len(engine["segments"]) + len(done)
+    run = {
+        "segments_planned": len(segments),
+        "segments_done": finished,
+        "engine": _summarise(engine),
+    }
+    write_interrupted_summary(out, run)
+    print(
+        f"interrupted: {finished} of {len(segments)} segment(s) are done in {out / SEGMENTS_DIR}; "
+        "nothing was merged yet",
+        file=sys.stderr,
+    )
+    return interrupted_report(engine=_summarise(engine))
+
+
+def _merge(
+    pipe, segments, out: Path, online: bool, open_errors, engine: dict, t_start: float
+) -> dict:
+    """Merge the segments into OUTDIR (as the in-process driver does) and report the engine's numbers."""
     t0 = time.perf_counter()
     report = merge_segments(
         pipeline_metadata(pipe),
@@ -689,6 +679,61 @@ def run_with_ray(
         report["errors"] = report.get("errors", 0) + len(engine["failed"])
     shutil.rmtree(out / RAY_STATE_DIR, ignore_errors=True)
     return report
+
+
+def _run_tasks_on_ray(
+    pipeline_kwargs,
+    out,
+    tasks,
+    fingerprints,
+    fps,
+    engine: dict,
+    bar,
+    *,
+    workers,
+    cpus_per_worker,
+    gpus_per_worker,
+    address,
+    retries,
+    object_store_mb,
+    ray_temp_dir,
+    keep_ray,
+) -> str:
+    """Start (or join) Ray, check the cluster and run ``tasks`` on actors; returns complete / interrupted. A Ray
+    this call started is shut down again unless ``keep_ray``."""
+    from jaxface.compile_cache import active_cache_dir, configured_cache_dir
+
+    cache_dir = active_cache_dir() or configured_cache_dir()
+    gpus = None if gpus_per_worker > 0 else 0
+    ray, started_here = None, False
+    try:
+        t0 = time.perf_counter()
+        ray, started_here = start_ray(
+            address, available_cpus(), gpus, object_store_mb, ray_temp_dir
+        )
+        engine["ray_start_s"] = round(time.perf_counter() - t0, 3)
+        engine["cluster"] = _check_cluster(ray, workers, cpus_per_worker, gpus_per_worker, address)
+        return _run_on_actors(
+            ray,
+            pipeline_kwargs,
+            out,
+            tasks,
+            fingerprints,
+            fps,
+            workers=min(workers, len(tasks)),
+            cpus_per_worker=cpus_per_worker,
+            gpus_per_worker=gpus_per_worker,
+            retries=retries,
+            cache_dir=cache_dir,
+            engine=engine,
+            bar=bar,
+            pin=worker_cpu_sets(min(workers, len(tasks)), cpus_per_worker)
+            if address is None
+            else None,
+        )
+    finally:
+        if ray is not None and started_here and not keep_ray:
+            ray.shutdown()
 
 
 def _summarise(engine: dict) -> dict:

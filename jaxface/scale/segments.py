@@ -253,6 +253,18 @@ def write_interrupted_summary(out_dir, run: dict) -> None:
     write_text_atomically(Path(out_dir) / SUMMARY_FILE, summary_text(payload))
 
 
+def segment_fingerprints(pipe, segments, fps=None) -> dict:
+    """Per segment ``(camera, index)``: what its DONE record must hold (its camera's job fingerprint, computed once
+    per camera, and the segment)."""
+    per_camera: dict = {}
+    out = {}
+    for s in segments:
+        if s.camera not in per_camera:
+            per_camera[s.camera] = segment_fingerprint(pipe, s, fps)["job"]
+        out[(s.camera, s.index)] = {"job": per_camera[s.camera], "segment": asdict(s)}
+    return out
+
+
 def interrupted_report(**extra) -> dict:
     """What a segmented driver (in process or on Ray) returns when it stopped before the merge: nothing was merged,
     finished segments are kept for ``--resume``."""
