@@ -37,7 +37,6 @@ from pathlib import Path
 
 import numpy as np
 
-from jaxface._fs import file_sha256
 from jaxface.gallery import (
     GROUP_PREFIX,
     UNKNOWN,
@@ -60,6 +59,7 @@ from jaxface.rundir import (
     SummaryBuilder,
     TrackRow,
     csv_fields,
+    file_digest,
     format_row,
     load_summary,
     member,
@@ -877,7 +877,7 @@ def _keep_online(out_dir: Path, csvs: list[str]) -> None:
 
 def _sha256(path: Path) -> str | None:
     try:
-        return file_sha256(path, follow_links=False)
+        return file_digest(path)
     except OSError:
         return None
 

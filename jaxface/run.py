@@ -24,18 +24,19 @@ def run_with_store(pipe, inputs, sink: DirectorySink, *, online: bool = False, *
     report = run_job(pipe, inputs, store, **job)
     if store.batch_ready:
         try:
-            report["batch"] = finalize(
+            report["batch"] = finalize(  # records the final files in the manifest
                 Path(sink.out_dir),
                 gallery=pipe.gallery,
                 threshold=pipe.threshold,
                 online=online,
                 keep_online=True,
             )
+            return report
         except (BatchError, StoreError, OSError, sqlite3.Error) as exc:
             store.batch_failed(
                 report, f"the batch pass (final names, groups) failed: {exc}", report["status"]
             )
-            record_outputs(sink.out_dir)
+    record_outputs(sink.out_dir)  # the files as the job left them: what a later --force may delete
     return report
 
 
@@ -67,5 +68,7 @@ def run_to_directory(
     sink = DirectorySink(out_dir, video=video, checkpoint_every=checkpoint_every, force=force)
     job = dict(names=names, fps=fps, progress=progress, resume=resume, max_frames=max_frames)
     if not store:
-        return run_job(pipe, inputs, sink, **job)
+        report = run_job(pipe, inputs, sink, **job)
+        record_outputs(sink.out_dir)  # what a later --force may delete
+        return report
     return run_with_store(pipe, inputs, sink, online=online, **job)

@@ -4,8 +4,8 @@ Every file and folder name a run writes, the row type and the format and parse o
 serialisation and the errors about the folder live here; the job, the batch pass, the segment merge and the Ray
 driver import them instead of spelling them out (docs/architecture.md, docs/outputs.md).
 
-What a job may never write over or delete: a job's inputs can sit inside its output folder (``jaxface track d/cam.mp4 --out d``). Whatever the options
-(``--force``, ``--resume``, ``--video``), nothing the job writes or deletes may be one of its inputs: a video file,
+What a job may never write over or delete: its inputs can sit inside its output folder (``jaxface track d/cam.mp4
+--out d``), and whatever the options (``--force``, ``--resume``, ``--video``), nothing the job writes or deletes may be one of its inputs: a video file,
 a folder of frames or anything inside one. :class:`InputGuard` knows the inputs of one job and answers, for a path
 the job is about to write or delete, whether it is one of them (the same file by device and inode, so hard links and
 symbolic links to an input count too, or a path inside an input folder).
@@ -48,6 +48,25 @@ RAY_STATE_DIR = (
     ".jaxface_ray"  # workers/<pid>.json: what each Ray worker is doing (removed at the end)
 )
 CSV_SUFFIX = ".csv"
+# every name a job (its batch pass, its segments, Ray) writes at the top of OUTDIR besides each camera's files
+JOB_FILES = (
+    SUMMARY_FILE,
+    f"{SUMMARY_FILE}.partial",
+    f".{SUMMARY_FILE}.tmp",
+    RESERVE_FILE,
+    WRITE_TEST_FILE,
+    STORE_FILE,
+    f"{STORE_FILE}-journal",
+    REPORT_FILE,
+)
+JOB_FOLDERS = (
+    CHECKPOINT_DIR,
+    PENDING_DIR,
+    ONLINE_DIR,
+    f"{ONLINE_DIR}.final",
+    SEGMENTS_DIR,
+    RAY_STATE_DIR,
+)
 # what the runs of this folder wrote: {"format": 1, "files": {relative name: sha256 | null}}; null while the run that
 # wrote it has not finished (or for a folder); --force deletes only what is listed with the content recorded
 MANIFEST_FILE = ".jaxface_manifest.json"
@@ -58,6 +77,40 @@ FOLDER = "folder"  # a folder's entry once its files are recorded (None: a run i
 def csv_name(camera: str) -> str:
     """A camera's CSV in the run folder."""
     return f"{camera}{CSV_SUFFIX}"
+
+
+def job_names(cameras, video: bool = False) -> list[str]:
+    """Every name a job of ``cameras`` writes in OUTDIR (files, and the folders it writes into): what it claims in
+    the manifest and what ``--force`` must be able to clear."""
+    names = [*JOB_FILES, *JOB_FOLDERS]
+    for camera in cameras:
+        names.append(csv_name(camera))
+        if video:
+            names.append(f"{camera}.mp4")
+    return names
+
+
+def make_output_folder(out_dir: str | Path) -> None:
+    """Create OUTDIR if needed and check that a file can be written there; OutputError naming the folder else."""
+    out_dir = Path(out_dir)
+    if out_dir.exists() and not out_dir.is_dir():
+        raise OutputError(f"output folder {out_dir} exists and is a file")
+    try:
+        out_dir.mkdir(parents=True, exist_ok=True)
+        probe = out_dir / WRITE_TEST_FILE
+        probe.write_text("ok")
+        probe.unlink()
+    except OSError as exc:
+        raise OutputError(
+            f"cannot write to output folder {out_dir}: {exc.strerror or exc}"
+        ) from exc
+
+
+def job_paths(out_dir: str | Path, names) -> list[Path]:
+    """The paths of ``names`` (:func:`job_names`) in ``out_dir`` and a path inside each job folder: what
+    :meth:`InputGuard.problem` checks, so that an input inside one of the job's folders is refused too."""
+    out_dir = Path(out_dir)
+    return [out_dir / n for n in names] + [out_dir / d / "x" for d in JOB_FOLDERS]
 
 
 # ---- errors ----------------------------------------------------------------------------------------------------
@@ -92,24 +145,11 @@ def member(out_dir: str | Path, name, what: str = "file") -> Path:
     POSIX path of plain components (no absolute path, ``..``, ``.``, empty part, backslash or NUL), and no component
     that exists may be a symbolic link: nothing is followed out of the folder. RunFolderError otherwise."""
     folder = Path(out_dir)
-    if not isinstance(name, str):
-        raise RunFolderError(
-            f"{folder}: the {what} should be named by a string, got {type(name).__name__} {_short(name)}"
-        )
-    parts = name.split("/")
-    if (
-        not name
-        or "\x00" in name
-        or "\\" in name
-        or PurePosixPath(name).is_absolute()
-        or any(p in ("", ".", "..") for p in parts)
-    ):
-        raise RunFolderError(
-            f"{folder}: the {what} {name!r} is not a plain name inside the run folder (absolute paths, '..', "
-            "empty parts and backslashes are refused)"
-        )
+    problem = _name_problem(name, what)
+    if problem is not None:
+        raise RunFolderError(f"{folder}: {problem}")
     path = folder
-    for part in parts:
+    for part in name.split("/"):
         path = path / part
         if path.is_symlink():
             raise RunFolderError(
@@ -117,6 +157,24 @@ def member(out_dir: str | Path, name, what: str = "file") -> Path:
                 "(remove it, or run into a new folder)"
             )
     return path
+
+
+def _name_problem(name, what: str) -> str | None:
+    """Why ``name`` is not a plain relative POSIX name (the syntax :func:`member` accepts), or None."""
+    if not isinstance(name, str):
+        return f"the {what} should be named by a string, got {type(name).__name__} {_short(name)}"
+    if (
+        not name
+        or "\x00" in name
+        or "\\" in name
+        or PurePosixPath(name).is_absolute()
+        or any(p in ("", ".", "..") for p in name.split("/"))
+    ):
+        return (
+            f"the {what} {name!r} is not a plain name inside the run folder (absolute paths, '..', "
+            "empty parts and backslashes are refused)"
+        )
+    return None
 
 
 def _short(value, limit: int = 60) -> str:
@@ -447,22 +505,16 @@ def read_manifest(out_dir: str | Path) -> dict[str, str | None]:
         data = read_json(member(out_dir, MANIFEST_FILE, "manifest"), MAX_SUMMARY_BYTES, "manifest")
     except (OSError, RunFolderError):
         return {}
-    files = data.get("files") if isinstance(data, dict) else None
-    if data.get("format") != MANIFEST_FORMAT or not isinstance(files, dict):
+    if not isinstance(data, dict) or data.get("format") != MANIFEST_FORMAT:
+        return {}
+    files = data.get("files")
+    if not isinstance(files, dict):
         return {}
     return {
         n: d
         for n, d in files.items()
-        if isinstance(n, str) and (d is None or isinstance(d, str)) and _plain(n)
+        if (d is None or isinstance(d, str)) and _name_problem(n, "file") is None
     }
-
-
-def _plain(name: str) -> bool:
-    try:
-        member(".", name)
-    except RunFolderError:
-        return False
-    return True
 
 
 def _write_manifest(out_dir: Path, files: dict) -> None:
@@ -497,7 +549,7 @@ def record_outputs(out_dir: str | Path) -> None:
             continue
         recorded.setdefault(n, None)
         if path.is_file():
-            recorded[n] = _file_sha256(path)
+            recorded[n] = file_digest(path)
         elif path.is_dir():
             recorded[n] = FOLDER  # recorded: from now on only its listed files are the run's
             for root, dirs, names in os.walk(path):
@@ -505,12 +557,21 @@ def record_outputs(out_dir: str | Path) -> None:
                 for f in names:
                     full = Path(root) / f
                     if not full.is_symlink() and full.is_file():
-                        recorded[str(full.relative_to(out_dir).as_posix())] = _file_sha256(full)
+                        recorded[full.relative_to(out_dir).as_posix()] = file_digest(full)
     _write_manifest(out_dir, recorded)
 
 
-def _file_sha256(path: Path) -> str:
+def file_digest(path: str | Path) -> str:
+    """The sha256 of a run-folder file (manifests, DONE records), never read through a link."""
     return file_sha256(path, follow_links=False)
+
+
+def _tree_names(out_dir: Path, folder: Path):
+    """The names (relative to ``out_dir``) of the files inside ``folder`` and of the links to folders there (which
+    are removed themselves, never followed)."""
+    for root, dirs, names in os.walk(folder):
+        for f in [*names, *(d for d in dirs if os.path.islink(os.path.join(root, d)))]:
+            yield (Path(root) / f).relative_to(out_dir).as_posix()
 
 
 def clear_for_force(out_dir: str | Path, guard: "InputGuard", planned) -> list[str]:
@@ -533,7 +594,7 @@ def clear_for_force(out_dir: str | Path, guard: "InputGuard", planned) -> list[s
             continue
         if guard.protects(path) or not (path.is_file() or path.is_symlink()):
             continue
-        if path.is_symlink() or digest is None or digest == FOLDER or _file_sha256(path) == digest:
+        if path.is_symlink() or digest is None or digest == FOLDER or file_digest(path) == digest:
             victims.append(n)
         else:
             changed.append(n)
@@ -543,17 +604,16 @@ def clear_for_force(out_dir: str | Path, guard: "InputGuard", planned) -> list[s
         for n, d in files.items()
         if d is None and (out_dir / n).is_dir() and not (out_dir / n).is_symlink()
     ]
+    gone = set(victims)
     for n in open_folders:
         try:
             member(out_dir, n)
         except RunFolderError:
             continue
-        for root, dirs, names in os.walk(out_dir / n):
-            for f in [*names, *(d for d in dirs if os.path.islink(os.path.join(root, d)))]:
-                rel = (Path(root) / f).relative_to(out_dir).as_posix()
-                if rel not in victims and not guard.protects(out_dir / rel):
-                    victims.append(rel)
-    gone = set(victims)
+        for rel in _tree_names(out_dir, out_dir / n):
+            if rel not in gone and not guard.protects(out_dir / rel):
+                victims.append(rel)
+                gone.add(rel)
     blocking = []
     for n in planned:
         path = out_dir / n
@@ -561,11 +621,7 @@ def clear_for_force(out_dir: str | Path, guard: "InputGuard", planned) -> list[s
             if n not in gone:
                 blocking.append(n)
         elif path.is_dir():
-            for root, dirs, names in os.walk(path):
-                for f in [*names, *(d for d in dirs if os.path.islink(os.path.join(root, d)))]:
-                    rel = (Path(root) / f).relative_to(out_dir).as_posix()
-                    if rel not in gone:
-                        blocking.append(rel)
+            blocking += [rel for rel in _tree_names(out_dir, path) if rel not in gone]
     if blocking:
         why = [
             f"{b} (changed since jaxface wrote it)" if b in changed else b for b in sorted(blocking)

@@ -62,11 +62,7 @@ from jaxface.rundir import (
     CHECKPOINT_FILE,
     MANIFEST_FILE,
     MAX_CHECKPOINT_BYTES,
-    ONLINE_DIR,
-    PENDING_DIR,
-    REPORT_FILE,
     RESERVE_FILE,
-    SEGMENTS_DIR,
     STORE_FILE,
     SUMMARY_FILE,
     WRITE_TEST_FILE,
@@ -79,13 +75,14 @@ from jaxface.rundir import (
     TrackRow,
     claim_outputs,
     clear_for_force,
-    csv_name,
     format_row,
+    job_names,
+    job_paths,
     json_default,
+    make_output_folder,
     member,
     open_nofollow,
     read_limited,
-    record_outputs,
     summary_text,
 )
 from jaxface.video import (
@@ -121,9 +118,6 @@ _FIXED_OUTPUTS = (
     STORE_FILE,  # the track store (jaxface.trackstore) and its SQLite journal
     f"{STORE_FILE}-journal",
 )
-
-# the folders a job (its batch pass, segments, Ray) writes inside OUTDIR besides the checkpoint's
-_JOB_DIRS = (PENDING_DIR, ONLINE_DIR, f"{ONLINE_DIR}.final", SEGMENTS_DIR)
 
 
 class Sink(Protocol):
@@ -268,17 +262,7 @@ class DirectorySink:
         self._writers = []
         self._resumed_step = None
         self._guard = InputGuard()
-        if self.out_dir.exists() and not self.out_dir.is_dir():
-            raise OutputError(f"output folder {self.out_dir} exists and is a file")
-        try:
-            self.out_dir.mkdir(parents=True, exist_ok=True)
-            probe = self.out_dir / WRITE_TEST_FILE
-            probe.write_text("ok")
-            probe.unlink()
-        except OSError as exc:
-            raise OutputError(
-                f"cannot write to output folder {self.out_dir}: {exc.strerror or exc}"
-            ) from exc
+        make_output_folder(self.out_dir)
 
     # -- checkpoint files --
     @property
@@ -463,17 +447,11 @@ class DirectorySink:
 
     def _planned_names(self, infos) -> list[str]:
         """Every name this job (and its batch pass) writes in the folder: files, and the folders it writes into."""
-        names = [*_FIXED_OUTPUTS, REPORT_FILE, CHECKPOINT_DIR, *_JOB_DIRS]
-        for i in infos:
-            names.append(csv_name(i.name))
-            if self.video:
-                names.append(f"{i.name}.mp4")
-        return names
+        return job_names([i.name for i in infos], self.video)
 
     def _planned_outputs(self, infos) -> list[Path]:
         """Every path this job may write or replace in the folder (one stands for each folder it writes in)."""
-        paths = [self.out_dir / n for n in self._planned_names(infos)]
-        return paths + [self.ckpt_path] + [self.out_dir / d / "x" for d in _JOB_DIRS]
+        return job_paths(self.out_dir, self._planned_names(infos)) + [self.ckpt_path]
 
     def _make_reserve(self) -> None:
         path = self.out_dir / RESERVE_FILE
@@ -615,7 +593,6 @@ class DirectorySink:
             except OSError:
                 pass
         self._write_summary(status, report)
-        record_outputs(self.out_dir)  # the files as they are now: what a later --force may delete
 
 
 def _checkpoint_problem(data: bytes) -> str | None:

@@ -451,7 +451,7 @@ class StoreSink:
         try:
             self.db.commit()
         except sqlite3.Error as exc:
-            self._batch_failed(report, f"writing {self.path} failed: {exc}", status)
+            self.batch_failed(report, f"writing {self.path} failed: {exc}", status)
             return
         self.db.close()
         self.db = None
@@ -459,9 +459,6 @@ class StoreSink:
 
     def batch_failed(self, report, message, status):
         """Say in the summary (and on stderr) that the batch pass failed: the outputs keep the online names."""
-        self._batch_failed(report, message, status)
-
-    def _batch_failed(self, report, message, status):
         print(f"error: {message}; the outputs keep the online names", file=sys.stderr)
         self.inner.errors.append({"camera": "*", "error": message, "fatal": False})
         report["errors"] = report.get("errors", 0) + 1

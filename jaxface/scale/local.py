@@ -10,18 +10,9 @@ from pathlib import Path
 
 from jaxface._fs import write_text_atomically
 from jaxface.rundir import (
-    CHECKPOINT_DIR,
     JOB_FILE,
     MANIFEST_FILE,
-    ONLINE_DIR,
-    PENDING_DIR,
-    RAY_STATE_DIR,
-    REPORT_FILE,
-    RESERVE_FILE,
     SEGMENTS_DIR,
-    STORE_FILE,
-    SUMMARY_FILE,
-    WRITE_TEST_FILE,
     InputGuard,
     JobError,
     OutputError,
@@ -29,7 +20,9 @@ from jaxface.rundir import (
     RunFolderError,
     claim_outputs,
     clear_for_force,
-    csv_name,
+    job_names,
+    job_paths,
+    make_output_folder,
     read_json,
 )
 from jaxface.runner import _check_job_arguments, _differences, job_fingerprint, pipeline_metadata
@@ -46,24 +39,6 @@ from jaxface.scale.segments import (
 )
 from jaxface.scale.tasks import plan_tasks, run_tasks_in_process
 from jaxface.video import camera_names
-
-# what a jaxface job writes into OUTDIR besides the per-camera files (for --force)
-# what a jaxface job writes into OUTDIR besides the per-camera files (for --force)
-_TOP_OUTPUTS = (
-    SUMMARY_FILE,
-    STORE_FILE,
-    f"{STORE_FILE}-journal",
-    REPORT_FILE,
-    RESERVE_FILE,
-    WRITE_TEST_FILE,
-)
-_TOP_DIRS = (
-    SEGMENTS_DIR,
-    CHECKPOINT_DIR,
-    PENDING_DIR,
-    ONLINE_DIR,
-    f"{ONLINE_DIR}.final",
-)
 
 
 def job_record(pipe, inputs, names, fps, segment_frames, overlap) -> dict:
@@ -87,23 +62,14 @@ def _prepare_folder(
     segmented run of this same job). Nothing that is one of ``inputs`` (or inside an input folder) is written over
     or deleted: such a job is refused before anything changes."""
     guard = InputGuard(inputs)
-    planned = [out / n for n in _TOP_OUTPUTS] + [out / d / "x" for d in _TOP_DIRS]
-    problem = guard.problem(planned + [out / f"{n}.csv" for n in names])
+    # what this job (its segments, merge and batch pass) writes in OUTDIR
+    planned_names = job_names(names)
+    problem = guard.problem(job_paths(out, planned_names))
     if problem is not None:
         raise OutputError(problem)
-    if out.exists() and not out.is_dir():
-        raise OutputError(f"output folder {out} exists and is a file")
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-        probe = out / ".jaxface_write_test"
-        probe.write_text("ok")
-        probe.unlink()
-    except OSError as exc:
-        raise OutputError(f"cannot write to output folder {out}: {exc.strerror or exc}") from exc
+    make_output_folder(out)
     entries = sorted(p.name for p in out.iterdir() if p.name != MANIFEST_FILE)
     job_file = out / SEGMENTS_DIR / JOB_FILE
-    # what this job (its segments, merge and batch pass) writes in OUTDIR
-    planned_names = [*_TOP_OUTPUTS, *_TOP_DIRS, RAY_STATE_DIR] + [csv_name(n) for n in names]
     if resume:
         if not entries:
             claim_outputs(out, planned_names)

@@ -34,7 +34,7 @@ from pathlib import Path
 
 import numpy as np
 
-from jaxface._fs import file_sha256, write_text_atomically
+from jaxface._fs import write_text_atomically
 from jaxface._sqlite import sqlite_uri
 from jaxface.batch import BatchError, finalize
 from jaxface.gallery import Gallery
@@ -51,6 +51,7 @@ from jaxface.rundir import (
     RunFolderError,
     csv_fields,
     csv_name,
+    file_digest,
     load_summary,
     member,
     read_json,
@@ -289,10 +290,6 @@ def segment_fingerprint(pipe, seg: Segment, fps=None) -> dict:
     }
 
 
-def _sha256(path: Path) -> str:
-    return file_sha256(path, follow_links=False)
-
-
 def _segment_files(seg: Segment) -> list[str]:
     return [csv_name(seg.camera), SUMMARY_FILE, STORE_FILE]
 
@@ -313,7 +310,7 @@ def read_done(out_dir, seg: Segment) -> dict | None:
         return None
     for name, digest in files.items():
         try:
-            if _sha256(folder / name) != digest:
+            if file_digest(folder / name) != digest:
                 return None
         except OSError:
             return None
@@ -388,7 +385,7 @@ def run_segment(
             "format": DONE_FORMAT,
             "segment": asdict(seg),
             "fingerprint": json.loads(json.dumps(fingerprint)),
-            "files": {n: _sha256(folder / n) for n in _segment_files(seg)},
+            "files": {n: file_digest(folder / n) for n in _segment_files(seg)},
             "report": strict_json(report),
         }
         write_text_atomically(folder / DONE_FILE, json.dumps(done, indent=1, allow_nan=False))
@@ -594,8 +591,9 @@ def _write_merged_store(out: Path, merged: _Merged) -> None:
 
 def _merged_batch_pass(
     out: Path, pipe_meta: dict, gallery, final_names: bool, report, merged
-) -> None:
-    """The batch pass over the merged run (``final_names``; else the online names stay), with the job's gallery."""
+) -> bool:
+    """The batch pass over the merged run (``final_names``; else the online names stay), with the job's gallery.
+    Returns whether it ran (it then recorded the final files in the manifest)."""
     g, opened = gallery, None
     try:
         if g is None and pipe_meta.get("gallery"):
@@ -605,11 +603,13 @@ def _merged_batch_pass(
         report["batch"] = finalize(
             out, gallery=g, threshold=pipe_meta.get("threshold"), online=not final_names
         )
+        return True
     except (BatchError, StoreError, OSError, sqlite3.Error, ValueError) as exc:
         message = f"the batch pass (final names, groups) failed: {exc}"
         print(f"error: {message}; the outputs keep the online names", file=sys.stderr)
         merged.errors.append({"camera": "*", "error": message, "fatal": False})
         report["errors"] = len(merged.errors)
+        return False
     finally:
         if opened is not None:
             opened.close()
@@ -683,8 +683,10 @@ def merge_segments(
         "run": {**merged.run_meta, **report, "merge_s": round(time.perf_counter() - t0, 3)},
     }
     write_text_atomically(out / SUMMARY_FILE, summary_text(payload))
-    if merged.store_meta_rows is not None:
-        _merged_batch_pass(out, pipe_meta, gallery, final_names, report, merged)
+    recorded = merged.store_meta_rows is not None and _merged_batch_pass(
+        out, pipe_meta, gallery, final_names, report, merged
+    )
     report["merge_s"] = round(time.perf_counter() - t0, 3)
-    record_outputs(out)  # the merged files: what a later --force may delete
+    if not recorded:
+        record_outputs(out)  # the merged files: what a later --force may delete
     return report

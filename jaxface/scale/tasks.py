@@ -29,7 +29,7 @@ from dataclasses import asdict, dataclass, replace
 import numpy as np
 
 from jaxface._fs import write_text_atomically
-from jaxface.rundir import strict_json
+from jaxface.rundir import file_digest, strict_json
 from jaxface.runner import DirectorySink, _slice_state, camera_scales, run_job
 from jaxface.scale.segments import (
     DONE_FILE,
@@ -37,7 +37,6 @@ from jaxface.scale.segments import (
     RangeSource,
     Segment,
     _segment_files,
-    _sha256,
     run_segment,
     segment_dir,
     segment_fingerprint,
@@ -380,7 +379,7 @@ def run_task(
                 "format": DONE_FORMAT,
                 "segment": asdict(seg),
                 "fingerprint": json.loads(json.dumps(fingerprints[k])),
-                "files": {n: _sha256(folder / n) for n in _segment_files(seg)},
+                "files": {n: file_digest(folder / n) for n in _segment_files(seg)},
                 "report": strict_json(rep),
             }
             write_text_atomically(folder / DONE_FILE, json.dumps(done, indent=1, allow_nan=False))
