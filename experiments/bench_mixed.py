@@ -59,7 +59,8 @@ def cameras(steps: int) -> dict:
 
 
 def run(pipe, cams: dict, names: list[str], max_frames=None):
-    from jaxface.runner import MemorySink, run_job
+    from jaxface.job.loop import run_job
+    from jaxface.job.sinks import MemorySink
 
     sink = MemorySink()
     t0 = time.perf_counter()
@@ -80,7 +81,7 @@ class one_canvas:
     """Context: run_job puts every camera on one canvas of the largest bucket (the behaviour before groups)."""
 
     def __enter__(self):
-        from jaxface import runner
+        from jaxface.job import cameras as runner
 
         self.original = runner.camera_groups
 
@@ -92,7 +93,7 @@ class one_canvas:
         runner.camera_groups = single
 
     def __exit__(self, *exc):
-        from jaxface import runner
+        from jaxface.job import cameras as runner
 
         runner.camera_groups = self.original
 
@@ -160,7 +161,8 @@ def bench_native(weights, repeats: int) -> dict:
     """Native footage (the whole 640x360 hamilton clip): the default (automatic scale, which picks 1 there) against
     a fixed ``scale=1``, in rotation after a compiling pass; the difference is the probe."""
     from experiments._bench_common import hamilton_frames
-    from jaxface.pipeline import FacePipeline, PipelineConfig
+    from jaxface.job.config import PipelineConfig
+    from jaxface.pipeline import FacePipeline
 
     cams = {"hamilton": np.stack(hamilton_frames())}
     pipes = {
@@ -186,7 +188,7 @@ def bench_native(weights, repeats: int) -> dict:
 
 
 def pipe_processing(pipe, cams, names) -> dict:
-    from jaxface.runner import camera_scales, processed_hw
+    from jaxface.job.cameras import camera_scales, processed_hw
     from jaxface.video import open_source
 
     sources = [open_source(cams[n], n) for n in names]
@@ -204,7 +206,7 @@ def bench_identity(weights, conditions=None) -> dict:
     from experiments.identity_eval import protocol, scoring
     from experiments.identity_eval.__main__ import PROTOCOL_THRESHOLD, open_gallery
     from experiments.identity_eval.data import load_clips
-    from jaxface.pipeline import PipelineConfig
+    from jaxface.job.config import PipelineConfig
 
     models = protocol.Models(weights)
     clips = load_clips()
@@ -241,7 +243,8 @@ def track(pipe, cameras, back):
     """experiments.identity_eval.protocol.run_tracking's predictions (boxes in label pixels), for any scale setting
     (its warm-up needs a numeric scale): the job on the cameras as arrays, as FacePipeline.process runs it."""
     from experiments.identity_eval.scoring import Prediction
-    from jaxface.runner import MemorySink, run_job
+    from jaxface.job.loop import run_job
+    from jaxface.job.sinks import MemorySink
 
     back = back or [np.ones(4, np.float32)] * len(cameras)
     sink = MemorySink()

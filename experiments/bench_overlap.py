@@ -38,7 +38,8 @@ def main(argv=None) -> int:
     import jax.numpy as jnp
     import numpy as np
 
-    from jaxface.pipeline import FacePipeline, _embed_gathered
+    from jaxface.job.steps import _embed_gathered
+    from jaxface.pipeline import FacePipeline
 
     pipe = FacePipeline(None, args.weights)
     pipe.shard_cameras = False

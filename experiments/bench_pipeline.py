@@ -60,8 +60,10 @@ class _LoopingCameras:
 
 
 def worker(cameras: int, steps: int, repeats: int, weights, memory_steps: int) -> dict:
-    from jaxface.pipeline import FacePipeline, PipelineConfig
-    from jaxface.runner import MemorySink, run_job
+    from jaxface.job.config import PipelineConfig
+    from jaxface.job.loop import run_job
+    from jaxface.job.sinks import MemorySink
+    from jaxface.pipeline import FacePipeline
 
     frames = hamilton_frames()
     tmp = tempfile.mkdtemp()

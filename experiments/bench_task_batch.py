@@ -39,8 +39,9 @@ def main(argv=None) -> int:
     import numpy as np
 
     from jaxface.compile_cache import enable_compilation_cache
+    from jaxface.job.loop import run_job
+    from jaxface.job.sinks import MemorySink
     from jaxface.pipeline import FacePipeline
-    from jaxface.runner import MemorySink, run_job
 
     cv2.setNumThreads(1)
     enable_compilation_cache()

@@ -38,7 +38,7 @@ def main(argv=None) -> int:
     from experiments.identity_eval import protocol, scoring
     from experiments.identity_eval.__main__ import open_gallery, parse_scales, scale_label
     from experiments.identity_eval.data import load_clips
-    from jaxface.pipeline import PipelineConfig
+    from jaxface.job.config import PipelineConfig
 
     clips = load_clips()
     models = protocol.Models(args.weights)

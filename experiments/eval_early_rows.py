@@ -80,9 +80,9 @@ def _all_rows(run: Path):
 def identity(weights, scales, log=print) -> dict:
     from jaxface.batch import finalize
     from jaxface.gallery import Gallery
-    from jaxface.pipeline import PipelineConfig
+    from jaxface.job.config import PipelineConfig
+    from jaxface.job.sinks import DirectorySink
     from jaxface.run import run_with_store
-    from jaxface.runner import DirectorySink
 
     clips = load_clips()
     models = Models(weights)

@@ -98,9 +98,10 @@ def make_third_auto(work: Path, weights) -> None:
     """The job with its default settings (automatic scale, online CSVs kept: final names are decided here) on
     :func:`third_auto_cameras`, into ``work/run_third_auto`` (kept: a later call reuses it)."""
     from jaxface.gallery import Gallery
-    from jaxface.pipeline import FacePipeline, PipelineConfig
+    from jaxface.job.config import PipelineConfig
+    from jaxface.job.sinks import DirectorySink
+    from jaxface.pipeline import FacePipeline
     from jaxface.run import run_with_store
-    from jaxface.runner import DirectorySink
 
     run_dir = work / THIRD
     if (run_dir / "report.json").is_file():

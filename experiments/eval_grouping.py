@@ -84,9 +84,10 @@ def make_cameras(tmp: Path):
 def run(
     weights, out_dir: Path, inputs, recognizer: str = "mobilefacenet", scale: float = 1.0
 ) -> dict:
-    from jaxface.pipeline import FacePipeline, PipelineConfig
+    from jaxface.job.config import PipelineConfig
+    from jaxface.job.sinks import DirectorySink
+    from jaxface.pipeline import FacePipeline
     from jaxface.run import run_with_store
-    from jaxface.runner import DirectorySink
 
     pipe = FacePipeline(None, weights, recognizer=recognizer, config=PipelineConfig(scale=scale))
     sink = DirectorySink(out_dir, checkpoint_every=100)
@@ -615,9 +616,10 @@ def csv_labels(out_dir: Path) -> dict:
 
 def names_eval(weights, tmp: Path, scales, thresholds) -> dict:
     from jaxface.gallery import Gallery
-    from jaxface.pipeline import FacePipeline, PipelineConfig
+    from jaxface.job.config import PipelineConfig
+    from jaxface.job.sinks import DirectorySink
+    from jaxface.pipeline import FacePipeline
     from jaxface.run import run_with_store
-    from jaxface.runner import DirectorySink
 
     clips = load_clips()
     cams = names_cameras(tmp, clips)

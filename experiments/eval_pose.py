@@ -184,9 +184,10 @@ def job_runs(weights, work: Path, scales):
     from experiments.eval_grouping import names_cameras, names_gallery
     from experiments.identity_eval.data import load_clips
     from jaxface.gallery import Gallery
-    from jaxface.pipeline import FacePipeline, PipelineConfig
+    from jaxface.job.config import PipelineConfig
+    from jaxface.job.sinks import DirectorySink
+    from jaxface.pipeline import FacePipeline
     from jaxface.run import run_with_store
-    from jaxface.runner import DirectorySink
 
     clips = load_clips()
     cam_root = work / "cams"
@@ -258,8 +259,8 @@ def pfld17_on_recognitions(weights, cams, rows):
     scale < 1), landmarks mapped back to input pixels; one batched call per frame."""
     import cv2
 
+    from jaxface.job.cameras import processed_hw
     from jaxface.landmarks import LandmarkDetector
-    from jaxface.runner import processed_hw
 
     lmk = LandmarkDetector(weights, "pfld17")
     by_frame = {}

@@ -15,7 +15,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import experiments.identity_eval.__main__ as identity_eval  # noqa: E402
-from jaxface.pipeline import PipelineConfig  # noqa: E402
+from jaxface.job.config import PipelineConfig  # noqa: E402
 
 identity_eval.PipelineConfig = functools.partial(PipelineConfig, backend="onnxruntime")
 

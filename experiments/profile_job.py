@@ -47,7 +47,8 @@ def main(argv=None) -> int:
     from jaxface import enable_compilation_cache
     from jaxface import video as video_mod
     from jaxface._shared import shared_path
-    from jaxface.pipeline import FacePipeline, PipelineConfig
+    from jaxface.job.config import PipelineConfig
+    from jaxface.pipeline import FacePipeline
 
     enable_compilation_cache()
     work = Path(tempfile.mkdtemp(prefix="profile_job_"))
@@ -108,7 +109,7 @@ def main(argv=None) -> int:
             yield item
 
     video_mod.VideoSource.frames = frames
-    from jaxface import runner as runner_mod
+    from jaxface.job import sinks as runner_mod
 
     for cls, name, key in (
         (runner_mod.DirectorySink, "write", "sink write (CSV)"),

@@ -1,5 +1,6 @@
 """Small file-system helpers shared by the writers that must survive a kill (weights folders, job checkpoints)."""
 
+import errno
 import hashlib
 import os
 import tempfile
@@ -35,18 +36,45 @@ def current_umask() -> int:
     return mask
 
 
-def write_bytes_atomically(path: Path, data: bytes) -> None:
-    """Replace ``path`` by ``data`` through a uniquely named temporary file beside it, synced and renamed once:
-    readers see the old file or the new one, and a failed write leaves no half-written file (it raises OSError).
-    The file gets the usual mode (0666 less the umask)."""
-    path = Path(path)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".partial", dir=path.parent)
+def write_all(f, data: bytes, path) -> None:
+    """Write all of ``data`` to ``f`` (a raw, unbuffered file's writes may be partial); an OSError names ``path``."""
+    view = memoryview(data)
     try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.chmod(tmp, 0o666 & ~current_umask())
+        while view:
+            n = f.write(view)
+            if not n:
+                raise OSError(errno.EIO, "write returned no progress")
+            view = view[n:]
+    except OSError as exc:
+        raise OSError(exc.errno, exc.strerror or str(exc), str(path)) from exc
+
+
+def write_bytes_atomically(
+    path: Path, data: bytes, *, durable: bool = True, temp: Path | None = None, open_file=None
+) -> None:
+    """Replace ``path`` by ``data`` through a temporary file beside it, renamed once: readers see the old file or
+    the new one, and a failed write leaves no half-written file (it raises OSError). The one atomic writer of
+    jaxface.
+
+    ``durable``: the data and the rename are synced before returning (a crash then keeps the new file).
+    ``temp``: a fixed temporary name (a run folder's manifest lists it), written through ``open_file(temp)``
+    (default: ``open(temp, "wb")``) with the mode that gives; without it, a uniquely named temporary file with the
+    usual mode (0666 less the umask)."""
+    path = Path(path)
+    if temp is None:
+        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".partial", dir=path.parent)
+        f = os.fdopen(fd, "wb")
+    else:
+        tmp = temp
+        f = open_file(tmp) if open_file is not None else open(tmp, "wb")
+    try:
+        with f:
+            write_all(f, data, tmp)
+            if durable:
+                f.flush()
+                os.fsync(f.fileno())
+        if temp is None:
+            os.chmod(tmp, 0o666 & ~current_umask())
         os.replace(tmp, path)
     except BaseException:
         try:
@@ -54,11 +82,13 @@ def write_bytes_atomically(path: Path, data: bytes) -> None:
         except OSError:
             pass
         raise
+    if durable and temp is not None:
+        fsync_dir(path.parent)
 
 
-def write_text_atomically(path: Path, text: str) -> None:
+def write_text_atomically(path: Path, text: str, *, durable: bool = True) -> None:
     """:func:`write_bytes_atomically` of ``text`` as UTF-8."""
-    write_bytes_atomically(path, text.encode("utf-8"))
+    write_bytes_atomically(path, text.encode("utf-8"), durable=durable)
 
 
 def file_sha256(path, follow_links: bool = True) -> str:

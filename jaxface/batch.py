@@ -326,7 +326,7 @@ def decide_name(
 
 
 def online_name(names, similarity, known) -> tuple[str, float]:
-    """The online rule of ``jaxface.pipeline.TrackIdentities`` over the whole track (similarity summed per name)."""
+    """The online rule of ``jaxface.job.identities.TrackIdentities`` over the whole track (similarity summed per name)."""
     name, sim = decide_name(names, similarity, known, np.ones(len(names)), weighted=False)
     if name is None:
         return UNKNOWN, float(similarity[-1]) if len(similarity) else -1.0

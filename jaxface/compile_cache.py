@@ -34,6 +34,8 @@ import threading
 import warnings
 from pathlib import Path
 
+from jaxface._fs import write_bytes_atomically
+
 ENV_VAR = "JAXFACE_CACHE"
 OFF_VALUES = frozenset({"off", "0", "no", "false", "none", "disable", "disabled"})
 
@@ -166,14 +168,9 @@ def _make_cache_class():
 
         def put(self, key: str, value: bytes) -> None:
             file = self._path / _entry_name(key)
-            temporary = None
             try:
-                handle, temporary = tempfile.mkstemp(dir=self._path, prefix=".tmp-")
-                os.chmod(temporary, 0o644)  # mkstemp makes 0600; an ordinary cache file instead
-                with os.fdopen(handle, "wb") as out:
-                    out.write(seal(value))
-                os.replace(temporary, file)
-                temporary = None
+                # an ordinary cache file (0666 less the umask), renamed into place; not worth a sync
+                write_bytes_atomically(file, seal(value), durable=False)
                 _count("writes")
             except OSError as error:
                 _count("write_errors")
@@ -182,12 +179,6 @@ def _make_cache_class():
                     f"cannot write compilation cache entry {file} ({error.strerror or error}); "
                     "going on without saving it",
                 )
-            finally:
-                if temporary is not None:
-                    try:
-                        os.unlink(temporary)
-                    except OSError:
-                        pass
 
     return AtomicFileCache
 

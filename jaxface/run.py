@@ -1,7 +1,7 @@
 """One run of the job into a folder, as ``jaxface track`` and ``FacePipeline.run`` do it: the online pass, then
 the batch pass.
 
-The online pass (:func:`jaxface.runner.run_job`) writes the CSVs, ``summary.json``, the checkpoint and the track
+The online pass (:func:`jaxface.job.loop.run_job`) writes the CSVs, ``summary.json``, the checkpoint and the track
 store (:class:`jaxface.trackstore.StoreSink`); when it completes with the store whole, the batch pass
 (:func:`jaxface.batch.finalize`) gives every track its final name, groups the unnamed ones and writes the report.
 Neither pass starts the other: this module composes them (docs/architecture.md).
@@ -11,24 +11,43 @@ import sqlite3
 from pathlib import Path
 
 from jaxface.batch import BatchError, finalize, restore_online
-from jaxface.rundir import JobError, record_outputs
-from jaxface.runner import DirectorySink, _check_job_arguments, run_job
-from jaxface.trackstore import StoreError, StoreSink, attach_store
+from jaxface.job.loop import check_job_arguments, run_job
+from jaxface.job.options import RunOptions, no_other_keywords, options_from
+from jaxface.job.sinks import DirectorySink
+from jaxface.job.store_sink import StoreSink, attach_store
+from jaxface.rundir import record_outputs
+from jaxface.trackstore import StoreError
 
 
-def run_with_store(pipe, inputs, sink: DirectorySink, *, online: bool = False, **job) -> dict:
+def _job_arguments(options: RunOptions) -> dict:
+    """The keyword arguments of :func:`jaxface.job.loop.run_job` that ``options`` sets."""
+    return dict(
+        names=options.names,
+        fps=options.fps,
+        progress=options.progress,
+        resume=options.resume,
+        max_frames=options.max_frames,
+    )
+
+
+def run_with_store(
+    pipe, inputs, sink: DirectorySink, options: RunOptions | None = None, **kwargs
+) -> dict:
     """Run the job into ``sink``'s folder with a track store beside it, then the batch pass when it completed
-    (``online``: the online names stay). ``job``: the keyword arguments of :func:`jaxface.runner.run_job`.
-    Returns run_job's report, with ``batch`` (the batch pass's own report) when it ran."""
-    store: StoreSink = attach_store(pipe, sink, online=online, swap_back=restore_online)
-    report = run_job(pipe, inputs, store, **job)
+    (``online``: the online names stay). ``options`` or its fields as keywords (those of run_job's: ``names``,
+    ``fps``, ``progress``, ``resume``, ``max_frames``; the sink has the folder's own). Returns run_job's report, with
+    ``batch`` (the batch pass's own report) when it ran."""
+    options = options_from(RunOptions, options, kwargs, "run_with_store")
+    no_other_keywords(kwargs, "run_with_store")
+    store: StoreSink = attach_store(pipe, sink, online=options.online, swap_back=restore_online)
+    report = run_job(pipe, inputs, store, **_job_arguments(options))
     if store.batch_ready:
         try:
             report["batch"] = finalize(  # records the final files in the manifest
                 Path(sink.out_dir),
                 gallery=pipe.gallery,
                 threshold=pipe.threshold,
-                online=online,
+                online=options.online,
                 keep_online=True,
             )
             return report
@@ -41,34 +60,25 @@ def run_with_store(pipe, inputs, sink: DirectorySink, *, online: bool = False, *
 
 
 def run_to_directory(
-    pipe,
-    inputs: list,
-    out_dir,
-    *,
-    video: bool = False,
-    resume: bool = False,
-    progress: bool | None = None,
-    fps: float | None = None,
-    checkpoint_every: int = 100,
-    max_frames: int | None = None,
-    force: bool = False,
-    names: list[str] | None = None,
-    store: bool = True,
-    online: bool = False,
+    pipe, inputs: list, out_dir, options: RunOptions | None = None, **kwargs
 ) -> dict:
-    """Run the job into ``out_dir`` (layout: docs/outputs.md). A non-empty ``out_dir`` is refused unless ``resume``
-    (continue its checkpoint, after checking it is this job's) or ``force`` (delete this job's earlier outputs there
-    first; other files stay). ``store`` also writes ``tracks.db`` and, when the job completes, gives every track its
-    final name (docs/batch.md); ``online`` keeps the online names."""
-    if resume and force:
-        raise JobError(
-            "resume and force exclude each other: resume continues a run, force starts it again"
-        )
-    _check_job_arguments(inputs, names, fps, max_frames)
-    sink = DirectorySink(out_dir, video=video, checkpoint_every=checkpoint_every, force=force)
-    job = dict(names=names, fps=fps, progress=progress, resume=resume, max_frames=max_frames)
-    if not store:
-        report = run_job(pipe, inputs, sink, **job)
+    """Run the job into ``out_dir`` (layout: docs/outputs.md). ``options`` (:class:`RunOptions`) or its fields as
+    keyword arguments (``video``, ``resume``, ``progress``, ``fps``, ``checkpoint_every``, ``max_frames``, ``force``,
+    ``names``, ``store``, ``online``). A non-empty ``out_dir`` is refused unless ``resume`` (continue its
+    checkpoint, after checking it is this job's) or ``force`` (delete this job's earlier outputs there first; other
+    files stay). ``store`` also writes ``tracks.db`` and, when the job completes, gives every track its final name
+    (docs/batch.md); ``online`` keeps the online names."""
+    options = options_from(RunOptions, options, kwargs, "run_to_directory")
+    no_other_keywords(kwargs, "run_to_directory")
+    check_job_arguments(inputs, options.names, options.fps, options.max_frames)
+    sink = DirectorySink(
+        out_dir,
+        video=options.video,
+        checkpoint_every=options.checkpoint_every,
+        force=options.force,
+    )
+    if not options.store:
+        report = run_job(pipe, inputs, sink, **_job_arguments(options))
         record_outputs(sink.out_dir)  # what a later --force may delete
         return report
-    return run_with_store(pipe, inputs, sink, online=online, **job)
+    return run_with_store(pipe, inputs, sink, options)

@@ -10,12 +10,9 @@ import pytest
 from conftest import require_shared
 
 from jaxface.cli import main
-from jaxface.pipeline import FacePipeline, PipelineConfig
-from jaxface.runner import (
-    AUTO_SCALE_FACE_PX,
-    AUTO_SCALE_MAX_PIXELS,
-    choose_scale,
-)
+from jaxface.job.cameras import AUTO_SCALE_FACE_PX, AUTO_SCALE_MAX_PIXELS, choose_scale
+from jaxface.job.config import PipelineConfig
+from jaxface.pipeline import FacePipeline
 from jaxface.video import open_source
 
 FRAMES = 20

@@ -380,9 +380,9 @@ def footage(weights_dir, tmp_path_factory):
 def _job(weights_dir, inputs, out, gallery, **kwargs):
     import time
 
+    from jaxface.job.sinks import DirectorySink
     from jaxface.pipeline import FacePipeline
     from jaxface.run import run_with_store
-    from jaxface.runner import DirectorySink
 
     pipe = FacePipeline(gallery, weights_dir)
     every = kwargs.pop("checkpoint_every", 100)
@@ -467,7 +467,7 @@ def test_relabel_gives_what_a_fresh_run_with_that_gallery_gives(weights_dir, foo
 def test_store_resumes_with_the_job_and_a_run_without_gallery_groups_everyone(
     weights_dir, footage, tmp_path, monkeypatch
 ):
-    from jaxface import runner
+    from jaxface.job import sinks
 
     inputs = footage[0][1:]  # Aishwarya_Rai/0
     kw = dict(max_frames=40, checkpoint_every=10)
@@ -477,7 +477,7 @@ def test_store_resumes_with_the_job_and_a_run_without_gallery_groups_everyone(
     assert labels and all(n.startswith("unknown-") for n in labels)
     assert full["faces_embedded"] > 0  # faces are embedded without a gallery
 
-    original = runner.DirectorySink.write
+    original = sinks.DirectorySink.write
     calls = {"n": 0}
 
     def interrupting_write(self, c, rows, frame=None, scale=1.0):
@@ -486,11 +486,11 @@ def test_store_resumes_with_the_job_and_a_run_without_gallery_groups_everyone(
             raise KeyboardInterrupt
         return original(self, c, rows, frame, scale)
 
-    monkeypatch.setattr(runner.DirectorySink, "write", interrupting_write)
+    monkeypatch.setattr(sinks.DirectorySink, "write", interrupting_write)
     part = _job(weights_dir, inputs, tmp_path / "part", None, **kw)
     assert part["status"] == "interrupted"
     assert len(_store_rows(tmp_path / "part", "recognitions", "step")) > 0
-    monkeypatch.setattr(runner.DirectorySink, "write", original)
+    monkeypatch.setattr(sinks.DirectorySink, "write", original)
     again = _job(weights_dir, inputs, tmp_path / "part", None, resume=True, **kw)
     assert again["status"] == "complete"
     for table, order in (

@@ -12,16 +12,18 @@ import pytest
 from conftest import require_shared
 
 import tracking
-from jaxface import runner
-from jaxface.pipeline import FacePipeline, PipelineConfig, TrackIdentities
-from jaxface.runner import (
-    _GroupIdentities,
-    _merge_states,
-    _scatter_cameras,
-    _slice_state,
+from jaxface.job import sinks
+from jaxface.job.cameras import (
     camera_groups,
     canvas_bucket,
+    merge_states,
+    scatter_cameras,
+    slice_state,
 )
+from jaxface.job.config import PipelineConfig
+from jaxface.job.identities import TrackIdentities
+from jaxface.job.loop import _GroupIdentities
+from jaxface.pipeline import FacePipeline
 from jaxface.video import open_source
 
 FRAMES = 24
@@ -50,9 +52,9 @@ def test_group_states_merge_back_to_the_job_state():
         *(np.asarray(rng.integers(0, 100, np.shape(x))).astype(np.asarray(x).dtype) for x in state)
     )
     groups = [((8, 8), [0, 4]), ((16, 8), [3, 1]), ((8, 16), [2])]
-    parts = [_slice_state(state, cams) for _, cams in groups]
+    parts = [slice_state(state, cams) for _, cams in groups]
     assert np.asarray(parts[1].ids).tolist() == np.asarray(state.ids)[[3, 1]].tolist()
-    merged = _merge_states(parts, groups, 5)
+    merged = merge_states(parts, groups, 5)
     for a, b in zip(merged, state):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
 
@@ -67,7 +69,7 @@ def test_group_views_and_hooks_use_job_cameras():
     view.forget_dead(0, set())
     assert not ids.has(2, 7) and ids.has(0, 7)
     boxes = np.arange(2 * 3 * 4, dtype=np.float32).reshape(2, 3, 4)
-    full = _scatter_cameras(boxes, [2, 0], 3)
+    full = scatter_cameras(boxes, [2, 0], 3)
     np.testing.assert_array_equal(full[2], boxes[0])
     np.testing.assert_array_equal(full[0], boxes[1])
     assert not full[1].any()
@@ -175,7 +177,7 @@ def test_grouped_run_interrupted_resumes_identically(pipe, footage, tmp_path, mo
     interrupted mid-step (KeyboardInterrupt in a write of step 17) and resumed writes the uninterrupted CSVs."""
     names = ["ham", "ytf", "small"]
     _run(pipe, footage, names, tmp_path / "full", checkpoint_every=5)
-    original = runner.DirectorySink.write
+    original = sinks.DirectorySink.write
     calls = {"n": 0}
 
     def interrupting_write(self, c, rows, frame=None, scale=1.0):
@@ -184,7 +186,7 @@ def test_grouped_run_interrupted_resumes_identically(pipe, footage, tmp_path, mo
             raise KeyboardInterrupt
         return original(self, c, rows, frame, scale)
 
-    monkeypatch.setattr(runner.DirectorySink, "write", interrupting_write)
+    monkeypatch.setattr(sinks.DirectorySink, "write", interrupting_write)
     report = pipe.run(
         [str(footage[n]) for n in names],
         tmp_path / "part",
@@ -194,9 +196,9 @@ def test_grouped_run_interrupted_resumes_identically(pipe, footage, tmp_path, mo
         online=True,
     )
     assert report["status"] == "interrupted"
-    ck, arrays = runner.DirectorySink(tmp_path / "part").load_checkpoint()
+    ck, arrays = sinks.DirectorySink(tmp_path / "part").load_checkpoint()
     assert ck["step"] == 15 and arrays["ids"].shape[0] == 3
-    monkeypatch.setattr(runner.DirectorySink, "write", original)
+    monkeypatch.setattr(sinks.DirectorySink, "write", original)
     _run(pipe, footage, names, tmp_path / "part", checkpoint_every=5, resume=True)
     for n in names:
         assert (tmp_path / "full" / f"{n}.csv").read_bytes() == (

@@ -273,7 +273,8 @@ def test_two_processes_at_once_share_one_cache(tmp_path, det_files):
         assert report["status"] == 0
         assert "warning" not in report["stderr"].lower(), report["stderr"]
     assert _outputs(tmp_path / "out0") == _outputs(tmp_path / "out1")
-    assert not list(cache.glob(".tmp-*"))  # no temporary file left behind
+    leftovers = [p.name for p in cache.iterdir() if p.name.endswith(".partial")]
+    assert not leftovers  # no temporary file left behind
     after = _run(tmp_path, "tracking", [*det_files[:2], "--out", tmp_path / "out2"], cache)
     assert after["writes"] == 0 and after["hits"] == len(_entries(cache))
 

@@ -23,23 +23,26 @@ from conftest import require_shared
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from jaxface import runner
 from jaxface.cli import main
 from jaxface.detector import read_image
 from jaxface.gallery import Gallery
-from jaxface.pipeline import FacePipeline, PipelineConfig
+from jaxface.job import checkpoint as job_checkpoint
+from jaxface.job import sinks
+from jaxface.job.config import PipelineConfig
+from jaxface.job.sinks import DirectorySink
+from jaxface.pipeline import FacePipeline
 from jaxface.rundir import (
     CHECKPOINT_DIR,
     CHECKPOINT_FILE,
     RESERVE_FILE,
     JobError,
+    OutputError,
     ResumeError,
     claim_outputs,
     csv_text,
     format_row,
     strict_json,
 )
-from jaxface.runner import DirectorySink
 from jaxface.video import (
     ArraySource,
     CameraReader,
@@ -505,14 +508,14 @@ def test_resume_refuses_another_jobs_folder(
     monkeypatch.setattr("jaxface.__version__", "0.0.0-other")
     refused([*args, "--resume"], "jaxface: checkpoint")
     monkeypatch.undo()
-    real = runner.pipeline_metadata
+    real = job_checkpoint.pipeline_metadata
 
     def other_weights(pipe):
         md = real(pipe)
         md["detector"] = {**md["detector"], "sha256": "0" * 64}
         return md
 
-    monkeypatch.setattr(runner, "pipeline_metadata", other_weights)
+    monkeypatch.setattr(job_checkpoint, "pipeline_metadata", other_weights)
     refused([*args, "--resume"], "detector_sha256")
     monkeypatch.undo()
     csv_path = out / "camA.csv"
@@ -556,13 +559,13 @@ def test_fresh_run_discards_an_earlier_runs_checkpoint_only_with_force(tmp_path)
     stale.mkdir()
     (stale / CHECKPOINT_FILE).write_text("{}")
     info = SourceInfo("cam", "cam.mp4", "video", 25.0, 10, 4, 4)
-    with pytest.raises(runner.OutputError, match="not empty"):
+    with pytest.raises(OutputError, match="not empty"):
         DirectorySink(tmp_path).begin([info], {}, resume=False)
     assert (stale / CHECKPOINT_FILE).exists()
     with pytest.raises(ResumeError, match="damaged checkpoint"):
         DirectorySink(tmp_path).begin([info], {}, resume=True)
     # a checkpoint that no run of this folder is known to have written is never deleted, even by --force
-    with pytest.raises(runner.OutputError, match="checkpoint.jxc"):
+    with pytest.raises(OutputError, match="checkpoint.jxc"):
         DirectorySink(tmp_path, force=True).begin([info], {}, resume=False)
     assert (stale / CHECKPOINT_FILE).exists()
     claim_outputs(tmp_path, [CHECKPOINT_DIR])  # as the earlier run listed it
@@ -606,7 +609,7 @@ def test_full_disk_fails_cleanly_and_resumes(pipe, cams, full, tmp_path, monkeyp
     out.mkdir()
     written = sum(len(v) for v in full[0].values())
     disk = _Disk(out, 10**12)
-    monkeypatch.setattr(runner, "_open_for_write", disk.open)
+    monkeypatch.setattr(sinks, "_open_for_write", disk.open)
     original = DirectorySink.write
     calls = {"n": 0}
 
@@ -647,7 +650,7 @@ def test_no_room_for_the_reserve_is_a_clear_error(
 ):
     out = tmp_path / "out"
     out.mkdir()
-    monkeypatch.setattr(runner, "_open_for_write", _Disk(out, 1000).open)
+    monkeypatch.setattr(sinks, "_open_for_write", _Disk(out, 1000).open)
     assert main(_cli(cams, gallery_path, weights_dir, out)) == 2
     err = capsys.readouterr().err
     assert "No space left on device" in err and "reserving" in err
@@ -791,11 +794,11 @@ def test_ctrl_c_on_the_command_line_exits_130_and_resumes(
 _STUCK_JOB = """
 import sys, time
 from pathlib import Path
-from jaxface import runner
+from jaxface.job import sinks as runner_sinks
 from jaxface.cli import main
 
 marker, *args = sys.argv[1:]
-original = runner.DirectorySink.write
+original = runner_sinks.DirectorySink.write
 calls = {"n": 0}
 
 def write(self, c, rows, frame=None, scale=1.0):
@@ -805,7 +808,7 @@ def write(self, c, rows, frame=None, scale=1.0):
         time.sleep(300)
     return original(self, c, rows, frame, scale)
 
-runner.DirectorySink.write = write
+runner_sinks.DirectorySink.write = write
 rc = main(args)
 print("finished", rc)
 sys.exit(rc)
@@ -909,7 +912,7 @@ def test_summary_is_strict_json_even_with_nan(tmp_path):
 
 
 def test_csv_identity_cannot_inject_formulas():
-    from jaxface.pipeline import TrackRow
+    from jaxface.rundir import TrackRow
 
     cases = {
         "=1+1": "'=1+1",

@@ -246,7 +246,7 @@ def test_recognizer_refuses_bad_input(ort_recognizers):
 
 
 def test_backend_is_validated():
-    from jaxface.pipeline import PipelineConfig
+    from jaxface.job.config import PipelineConfig
 
     assert PipelineConfig().backend == "jax"
     with pytest.raises(ValueError, match="backend must be 'jax' or 'onnxruntime', got 'tensorrt'"):
@@ -273,7 +273,8 @@ def test_job_rows_equal_with_either_backend(weights_dir, tmp_path):
     canvas), a gallery of the clip's two people; the same rows, track ids and names, boxes to 0.05 px."""
     from jaxface.detector import read_image
     from jaxface.gallery import Gallery
-    from jaxface.pipeline import FacePipeline, PipelineConfig
+    from jaxface.job.config import PipelineConfig
+    from jaxface.pipeline import FacePipeline
 
     frames = _hamilton(120)[90:120]  # Lin-Manuel Miranda alone on stage
     cameras = [frames, np.ascontiguousarray(frames[:, 7:340, 11:600])]

@@ -12,7 +12,10 @@ from conftest import require_shared
 from jaxface.cli import main
 from jaxface.detector import read_image
 from jaxface.gallery import Gallery
-from jaxface.pipeline import FacePipeline, PipelineConfig, TrackIdentities, detect_track_step
+from jaxface.job.config import PipelineConfig
+from jaxface.job.identities import TrackIdentities
+from jaxface.job.steps import detect_track_step
+from jaxface.pipeline import FacePipeline
 
 pytestmark = pytest.mark.slow
 
@@ -258,9 +261,9 @@ def test_interrupted_run_resumes_to_the_same_result(weights_dir, ytf_setup, tmp_
     ]
     assert main([*args, "--out", str(tmp_path / "full")]) == 0
 
-    from jaxface import runner
+    from jaxface.job import sinks
 
-    original = runner.DirectorySink.write
+    original = sinks.DirectorySink.write
     calls = {"n": 0}
 
     def interrupting_write(self, c, rows, frame=None, scale=1.0):
@@ -269,11 +272,11 @@ def test_interrupted_run_resumes_to_the_same_result(weights_dir, ytf_setup, tmp_
             raise KeyboardInterrupt
         return original(self, c, rows, frame, scale)
 
-    monkeypatch.setattr(runner.DirectorySink, "write", interrupting_write)
+    monkeypatch.setattr(sinks.DirectorySink, "write", interrupting_write)
     assert main([*args, "--out", str(tmp_path / "part")]) == 130
     summary = json.loads((tmp_path / "part" / "summary.json").read_text())
     assert summary["status"] == "interrupted"
-    monkeypatch.setattr(runner.DirectorySink, "write", original)
+    monkeypatch.setattr(sinks.DirectorySink, "write", original)
     assert main([*args, "--out", str(tmp_path / "part"), "--resume"]) == 0
     # camera names keep the person's folder: a clip folder called 5 or 0 says nothing on its own
     for name in ("Aaron_Guiel_5", "Aishwarya_Rai_0"):
@@ -284,8 +287,8 @@ def test_interrupted_run_resumes_to_the_same_result(weights_dir, ytf_setup, tmp_
 
 
 def test_fresh_run_discards_an_earlier_runs_checkpoint(tmp_path):
-    from jaxface.rundir import claim_outputs
-    from jaxface.runner import CHECKPOINT_DIR, DirectorySink
+    from jaxface.job.sinks import DirectorySink
+    from jaxface.rundir import CHECKPOINT_DIR, claim_outputs
     from jaxface.video import SourceInfo
 
     stale = tmp_path / CHECKPOINT_DIR
@@ -347,9 +350,9 @@ def test_output_problems_give_clear_errors(weights_dir, ytf_setup, tmp_path, cap
     assert main([*base, "--out", "/proc/version/out"]) == 2
     assert "cannot write to output folder" in capsys.readouterr().err
     # a disk that fills up mid-run: the error is reported, the exit code says so, earlier rows stay on disk
-    from jaxface import runner
+    from jaxface.job import sinks
 
-    original = runner.DirectorySink.write
+    original = sinks.DirectorySink.write
     calls = {"n": 0}
 
     def full_disk(self, c, rows, frame=None, scale=1.0):
@@ -358,7 +361,7 @@ def test_output_problems_give_clear_errors(weights_dir, ytf_setup, tmp_path, cap
             raise OSError(28, "No space left on device")
         return original(self, c, rows, frame, scale)
 
-    monkeypatch.setattr(runner.DirectorySink, "write", full_disk)
+    monkeypatch.setattr(sinks.DirectorySink, "write", full_disk)
     out = tmp_path / "full_disk"
     assert main([*base, "--out", str(out), "--max-frames", "50", "--checkpoint-every", "10"]) == 1
     err = capsys.readouterr().err

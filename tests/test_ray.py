@@ -27,7 +27,7 @@ from conftest import copy_frames as _copy_frames  # noqa: E402
 from conftest import job_outputs  # noqa: E402
 from conftest import youtube_clip as _clip  # noqa: E402
 
-from jaxface.runner import JobError  # noqa: E402
+from jaxface.rundir import JobError  # noqa: E402
 from jaxface.scale import ray_engine as distributed  # noqa: E402
 from jaxface.scale.ray_engine import (  # noqa: E402
     RAY_STATE_DIR,
@@ -207,7 +207,7 @@ def pipe(pipe_kwargs):
 
 def _sequential(pipe, inputs, out: Path, segment_frames, overlap):
     """The in-process engine on the same segments (jaxface.scale.segments), for comparison."""
-    from jaxface.runner import pipeline_metadata
+    from jaxface.job.checkpoint import pipeline_metadata
     from jaxface.scale import segments as S
 
     segs = S.plan_segments(

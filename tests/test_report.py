@@ -1,6 +1,6 @@
 """OUTDIR/report.html: content, escaping, bounds, bad inputs, atomic writing, headless Chromium.
 
-Every run folder here is made by hand in tmp_path: a summary.json as jaxface.runner writes it
+Every run folder here is made by hand in tmp_path: a summary.json as jaxface.job.sinks writes it
 (plus ``groups``), a tracks.db in the shared contract's schema, and small JPEG thumbnails made at
 run time (solid colours).
 """
@@ -649,9 +649,9 @@ def test_report_of_a_real_run_with_its_track_store(weights_dir, tmp_path):
     faces of tracks that tracks.db gives that card's label."""
     from conftest import require_shared
 
+    from jaxface.job.sinks import DirectorySink
     from jaxface.pipeline import FacePipeline
     from jaxface.run import run_with_store
-    from jaxface.runner import DirectorySink
 
     video = require_shared("data", "videos", "fr_short_hamilton_clip.mp4")
     pipe = FacePipeline(None, weights_dir)

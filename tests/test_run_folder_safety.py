@@ -10,8 +10,8 @@ import pytest
 from conftest import require_shared
 
 from jaxface.cli import main
-from jaxface.rundir import InputGuard, claim_outputs, record_outputs
-from jaxface.runner import DirectorySink, OutputError
+from jaxface.job.sinks import DirectorySink
+from jaxface.rundir import InputGuard, OutputError, claim_outputs, record_outputs
 from jaxface.scale.local import _prepare_folder
 from jaxface.video import SourceInfo
 
@@ -348,12 +348,12 @@ def test_a_fifo_or_device_input_is_named_as_such(tmp_path):
 
 
 def test_more_cameras_than_memory_is_said_before_the_first_step(capsys):
-    from jaxface.runner import _warn_memory
+    from jaxface.job.cameras import warn_memory
 
-    _warn_memory([SourceInfo(f"c{k}", f"c{k}", "video", 25.0, 10, 240, 320) for k in range(4)])
+    warn_memory([SourceInfo(f"c{k}", f"c{k}", "video", 25.0, 10, 240, 320) for k in range(4)])
     assert capsys.readouterr().err == ""
     total = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
     side = int((total / 200 / 10 / 3) ** 0.5) + 8  # 200 cameras whose frames take all of memory
-    _warn_memory([SourceInfo(f"c{k}", f"c{k}", "video", 25.0, 10, side, side) for k in range(200)])
+    warn_memory([SourceInfo(f"c{k}", f"c{k}", "video", 25.0, 10, side, side) for k in range(200)])
     err = capsys.readouterr().err
     assert "200 cameras" in err and "--cameras-per-task" in err

@@ -12,7 +12,7 @@ import cv2
 import numpy as np
 import pytest
 
-from jaxface.runner import JobError, OutputError, ResumeError
+from jaxface.rundir import JobError, OutputError, ResumeError
 from jaxface.scale.segments import (
     SEGMENTS_DIR,
     RangeSource,
@@ -284,7 +284,7 @@ def test_merged_store_holds_each_segments_own_recognitions_under_the_merged_ids(
 def test_done_markers_are_verified_and_a_failed_segment_is_reported_with_the_rest_merged(
     runs, tmp_path
 ):
-    from jaxface.runner import pipeline_metadata
+    from jaxface.job.checkpoint import pipeline_metadata
     from jaxface.scale.segments import DONE_FILE
 
     out_s, _ = runs["seg"]

@@ -1,4 +1,4 @@
-"""The "who appeared where and when" accumulator of summary.json (jaxface.runner.SummaryBuilder): track ids once per
+"""The "who appeared where and when" accumulator of summary.json (jaxface.rundir.SummaryBuilder): track ids once per
 identity and camera, whatever the number of tracks, also across a checkpoint's restore."""
 
 import json

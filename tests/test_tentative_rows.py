@@ -193,8 +193,8 @@ _PIPES = {}
 
 
 def _job(weights_dir, inputs, out, record=None, **kwargs):
+    from jaxface.job.sinks import DirectorySink
     from jaxface.run import run_with_store
-    from jaxface.runner import DirectorySink
 
     if (
         weights_dir not in _PIPES
@@ -221,7 +221,7 @@ def test_added_rows_are_the_held_back_detections_of_confirmed_tracks(
 ):
     from conftest import require_shared
 
-    from jaxface import runner
+    from jaxface.job import sinks
 
     video = require_shared("data", "videos", "fr_short_hamilton_clip.mp4")
     inputs = [str(video)]
@@ -280,7 +280,7 @@ def test_added_rows_are_the_held_back_detections_of_confirmed_tracks(
     )
 
     # interrupted and resumed: the same tentative table and the same final CSV
-    original = runner.DirectorySink.write
+    original = sinks.DirectorySink.write
     calls = {"n": 0}
 
     def interrupting_write(self, c, rows, frame=None, scale=1.0):
@@ -289,10 +289,10 @@ def test_added_rows_are_the_held_back_detections_of_confirmed_tracks(
             raise KeyboardInterrupt
         return original(self, c, rows, frame, scale)
 
-    monkeypatch.setattr(runner.DirectorySink, "write", interrupting_write)
+    monkeypatch.setattr(sinks.DirectorySink, "write", interrupting_write)
     part = tmp_path / "part"
     assert _job(weights_dir, inputs, part, **kw)["status"] == "interrupted"
-    monkeypatch.setattr(runner.DirectorySink, "write", original)
+    monkeypatch.setattr(sinks.DirectorySink, "write", original)
     assert _job(weights_dir, inputs, part, resume=True, **kw)["status"] == "complete"
 
     def table(run):
@@ -309,7 +309,7 @@ def test_added_rows_are_the_held_back_detections_of_confirmed_tracks(
 
 def test_the_store_sink_forgets_ended_tracks_at_checkpoints():
     """What the sink keeps in RAM per track (best thumbnail qualities) is dropped when the track has ended."""
-    from jaxface.trackstore import StoreSink
+    from jaxface.job.store_sink import StoreSink
 
     sink = StoreSink.__new__(StoreSink)
     sink.names = ["a", "b"]

@@ -216,29 +216,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         return _main(argv)
 
 
-def _main(argv: Sequence[str] | None) -> int:
-    args = _parse_args(argv)
-    try:
-        import tracking
-
-        config_kwargs = dict(
-            max_age=args.max_age,
-            min_hits=args.min_hits,
-            iou_threshold=args.iou_threshold,
-            max_tracks=args.max_tracks,
-            dtype=args.dtype,
-        )
-        tracking.SortConfig(**config_kwargs)  # validate before reading anything
-        if args.max_detections is not None:
-            tracking.SortConfig(max_detections=args.max_detections)
-        names = output_names(args.det_files)
-    except ValueError as error:
-        print(f"error: {error}", file=sys.stderr)
-        return 2
-
-    report = {}
-    timings = {}
-    read_start = time.perf_counter()
+def _read_sequences(args, names, report: dict):
+    """Read every detection file; a bad one is reported (``report[path]``) and left out. Returns the sequences
+    read and their (path, output name)."""
     sequences, good_names = [], []
     for path, name in zip(args.det_files, names, strict=True):
         try:
@@ -262,7 +242,75 @@ def _main(argv: Sequence[str] | None) -> int:
             print(f"warning: {path}: {sequence.issues.describe()}", file=sys.stderr)
         sequences.append(sequence)
         good_names.append((path, name))
+    return sequences, good_names
 
+
+def _write_results(args, config, good_names, sequences, tracked, report: dict) -> None:
+    """Write each stream's tracks to ``--out`` and its entry of the summary (``report[path]``)."""
+    results, dropped, invalid = tracked
+    for stream, ((path, name), sequence) in enumerate(zip(good_names, sequences, strict=True)):
+        frames, ids, track_boxes = results[stream]
+        out_path = os.path.join(args.out, name)
+        try:
+            motio.write_tracks(out_path, frames, ids, track_boxes)
+        except OSError as error:
+            message = f"{out_path}: cannot write the result ({error.strerror or error})"
+            print(f"error: {path}: {message}", file=sys.stderr)
+            report[path] = {"status": "failed", "error": message}
+            continue
+        issues = sequence.issues
+        entry = {
+            "status": "ok",
+            "output": out_path,
+            "frames": sequence.num_frames,
+            "detections": int(len(sequence.frames)),
+            "rows_written": int(len(frames)),
+            "tracks": int(len(np.unique(ids))),
+            "skipped_rows": dict(issues.skipped),
+            "out_of_order_rows": issues.out_of_order,
+            "empty_frames": issues.empty_frames,
+            "dropped_detections": int(dropped[stream]),
+            "invalid_detections": int(invalid[stream]),
+        }
+        report[path] = entry
+        if entry["dropped_detections"]:
+            print(
+                f"warning: {path}: {entry['dropped_detections']} detections found no free "
+                "track slot "
+                f"(--max-tracks={config.max_tracks}); raise --max-tracks",
+                file=sys.stderr,
+            )
+        print(
+            f"{path} -> {out_path}: {entry['frames']} frames, "
+            f"{entry['detections']} detections, "
+            f"{entry['rows_written']} rows, {entry['tracks']} tracks"
+        )
+
+
+def _main(argv: Sequence[str] | None) -> int:
+    args = _parse_args(argv)
+    try:
+        import tracking
+
+        config_kwargs = dict(
+            max_age=args.max_age,
+            min_hits=args.min_hits,
+            iou_threshold=args.iou_threshold,
+            max_tracks=args.max_tracks,
+            dtype=args.dtype,
+        )
+        tracking.SortConfig(**config_kwargs)  # validate before reading anything
+        if args.max_detections is not None:
+            tracking.SortConfig(max_detections=args.max_detections)
+        names = output_names(args.det_files)
+    except ValueError as error:
+        print(f"error: {error}", file=sys.stderr)
+        return 2
+
+    report: dict = {}
+    timings: dict = {}
+    read_start = time.perf_counter()
+    sequences, good_names = _read_sequences(args, names, report)
     if sequences:
         max_detections = args.max_detections or _round_up(
             max(s.max_detections_per_frame for s in sequences), _DETECTION_BUCKET
@@ -296,43 +344,7 @@ def _main(argv: Sequence[str] | None) -> int:
                 file=sys.stderr,
             )
             return 2
-        for stream, ((path, name), sequence) in enumerate(zip(good_names, sequences, strict=True)):
-            frames, ids, track_boxes = results[stream]
-            out_path = os.path.join(args.out, name)
-            try:
-                motio.write_tracks(out_path, frames, ids, track_boxes)
-            except OSError as error:
-                message = f"{out_path}: cannot write the result ({error.strerror or error})"
-                print(f"error: {path}: {message}", file=sys.stderr)
-                report[path] = {"status": "failed", "error": message}
-                continue
-            issues = sequence.issues
-            entry = {
-                "status": "ok",
-                "output": out_path,
-                "frames": sequence.num_frames,
-                "detections": int(len(sequence.frames)),
-                "rows_written": int(len(frames)),
-                "tracks": int(len(np.unique(ids))),
-                "skipped_rows": dict(issues.skipped),
-                "out_of_order_rows": issues.out_of_order,
-                "empty_frames": issues.empty_frames,
-                "dropped_detections": int(dropped[stream]),
-                "invalid_detections": int(invalid[stream]),
-            }
-            report[path] = entry
-            if entry["dropped_detections"]:
-                print(
-                    f"warning: {path}: {entry['dropped_detections']} detections found no free "
-                    "track slot "
-                    f"(--max-tracks={config.max_tracks}); raise --max-tracks",
-                    file=sys.stderr,
-                )
-            print(
-                f"{path} -> {out_path}: {entry['frames']} frames, "
-                f"{entry['detections']} detections, "
-                f"{entry['rows_written']} rows, {entry['tracks']} tracks"
-            )
+        _write_results(args, config, good_names, sequences, (results, dropped, invalid), report)
         timings["write_s"] = round(time.perf_counter() - write_start, 4)
         print(
             f"tracked {len(sequences)} stream(s) x {num_frames} frames in {elapsed:.2f} s "

@@ -197,7 +197,7 @@ def evaluate_scale(
 ) -> dict:
     """Every measurement at one scale: per-frame mode (+ threshold sweep offline), tracking (+ recognize_every and
     threshold sweeps), the recall breakdown, and (below native) the method variants."""
-    from jaxface.pipeline import PipelineConfig
+    from jaxface.job.config import PipelineConfig
 
     from . import protocol, scoring
 
@@ -514,7 +514,7 @@ def recommended_variant(results: dict) -> dict | None:
 
 
 def _recommended_native(models, gallery, clips, cams, results, log) -> dict:
-    from jaxface.pipeline import PipelineConfig
+    from jaxface.job.config import PipelineConfig
 
     from . import protocol, scoring
 

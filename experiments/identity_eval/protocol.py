@@ -20,7 +20,8 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from jaxface.detector import letterbox
-from jaxface.pipeline import EMBED_BUCKETS, FacePipeline, PipelineConfig
+from jaxface.job.config import EMBED_BUCKETS, PipelineConfig
+from jaxface.pipeline import FacePipeline
 from jaxface.recognizer import bucket_size
 
 from .scoring import UNKNOWN, Prediction, centre_inside
@@ -318,7 +319,8 @@ def run_tracking(
 
     ``sort_min_hits`` overrides the tracker's min_hits after the pipeline is built: a prototype for ``min_hits=0``
     (report a track from its birth frame), which ``tracking.SortConfig`` accepts but ``PipelineConfig`` refuses."""
-    from jaxface.runner import MemorySink, run_job
+    from jaxface.job.loop import run_job
+    from jaxface.job.sinks import MemorySink
 
     num = len(cameras)
     back = back or [np.ones(4, np.float32)] * num

@@ -40,7 +40,7 @@ def _finite_float(text: str) -> float:
 
 
 def _scale(text: str) -> float | None:
-    """``--scale``: ``auto`` (None: each camera's own, see jaxface.runner.choose_scale) or a factor in [0.05, 4]."""
+    """``--scale``: ``auto`` (None: each camera's own, see jaxface.job.cameras.choose_scale) or a factor in [0.05, 4]."""
     if text.strip().lower() == "auto":
         return None
     value = _finite_float(text)
@@ -344,12 +344,44 @@ def _add_ray_arguments(p) -> None:
     )
 
 
+def _run_options(args, plain: bool = False):
+    """The run's :class:`~jaxface.job.options.RunOptions` from the flags (``plain``: also the flags only a run in
+    one pass takes: --video, --checkpoint-every, --max-frames)."""
+    from jaxface.job.options import RunOptions
+
+    extra = (
+        dict(video=args.video, checkpoint_every=args.checkpoint_every, max_frames=args.max_frames)
+        if plain
+        else {}
+    )
+    return RunOptions(
+        fps=args.fps,
+        resume=args.resume,
+        force=args.force,
+        online=args.online,
+        progress=False if args.quiet else None,
+        **extra,
+    )
+
+
+def _segment_options(args):
+    """--segment-frames / --overlap / --cameras-per-task as :class:`~jaxface.scale.segments.SegmentOptions`."""
+    from jaxface.scale.segments import DEFAULT_OVERLAP, SegmentOptions
+
+    overlap = getattr(args, "overlap", None)
+    return SegmentOptions(
+        segment_frames=getattr(args, "segment_frames", None),
+        overlap=DEFAULT_OVERLAP if overlap is None else overlap,
+        cameras_per_task=getattr(args, "cameras_per_task", None),
+    )
+
+
 def _run_ray(args, pipe, config) -> int:
     """The job on Ray (jaxface.scale.ray_engine.run_with_ray); exit codes as for the single-process job."""
     from dataclasses import asdict
 
-    from jaxface.runner import JobError, OutputError
-    from jaxface.scale.ray_engine import run_with_ray
+    from jaxface.rundir import JobError, OutputError
+    from jaxface.scale.ray_engine import RayOptions, run_with_ray
 
     refused = [o for o, v in (("--video", args.video), ("--max-frames", args.max_frames)) if v]
     if refused:
@@ -371,18 +403,14 @@ def _run_ray(args, pipe, config) -> int:
             pipeline_kwargs,
             args.inputs,
             args.out,
-            workers=args.workers or 1,
-            cpus_per_worker=args.cpus_per_worker,
-            gpus_per_worker=args.gpus_per_worker,
-            address=address,
-            segment_frames=getattr(args, "segment_frames", None),
-            overlap=getattr(args, "overlap", None),
-            cameras_per_task=getattr(args, "cameras_per_task", None),
-            resume=args.resume,
-            force=args.force,
-            fps=args.fps,
-            online=args.online,
-            progress=False if args.quiet else None,
+            options=_run_options(args),
+            segmenting=_segment_options(args),
+            engine_options=RayOptions(
+                workers=args.workers or 1,
+                cpus_per_worker=args.cpus_per_worker,
+                gpus_per_worker=args.gpus_per_worker,
+                address=address,
+            ),
             pipe=pipe,
         )
     except (OutputError, JobError) as exc:
@@ -416,9 +444,8 @@ def _run_ray(args, pipe, config) -> int:
 
 def _run_segmented(args, pipe) -> int:
     """The job in time segments in this process (jaxface.scale.segments.run_segmented); exit codes as for the job."""
-    from jaxface.runner import JobError, OutputError
+    from jaxface.rundir import JobError, OutputError
     from jaxface.scale.local import run_segmented
-    from jaxface.scale.segments import DEFAULT_OVERLAP
 
     refused = [o for o, v in (("--video", args.video), ("--max-frames", args.max_frames)) if v]
     if refused:
@@ -429,14 +456,8 @@ def _run_segmented(args, pipe) -> int:
             pipe,
             args.inputs,
             args.out,
-            fps=args.fps,
-            segment_frames=args.segment_frames,
-            overlap=DEFAULT_OVERLAP if args.overlap is None else args.overlap,
-            cameras_per_task=args.cameras_per_task,
-            resume=args.resume,
-            force=args.force,
-            online=args.online,
-            progress=False if args.quiet else None,
+            options=_run_options(args),
+            segmenting=_segment_options(args),
         )
     except (OutputError, JobError) as exc:
         print(f"error: {exc}", file=sys.stderr)
@@ -456,9 +477,10 @@ def _run_segmented(args, pipe) -> int:
 
 def run(args) -> int:
     from jaxface.gallery import GalleryError
-    from jaxface.pipeline import FacePipeline, PipelineConfig
+    from jaxface.job.config import PipelineConfig
+    from jaxface.pipeline import FacePipeline
     from jaxface.run import run_to_directory
-    from jaxface.runner import JobError, OutputError
+    from jaxface.rundir import JobError, OutputError
     from jaxface.weights import WeightsError
 
     if args.resume and args.force:
@@ -529,19 +551,7 @@ def run(args) -> int:
     if args.segment_frames is not None:
         return _run_segmented(args, pipe)
     try:
-        report = run_to_directory(
-            pipe,
-            args.inputs,
-            args.out,
-            video=args.video,
-            resume=args.resume,
-            progress=False if args.quiet else None,
-            fps=args.fps,
-            checkpoint_every=args.checkpoint_every,
-            max_frames=args.max_frames,
-            force=args.force,
-            online=args.online,
-        )
+        report = run_to_directory(pipe, args.inputs, args.out, _run_options(args, plain=True))
     except (OutputError, JobError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2

@@ -9,12 +9,14 @@ from dataclasses import asdict
 from pathlib import Path
 
 from jaxface._fs import write_text_atomically
+from jaxface.job.checkpoint import differences, job_fingerprint, pipeline_metadata
+from jaxface.job.loop import check_job_arguments
+from jaxface.job.options import RunOptions, no_other_keywords, options_from
 from jaxface.rundir import (
     JOB_FILE,
     MANIFEST_FILE,
     SEGMENTS_DIR,
     InputGuard,
-    JobError,
     OutputError,
     ResumeError,
     RunFolderError,
@@ -25,10 +27,9 @@ from jaxface.rundir import (
     make_output_folder,
     read_json,
 )
-from jaxface.runner import _check_job_arguments, _differences, job_fingerprint, pipeline_metadata
 from jaxface.scale.segments import (
-    DEFAULT_OVERLAP,
     DONE_FORMAT,
+    SegmentOptions,
     interrupted_report,
     is_done,
     job_alignment,
@@ -81,7 +82,7 @@ def _prepare_folder(
                 f"--resume: {out} holds no segmented jaxface run ({SEGMENTS_DIR}/{JOB_FILE} missing or "
                 "unreadable); start again with --force, or use another folder"
             ) from None
-        problems = _differences(earlier, record)
+        problems = differences(earlier, record)
         if problems:
             raise ResumeError(
                 f"--resume: {out} holds another job's segments: "
@@ -110,31 +111,29 @@ def run_segmented(
     pipe,
     inputs,
     out_dir,
-    names=None,
-    fps=None,
-    segment_frames=None,
-    overlap: int = DEFAULT_OVERLAP,
-    resume: bool = False,
     *,
-    force: bool = False,
-    online: bool = False,
-    progress: bool | None = None,
-    iou_threshold: float | None = None,
-    min_frames: int | None = None,
-    cameras_per_task: int | None = None,
+    options: RunOptions | None = None,
+    segmenting: SegmentOptions | None = None,
+    **kwargs,
 ) -> dict:
     """The job in time segments, one after another in this process: plan, run every segment that is not done yet
     (``resume``: segments whose DONE record matches this job are kept), merge. Returns merge_segments' report
     (``status`` interrupted when a segment was interrupted: continue with ``resume``).
 
+    ``options`` (:class:`~jaxface.job.options.RunOptions`: ``names``, ``fps``, ``resume``, ``force``, ``online``,
+    ``progress``) and ``segmenting`` (:class:`~jaxface.scale.segments.SegmentOptions`: ``segment_frames``,
+    ``overlap``, ``cameras_per_task``, ``iou_threshold``, ``min_frames``), or their fields as keyword arguments.
     Segments of different cameras with the same frame range run together as one task (one run_job, the cameras
     batched: :mod:`jaxface.scale.tasks`); ``cameras_per_task`` caps a task (1: one camera per run_job)."""
-    if resume and force:
-        raise JobError(
-            "resume and force exclude each other: resume continues a run, force starts it again"
-        )
+    options = options_from(RunOptions, options, kwargs, "run_segmented")
+    segmenting = options_from(SegmentOptions, segmenting, kwargs, "run_segmented")
+    no_other_keywords(kwargs, "run_segmented")
+    options.refuse("segments", "video", "max_frames", "checkpoint_every", "store")
+    names, fps, resume, progress = options.names, options.fps, options.resume, options.progress
+    segment_frames, overlap = segmenting.segment_frames, segmenting.frames_of_overlap
+    cameras_per_task = segmenting.cameras_per_task
     inputs = list(inputs)
-    _check_job_arguments(inputs, names, fps, None)
+    check_job_arguments(inputs, names, fps, None)
     names = list(names) if names is not None else camera_names([str(i) for i in inputs])
     open_errors: list = []
     plan = plan_segments(
@@ -150,7 +149,7 @@ def run_segmented(
         print(f"error: {message}", file=sys.stderr)
     out = Path(out_dir)
     record = job_record(pipe, inputs, names, fps, segment_frames, overlap)
-    _prepare_folder(out, names, record, resume, force, inputs=inputs)
+    _prepare_folder(out, names, record, resume, options.force, inputs=inputs)
     (out / SEGMENTS_DIR).mkdir(exist_ok=True)
     write_text_atomically(out / SEGMENTS_DIR / JOB_FILE, json.dumps(record, indent=1))
     t0 = time.perf_counter()
@@ -190,11 +189,11 @@ def run_segmented(
         pipeline_metadata(pipe),
         plan,
         out,
-        final_names=not online,
+        final_names=not options.online,
         errors=open_errors,
         gallery=pipe.gallery,
-        iou_threshold=iou_threshold,
-        min_frames=min_frames,
+        iou_threshold=segmenting.iou_threshold,
+        min_frames=segmenting.min_frames,
         extra={
             "segments_run": ran,
             "segments_kept": kept,

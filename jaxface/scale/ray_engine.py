@@ -7,7 +7,7 @@ run as Ray actor tasks, the driver merges them into the outputs a single-process
   (:func:`jaxface.scale.tasks.plan_tasks`: the cameras' segments of one frame range together, whole cameras split
   over the workers) and hands the tasks to a :class:`ray.util.ActorPool`.
 * Each worker is a Ray actor holding ``cpus_per_worker`` CPUs (and ``gpus_per_worker`` GPUs): it builds the
-  :class:`~jaxface.pipeline.FacePipeline` once, compiles its step for the cameras of its first task (their batch and
+  :class:`~jaxface.job.engine.Engine` once, compiles its step for the cameras of its first task (their batch and
   canvas) through the shared persistent compilation cache (the first worker compiles, the others start once its
   programs are in the cache), and then runs task after task: one run_job of the task's cameras, batched
   (:func:`jaxface.scale.tasks.run_task`; a task of one segment: :func:`jaxface.scale.segments.run_segment`), each
@@ -35,22 +35,25 @@ import socket
 import sys
 import time
 import warnings
-from dataclasses import asdict
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 from jaxface._fs import write_text_atomically
 from jaxface.compile_cache import cache_stats, enable_compilation_cache
-from jaxface.pipeline import FacePipeline, PipelineConfig
+from jaxface.job.checkpoint import pipeline_metadata
+from jaxface.job.config import PipelineConfig
+from jaxface.job.engine import Engine
+from jaxface.job.options import RunOptions, no_other_keywords, options_from
+from jaxface.job.progress import Progress
 from jaxface.rundir import (
     JOB_FILE,
     RAY_STATE_DIR,
     SEGMENTS_DIR,
     JobError,
 )
-from jaxface.runner import pipeline_metadata
 from jaxface.scale.local import _prepare_folder, job_record
 from jaxface.scale.segments import (
-    DEFAULT_OVERLAP,
+    SegmentOptions,
     interrupted_report,
     is_done,
     job_alignment,
@@ -118,6 +121,28 @@ def check_engine_arguments(
                 f"has {cores}: use at most --workers {max(1, int(cores // cpus_per_worker))} (more workers than "
                 "cores only queue behind each other and each still compiles and holds a pipeline)"
             )
+
+
+@dataclass(frozen=True)
+class RayOptions:
+    """The Ray engine's settings (``jaxface track --workers/--cpus-per-worker/--gpus-per-worker/--ray``;
+    docs/scale.md). ``address`` None: a local Ray started (and stopped) by this run. ``keep_ray``: leave the Ray
+    instance running (tests, benchmarks)."""
+
+    workers: int = 1
+    cpus_per_worker: float = 1.0
+    gpus_per_worker: float = 0.0
+    address: str | None = None
+    retries: int = DEFAULT_RETRIES
+    object_store_mb: int = DEFAULT_OBJECT_STORE_MB
+    ray_temp_dir: str | Path | None = None
+    keep_ray: bool = False
+
+    def check(self) -> None:
+        """RayEngineError naming a value out of range (:func:`check_engine_arguments`)."""
+        check_engine_arguments(
+            self.workers, self.cpus_per_worker, self.gpus_per_worker, self.retries, self.address
+        )
 
 
 def check_address(address: str, timeout: float = CONNECT_TIMEOUT_S) -> None:
@@ -255,8 +280,8 @@ class SegmentWorker:
         segments = [seg] if segments is None else list(segments)
         try:
             folder.mkdir(parents=True, exist_ok=True)
-            tmp = folder / f".{self.pid}.json.tmp"
-            tmp.write_text(
+            write_text_atomically(  # a status file for people and tests: not worth a sync
+                folder / f"{self.pid}.json",
                 json.dumps(
                     {
                         "pid": self.pid,
@@ -265,9 +290,9 @@ class SegmentWorker:
                         "segments": [asdict(s) for s in segments],
                         "time": time.time(),
                     }
-                )
+                ),
+                durable=False,
             )
-            os.replace(tmp, folder / f"{self.pid}.json")
         except OSError:
             pass  # a status file is for people and tests; the segment's own outputs decide
 
@@ -379,11 +404,11 @@ def pipeline_config(kwargs: dict):
 
 
 def build_pipeline(kwargs: dict):
-    """The FacePipeline of ``pipeline_kwargs``: gallery, weights, recognizer, detector, config (a dict of
+    """The Engine of ``pipeline_kwargs``: gallery, weights, recognizer, detector, config (a dict of
     PipelineConfig fields)."""
 
     rest = {k: v for k, v in kwargs.items() if k != "config"}
-    return FacePipeline(config=pipeline_config(kwargs), **rest)
+    return Engine(config=pipeline_config(kwargs), **rest)
 
 
 def _cache_has_programs(cache_dir) -> bool:
@@ -475,65 +500,26 @@ def _check_cluster(ray, workers, cpus_per_worker, gpus_per_worker, address) -> d
 
 
 # ---- the driver ----------------------------------------------------------------------------------------------------
-class _Progress:
-    def __init__(self, total_segments: int, total_frames: int, enabled: bool):
-        self.total_segments, self.total_frames, self.enabled = total_segments, total_frames, enabled
-        self.t0 = time.perf_counter()
-        self.segments = self.frames = 0
-
-    def add(self, frames: int, skipped: bool = False) -> None:
-        self.segments += 1
-        if not skipped:
-            self.frames += frames
-        else:
-            self.total_frames -= frames
-        if not self.enabled:
-            return
-        elapsed = time.perf_counter() - self.t0
-        rate = self.frames / elapsed if elapsed > 0 else 0.0
-        left = self.total_frames - self.frames
-        eta = f"  ETA {int(left / rate // 60)}:{int(left / rate % 60):02d}" if rate > 0 else ""
-        sys.stderr.write(
-            f"\rsegments {self.segments}/{self.total_segments}  camera-frames {self.frames}/{self.total_frames}"
-            f"  {rate:.1f}/s{eta}   "
-        )
-        sys.stderr.flush()
-
-    def close(self) -> None:
-        if self.enabled:
-            sys.stderr.write("\n")
-
-
 def run_with_ray(
     pipeline_kwargs: dict,
     inputs: list,
     out_dir,
     *,
-    workers: int = 1,
-    cpus_per_worker: float = 1.0,
-    gpus_per_worker: float = 0.0,
-    address: str | None = None,
-    segment_frames: int | None = None,
-    overlap: int | None = None,
-    resume: bool = False,
-    force: bool = False,
-    retries: int = DEFAULT_RETRIES,
-    names: list[str] | None = None,
-    fps: float | None = None,
-    online: bool = False,
-    progress: bool | None = None,
+    options: RunOptions | None = None,
+    segmenting: SegmentOptions | None = None,
+    engine_options: RayOptions | None = None,
     pipe=None,
-    object_store_mb: int = DEFAULT_OBJECT_STORE_MB,
-    ray_temp_dir=None,
-    keep_ray: bool = False,
-    cameras_per_task: int | None = None,
+    **kwargs,
 ) -> dict:
     """Run the job's segments on Ray workers and merge them into ``out_dir`` (see the module docstring).
 
-    ``pipeline_kwargs``: what each worker builds its FacePipeline from (``gallery``, ``weights``, ``recognizer``,
+    ``pipeline_kwargs``: what each worker builds its Engine from (``gallery``, ``weights``, ``recognizer``,
     ``detector`` and ``config``, a dict of PipelineConfig fields); ``pipe``: the driver's own pipeline of the same
     arguments when it already has one (metadata and fingerprints; else it is built here, without compiling).
-    ``segment_frames`` None: whole cameras. ``keep_ray``: leave the Ray instance running (tests, benchmarks).
+    ``options`` (:class:`~jaxface.job.options.RunOptions`: ``names``, ``fps``, ``resume``, ``force``, ``online``,
+    ``progress``), ``segmenting`` (:class:`~jaxface.scale.segments.SegmentOptions`; ``segment_frames`` None: whole
+    cameras) and ``engine_options`` (:class:`RayOptions`: ``workers``, ``cpus_per_worker``, ``gpus_per_worker``,
+    ``address``, ``retries``, ``object_store_mb``, ``ray_temp_dir``, ``keep_ray``), or their fields as keywords.
     The segments to run are grouped into tasks (:func:`jaxface.scale.tasks.plan_tasks`: the cameras' segments of
     one frame range together, whole cameras split into ``workers`` tasks; ``cameras_per_task`` caps a task, 1 runs
     one camera per task); each task is one run_job on one worker, its cameras batched.
@@ -542,25 +528,24 @@ def run_with_ray(
     RayEngineError / JobError / OutputError (the CLI's exit 2) before any segment runs.
     """
     t_start = time.perf_counter()
-    if resume and force:
-        raise JobError(
-            "resume and force exclude each other: resume continues a run, force starts it again"
-        )
-    check_engine_arguments(workers, cpus_per_worker, gpus_per_worker, retries, address)
-
+    options = options_from(RunOptions, options, kwargs, "run_with_ray")
+    segmenting = options_from(SegmentOptions, segmenting, kwargs, "run_with_ray")
+    engine_options = options_from(RayOptions, engine_options, kwargs, "run_with_ray")
+    no_other_keywords(kwargs, "run_with_ray")
+    options.refuse("Ray workers", "video", "max_frames", "checkpoint_every", "store")
+    engine_options.check()
     try:
-        plan_tasks([], workers, cameras_per_task)
+        plan_tasks([], engine_options.workers, segmenting.cameras_per_task)
     except ValueError as exc:
         raise RayEngineError(str(exc)) from None
-    overlap = DEFAULT_OVERLAP if overlap is None else overlap
     config = pipe.config if pipe is not None else pipeline_config(pipeline_kwargs)
     open_errors: list = []
     segments = plan_segments(  # bad segment lengths are refused before any model loads
         inputs,
-        names,
-        segment_frames,
-        overlap,
-        fps,
+        options.names,
+        segmenting.segment_frames,
+        segmenting.frames_of_overlap,
+        options.fps,
         align=job_alignment(config),
         errors=open_errors,
     )
@@ -569,71 +554,77 @@ def run_with_ray(
     for _name, message in open_errors:
         print(f"error: {message}", file=sys.stderr)
     out = Path(out_dir)
-    # the folder rules and the job record of the in-process segmented driver: a run on Ray and one in this
-    # process are the same job, and either can --resume the other's segments
-    names = [str(n) for n in names] if names is not None else camera_names([str(i) for i in inputs])
-    record = job_record(pipe, inputs, names, fps, segment_frames, overlap)
-    _prepare_folder(out, names, record, resume, force, inputs=inputs)
-    if not resume:
-        shutil.rmtree(out / RAY_STATE_DIR, ignore_errors=True)  # status files of an interrupted run
-    (out / SEGMENTS_DIR).mkdir(exist_ok=True)
-    write_text_atomically(out / SEGMENTS_DIR / JOB_FILE, json.dumps(record, indent=1))
-    fingerprints = segment_fingerprints(pipe, segments, fps)
-    done = [s for s in segments if resume and is_done(out, s, fingerprints[(s.camera, s.index)])]
-    todo = [s for s in segments if s not in done]
-    tasks = plan_tasks(todo, workers, cameras_per_task, plan=segments)
-    if resume:
-        print(
-            f"note: --resume: {len(done)} of {len(segments)} segment(s) already done, {len(todo)} to run",
-            file=sys.stderr,
-        )
-    bar = _Progress(
-        len(segments),
-        sum(s.stop - s.start for s in segments),
-        sys.stderr.isatty() if progress is None else bool(progress),
+    done, tasks, fingerprints = _prepare_run(
+        pipe, inputs, out, segments, options, segmenting, engine_options
     )
-    for s in done:
-        bar.add(s.stop - s.start, skipped=True)
-    engine: dict = {
-        "engine": "ray",
-        "address": address,
-        "workers": workers,
-        "cpus_per_worker": cpus_per_worker,
-        "gpus_per_worker": gpus_per_worker,
-        "retries": retries,
-        "segments_total": len(segments),
-        "segments_skipped": len(done),
-        "tasks_total": len(tasks),
-        "cameras_per_task": cameras_per_task,
-        "segments": [],
-        "tasks": [],
-        "failed": [],
-    }
+    bar = Progress(
+        sum(s.stop - s.start for s in segments),
+        sys.stderr.isatty() if options.progress is None else bool(options.progress),
+        unit="camera-frame",
+    )
+    bar.skip(sum(s.stop - s.start for s in done))
+    engine = _engine_record(engine_options, segmenting, segments, done, tasks)
     status = "complete"
     try:
-        if todo:
+        if tasks:
             status = _run_tasks_on_ray(
-                pipeline_kwargs,
-                out,
-                tasks,
-                fingerprints,
-                fps,
-                engine,
-                bar,
-                workers=workers,
-                cpus_per_worker=cpus_per_worker,
-                gpus_per_worker=gpus_per_worker,
-                address=address,
-                retries=retries,
-                object_store_mb=object_store_mb,
-                ray_temp_dir=ray_temp_dir,
-                keep_ray=keep_ray,
+                pipeline_kwargs, out, tasks, fingerprints, options.fps, engine, bar, engine_options
             )
     finally:
         bar.close()
     if status == "interrupted":
         return _interrupted(out, segments, done, engine)
-    return _merge(pipe, segments, out, online, open_errors, engine, t_start)
+    return _merge(pipe, segments, out, options.online, open_errors, engine, t_start, segmenting)
+
+
+def _prepare_run(pipe, inputs, out: Path, segments, options, segmenting, engine_options):
+    """The folder rules and the job record of the in-process segmented driver (a run on Ray and one in this
+    process are the same job, and either can --resume the other's segments); returns the segments already done,
+    the tasks to run and every segment's fingerprint."""
+    names = (
+        [str(n) for n in options.names]
+        if options.names is not None
+        else camera_names([str(i) for i in inputs])
+    )
+    record = job_record(
+        pipe, inputs, names, options.fps, segmenting.segment_frames, segmenting.frames_of_overlap
+    )
+    _prepare_folder(out, names, record, options.resume, options.force, inputs=inputs)
+    if not options.resume:
+        shutil.rmtree(out / RAY_STATE_DIR, ignore_errors=True)  # status files of an interrupted run
+    (out / SEGMENTS_DIR).mkdir(exist_ok=True)
+    write_text_atomically(out / SEGMENTS_DIR / JOB_FILE, json.dumps(record, indent=1))
+    fingerprints = segment_fingerprints(pipe, segments, options.fps)
+    done = [
+        s for s in segments if options.resume and is_done(out, s, fingerprints[(s.camera, s.index)])
+    ]
+    todo = [s for s in segments if s not in done]
+    tasks = plan_tasks(todo, engine_options.workers, segmenting.cameras_per_task, plan=segments)
+    if options.resume:
+        print(
+            f"note: --resume: {len(done)} of {len(segments)} segment(s) already done, {len(todo)} to run",
+            file=sys.stderr,
+        )
+    return done, tasks, fingerprints
+
+
+def _engine_record(engine_options: RayOptions, segmenting, segments, done, tasks) -> dict:
+    """``summary.json``'s ``run.engine`` as it starts; the run fills in times, tasks and failures."""
+    return {
+        "engine": "ray",
+        "address": engine_options.address,
+        "workers": engine_options.workers,
+        "cpus_per_worker": engine_options.cpus_per_worker,
+        "gpus_per_worker": engine_options.gpus_per_worker,
+        "retries": engine_options.retries,
+        "segments_total": len(segments),
+        "segments_skipped": len(done),
+        "tasks_total": len(tasks),
+        "cameras_per_task": segmenting.cameras_per_task,
+        "segments": [],
+        "tasks": [],
+        "failed": [],
+    }
 
 
 def _interrupted(out: Path, segments, done, engine: dict) -> dict:
@@ -654,7 +645,7 @@ def _interrupted(out: Path, segments, done, engine: dict) -> dict:
 
 
 def _merge(
-    pipe, segments, out: Path, online: bool, open_errors, engine: dict, t_start: float
+    pipe, segments, out: Path, online: bool, open_errors, engine: dict, t_start: float, segmenting
 ) -> dict:
     """Merge the segments into OUTDIR (as the in-process driver does) and report the engine's numbers."""
     t0 = time.perf_counter()
@@ -665,6 +656,8 @@ def _merge(
         final_names=not online,
         errors=open_errors,
         gallery=pipe.gallery,
+        iou_threshold=segmenting.iou_threshold,
+        min_frames=segmenting.min_frames,
         extra={"engine": _summarise(engine)},
     )
     engine["merge_s"] = round(time.perf_counter() - t0, 3)
@@ -682,57 +675,37 @@ def _merge(
 
 
 def _run_tasks_on_ray(
-    pipeline_kwargs,
-    out,
-    tasks,
-    fingerprints,
-    fps,
-    engine: dict,
-    bar,
-    *,
-    workers,
-    cpus_per_worker,
-    gpus_per_worker,
-    address,
-    retries,
-    object_store_mb,
-    ray_temp_dir,
-    keep_ray,
+    pipeline_kwargs, out, tasks, fingerprints, fps, engine: dict, bar, engine_options: RayOptions
 ) -> str:
     """Start (or join) Ray, check the cluster and run ``tasks`` on actors; returns complete / interrupted. A Ray
-    this call started is shut down again unless ``keep_ray``."""
+    this call started is shut down again unless ``engine_options.keep_ray``."""
     from jaxface.compile_cache import active_cache_dir, configured_cache_dir
 
+    o = engine_options
     cache_dir = active_cache_dir() or configured_cache_dir()
-    gpus = None if gpus_per_worker > 0 else 0
+    gpus = None if o.gpus_per_worker > 0 else 0
     ray, started_here = None, False
     try:
         t0 = time.perf_counter()
         ray, started_here = start_ray(
-            address, available_cpus(), gpus, object_store_mb, ray_temp_dir
+            o.address, available_cpus(), gpus, o.object_store_mb, o.ray_temp_dir
         )
         engine["ray_start_s"] = round(time.perf_counter() - t0, 3)
-        engine["cluster"] = _check_cluster(ray, workers, cpus_per_worker, gpus_per_worker, address)
-        return _run_on_actors(
-            ray,
-            pipeline_kwargs,
-            out,
-            tasks,
-            fingerprints,
-            fps,
-            workers=min(workers, len(tasks)),
-            cpus_per_worker=cpus_per_worker,
-            gpus_per_worker=gpus_per_worker,
-            retries=retries,
-            cache_dir=cache_dir,
-            engine=engine,
-            bar=bar,
-            pin=worker_cpu_sets(min(workers, len(tasks)), cpus_per_worker)
-            if address is None
-            else None,
+        engine["cluster"] = _check_cluster(
+            ray, o.workers, o.cpus_per_worker, o.gpus_per_worker, o.address
         )
+        workers = min(o.workers, len(tasks))
+        pin = worker_cpu_sets(workers, o.cpus_per_worker) if o.address is None else None
+        actors = _start_actors(
+            ray, pipeline_kwargs, out, tasks, fps, workers, o, cache_dir, engine, pin
+        )
+        try:
+            return _run_on_actors(ray, actors, tasks, fingerprints, o.retries, engine, bar)
+        finally:
+            for a in actors:
+                ray.kill(a)
     finally:
-        if ray is not None and started_here and not keep_ray:
+        if ray is not None and started_here and not o.keep_ray:
             ray.shutdown()
 
 
@@ -801,39 +774,24 @@ def _task_shapes(task, fps, config) -> list | None:
     return shapes
 
 
-def _run_on_actors(
-    ray,
-    pipeline_kwargs,
-    out: Path,
-    tasks,
-    fingerprints,
-    fps,
-    *,
-    workers,
-    cpus_per_worker,
-    gpus_per_worker,
-    retries,
-    cache_dir,
-    engine,
-    bar,
-    pin=None,
-) -> str:
-    """Start the actors (the first one alone, so that the others find its programs in the cache), run every
-    task of ``tasks`` (:class:`jaxface.scale.tasks.Task`) through an ActorPool, record results in ``engine``.
-    Worker ``i`` is warmed up for the cameras of task ``i`` (the pool hands the first tasks out in order), so its
-    first task does not compile. Returns complete / interrupted."""
-    from ray.util import ActorPool
-
+def _start_actors(
+    ray, pipeline_kwargs, out: Path, tasks, fps, workers, o: RayOptions, cache_dir, engine, pin
+):
+    """Start ``workers`` actors, each warmed up for the cameras of task ``i`` (the pool hands the first tasks out
+    in order, so a worker's first task does not compile). With a cold cache the first worker compiles alone and
+    the others load its programs; with a cache that already holds programs all start at once (waiting would cost
+    the first worker's start time on every run). Returns the ready actors."""
     actor = _actor_class(ray).options(
-        num_cpus=cpus_per_worker,
-        num_gpus=gpus_per_worker,
+        num_cpus=o.cpus_per_worker,
+        num_gpus=o.gpus_per_worker,
         max_restarts=-1,
-        max_task_retries=retries,
-        runtime_env={"env_vars": worker_environment(cpus_per_worker, gpus_per_worker, cache_dir)},
+        max_task_retries=o.retries,
+        runtime_env={
+            "env_vars": worker_environment(o.cpus_per_worker, o.gpus_per_worker, cache_dir)
+        },
     )
     config = pipeline_kwargs.get("config")
     warm = [_task_shapes(tasks[i % len(tasks)], fps, config) for i in range(workers)]
-
     engine["cpu_sets"] = pin
 
     def start(i):
@@ -842,8 +800,6 @@ def _run_on_actors(
         )
 
     t0 = time.perf_counter()
-    # a cold cache: the first worker compiles alone and the others load its programs; a cache that already holds
-    # programs: all start at once (waiting would cost the first worker's start time on every run)
     stagger = workers > 1 and not _cache_has_programs(cache_dir)
     engine["staggered_start"] = stagger
     actors = [start(i) for i in range(1 if stagger else workers)]
@@ -859,6 +815,15 @@ def _run_on_actors(
         raise RayEngineError(f"a Ray worker could not build the pipeline: {exc}") from exc
     engine["workers_ready_s"] = round(time.perf_counter() - t0, 3)
     engine["worker_start"] = ready
+    return actors
+
+
+def _run_on_actors(ray, actors, tasks, fingerprints, retries: int, engine: dict, bar) -> str:
+    """Run every task of ``tasks`` (:class:`jaxface.scale.tasks.Task`) through an ActorPool of ``actors``,
+    recording results and failures in ``engine``. Returns complete / interrupted (Ctrl-C)."""
+    from ray.util import ActorPool
+
+    t0 = time.perf_counter()
     pool = ActorPool(actors)
     submitted: dict = {}
 
@@ -888,45 +853,11 @@ def _run_on_actors(
                 print(f"error: {message.splitlines()[0]}", file=sys.stderr)
                 engine["failed"].append({"error": message.splitlines()[0]})
                 continue
-            index, w = result["task"], result["worker"]
-            finished.add(index)
-            driver_s = round(time.perf_counter() - submitted[index], 4)
-            engine["tasks"].append(
-                {
-                    "task": index,
-                    "segments": [[seg["camera"], seg["index"]] for seg in result["segments"]],
-                    "frames": sum(seg["stop"] - seg["start"] for seg in result["segments"]),
-                    "driver_s": driver_s,
-                    "overhead_s": round(driver_s - w["wall_s"], 4),
-                    "worker": w,
-                }
+            finished.add(result["task"])
+            _record_task(
+                engine, result, round(time.perf_counter() - submitted[result["task"]], 4), bar
             )
-            for seg, rep in zip(result["segments"], result["reports"]):
-                engine["segments"].append(
-                    {
-                        "camera": seg["camera"],
-                        "index": seg["index"],
-                        "task": index,
-                        "frames": seg["stop"] - seg["start"],
-                        "status": rep.get("status"),
-                        "errors": rep.get("errors"),
-                        "driver_s": driver_s,
-                        "worker": w,
-                    }
-                )
-                bar.add(seg["stop"] - seg["start"])
-                if rep.get("status") != "complete":  # merge_segments names it too
-                    engine["failed"].append(
-                        {
-                            "camera": seg["camera"],
-                            "index": seg["index"],
-                            "task": index,
-                            "error": f"{seg['camera']} segment {seg['index']}: status {rep.get('status')}",
-                        }
-                    )
     except KeyboardInterrupt:
-        for a in actors:
-            ray.kill(a)
         return "interrupted"
     missing = [
         f"{s.camera} segment {s.index}"
@@ -938,6 +869,43 @@ def _run_on_actors(
         if "camera" not in entry and missing:
             entry["segments_not_done"] = missing
     engine["elapsed_segments_s"] = round(time.perf_counter() - t0, 3)
-    for a in actors:
-        ray.kill(a)
     return "complete"
+
+
+def _record_task(engine: dict, result: dict, driver_s: float, bar) -> None:
+    """One finished task in ``engine``: its times, its segments' statuses, a failure per incomplete segment."""
+    index, w = result["task"], result["worker"]
+    engine["tasks"].append(
+        {
+            "task": index,
+            "segments": [[seg["camera"], seg["index"]] for seg in result["segments"]],
+            "frames": sum(seg["stop"] - seg["start"] for seg in result["segments"]),
+            "driver_s": driver_s,
+            "overhead_s": round(driver_s - w["wall_s"], 4),
+            "worker": w,
+        }
+    )
+    for seg, rep in zip(result["segments"], result["reports"]):
+        engine["segments"].append(
+            {
+                "camera": seg["camera"],
+                "index": seg["index"],
+                "task": index,
+                "frames": seg["stop"] - seg["start"],
+                "status": rep.get("status"),
+                "errors": rep.get("errors"),
+                "driver_s": driver_s,
+                "worker": w,
+            }
+        )
+        done = len(engine["segments"]) + engine["segments_skipped"]
+        bar.advance(seg["stop"] - seg["start"], f"{done}/{engine['segments_total']} segments")
+        if rep.get("status") != "complete":  # merge_segments names it too
+            engine["failed"].append(
+                {
+                    "camera": seg["camera"],
+                    "index": seg["index"],
+                    "task": index,
+                    "error": f"{seg['camera']} segment {seg['index']}: status {rep.get('status')}",
+                }
+            )

@@ -6,7 +6,7 @@ by a worker), and stitched into one run's outputs (docs/scale.md, "Time segments
   the segment before it) and decodes from ``overlap`` frames earlier, rounded down to a multiple of ``align`` (the
   job's ``lcm(detect_every, recognize_every)``, so that the detector and the periodic recognition run on the same
   frames as in one run of the whole camera).
-* :func:`run_segment`: one segment with :func:`jaxface.runner.run_job` into ``OUTDIR/.jaxface_segments/<camera>/
+* :func:`run_segment`: one segment with :func:`jaxface.job.loop.run_job` into ``OUTDIR/.jaxface_segments/<camera>/
   <index>`` (absolute frame numbers in the rows, the track store written, online names), then an atomic ``DONE.json``
   with the job's and the segment's fingerprint and the sha256 of its files (:func:`is_done` checks all of it).
 * :func:`merge_segments`: per camera, consecutive segments' tracks are matched over the frames both decoded
@@ -38,6 +38,11 @@ from jaxface._fs import write_text_atomically
 from jaxface._sqlite import sqlite_uri
 from jaxface.batch import BatchError, finalize
 from jaxface.gallery import Gallery
+from jaxface.job.cameras import camera_scales
+from jaxface.job.checkpoint import describe_input, job_fingerprint
+from jaxface.job.loop import check_job_arguments, run_job
+from jaxface.job.sinks import DirectorySink
+from jaxface.job.store_sink import attach_store
 from jaxface.rundir import (
     CSV_COLUMNS,
     CSV_FIELDS,
@@ -49,6 +54,7 @@ from jaxface.rundir import (
     JobError,
     OutputError,
     RunFolderError,
+    SummaryBuilder,
     csv_fields,
     csv_name,
     file_digest,
@@ -60,21 +66,31 @@ from jaxface.rundir import (
     summary_text,
     with_track_id,
 )
-from jaxface.runner import (
-    DirectorySink,
-    SummaryBuilder,
-    _check_job_arguments,
-    camera_scales,
-    describe_input,
-    job_fingerprint,
-    run_job,
-)
-from jaxface.trackstore import StoreError, attach_store, create_store
+from jaxface.trackstore import StoreError, create_store
 from jaxface.video import FrameSource, SourceError, camera_names, open_source
 from tracking.stitch import IOU_THRESHOLD, MIN_FRAMES, Part, TrackRows, chain_parts
 
 DONE_FORMAT = 1
 DEFAULT_OVERLAP = 25  # frames: 1 s at 25 fps; tracks are confirmed after min_hits (3) of them
+
+
+@dataclass(frozen=True)
+class SegmentOptions:
+    """How a run is cut into time segments and merged again (``jaxface track --segment-frames/--overlap/
+    --cameras-per-task``; docs/scale.md). ``segment_frames`` None: whole cameras (the Ray driver's default).
+    ``iou_threshold`` / ``min_frames``: the stitching of tracks across a cut (None: tracking.stitch's defaults)."""
+
+    segment_frames: int | None = None
+    overlap: int | None = DEFAULT_OVERLAP
+    cameras_per_task: int | None = None
+    iou_threshold: float | None = None
+    min_frames: int | None = None
+
+    @property
+    def frames_of_overlap(self) -> int:
+        return DEFAULT_OVERLAP if self.overlap is None else self.overlap
+
+
 _STORE_TABLES = (
     "recognitions",
     "thumbnails",
@@ -157,7 +173,7 @@ def plan_segments(
             "segment must own frames beyond the ones it shares with the segment before it"
         )
     inputs = list(inputs)
-    _check_job_arguments(inputs, names, fps, None)
+    check_job_arguments(inputs, names, fps, None)
     names = list(names) if names is not None else camera_names([str(i) for i in inputs])
     out: list[Segment] = []
     for c, (item, name) in enumerate(zip(inputs, names)):
@@ -328,7 +344,7 @@ def is_done(out_dir, seg: Segment, fingerprint: dict | None = None) -> bool:
 
 def _camera_scale(pipe, seg: Segment, fps=None) -> float | None:
     """With the automatic scale (``config.scale`` None) the job decides a camera's scale from its first frames
-    (``jaxface.runner.camera_scales``); a segment would probe its own first frames instead, so the camera's scale is
+    (``jaxface.job.cameras.camera_scales``); a segment would probe its own first frames instead, so the camera's scale is
     decided here from the camera's first frames and the segment runs at it. None when the scale is fixed."""
     if getattr(pipe.config, "scale", 1.0) is not None:
         return None
@@ -350,7 +366,7 @@ def run_segment(
     fingerprint: dict | None = None,
     progress: bool | None = False,
 ) -> dict:
-    """Process frames ``[seg.start, seg.stop)`` of one camera with :func:`jaxface.runner.run_job` into
+    """Process frames ``[seg.start, seg.stop)`` of one camera with :func:`jaxface.job.loop.run_job` into
     :func:`segment_dir` (absolute frame numbers, the track store, online names; no batch pass), then write
     ``DONE.json`` when it completed. Returns run_job's report. Re-running a segment replaces its folder."""
 
@@ -629,7 +645,7 @@ def merge_segments(
 ) -> dict:
     """Stitch every camera's segments and write OUTDIR as one run would (CSVs, ``summary.json``, ``tracks.db``), then
     the batch pass (``final_names``; else the online names stay) and the report page. ``pipe_meta`` is
-    :func:`jaxface.runner.pipeline_metadata` of the pipeline that ran the segments (threshold, gallery path,
+    :func:`jaxface.job.checkpoint.pipeline_metadata` of the pipeline that ran the segments (threshold, gallery path,
     recogniser identity); ``gallery`` an opened Gallery to use instead of opening ``pipe_meta['gallery']``.
     ``errors``: (camera, message) of cameras that could not be opened. A segment that is not done (failed, missing)
     is reported and its camera's other segments are kept (ids start afresh after the gap). Returns a report dict

@@ -1,5 +1,5 @@
 """Multi-camera tasks for the segment engines (docs/scale.md, "Tasks"): several cameras' segments of the same
-frame range run together in ONE :func:`jaxface.runner.run_job` call (one compiled step, the cameras batched as in a
+frame range run together in ONE :func:`jaxface.job.loop.run_job` call (one compiled step, the cameras batched as in a
 plain run), and every camera's outputs land in its own segment folder (:func:`jaxface.scale.segments.segment_dir`: its
 CSV, its track store, its ``DONE.json`` with that segment's fingerprint), so that ``is_done``, ``--resume`` and
 ``merge_segments`` are unchanged and resume stays per segment.
@@ -29,8 +29,11 @@ from dataclasses import asdict, dataclass, replace
 import numpy as np
 
 from jaxface._fs import write_text_atomically
+from jaxface.job.cameras import camera_scales, slice_state
+from jaxface.job.loop import run_job
+from jaxface.job.sinks import DirectorySink
+from jaxface.job.store_sink import attach_store
 from jaxface.rundir import file_digest, strict_json
-from jaxface.runner import DirectorySink, _slice_state, camera_scales, run_job
 from jaxface.scale.segments import (
     DONE_FILE,
     DONE_FORMAT,
@@ -41,7 +44,6 @@ from jaxface.scale.segments import (
     segment_dir,
     segment_fingerprint,
 )
-from jaxface.trackstore import attach_store
 from jaxface.video import SourceError, open_source
 
 WHOLE = "whole"  # the key of a camera's only segment
@@ -244,7 +246,7 @@ class TaskSink:
     def checkpoint(self, step: int, state, identities):
 
         for c, store in enumerate(self.opened):
-            store.checkpoint(step, _slice_state(state, [c]), _camera_identities(identities, c))
+            store.checkpoint(step, slice_state(state, [c]), _camera_identities(identities, c))
 
     def camera_report(self, report: dict, k: int) -> dict:
         """run_job's report as a one-camera run of task camera ``k`` reports it."""
