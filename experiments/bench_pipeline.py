@@ -24,8 +24,8 @@ ENROL = ("lin_manuel_miranda", "alex_lacamoire", "obama")
 
 def _gallery(pipe, path):
     from jaxface._shared import shared_path
-    from jaxface.detector import read_image
     from jaxface.gallery import Gallery
+    from jaxface.images import read_image
 
     gallery = Gallery.create(path, pipe.recognizer.identity)
     for person in ENROL:

@@ -11,7 +11,7 @@ Two kinds of finished runs are read (no frame is decoded here; the runs are made
   ``experiments/eval_grouping.py --recognizers mobilefacenet --keep DIR`` leaves them: ``DIR/run_mobilefacenet``,
   ``DIR/run_mobilefacenet_s0.333``. Scored as eval_grouping's ``scores`` (BCubed and pairwise, tracks and faces).
 
-Variants: frontalness ``offset`` / ``pose`` (jaxface.trackstore.FRONTALNESS_METHODS; the quality of every stored face
+Variants: frontalness ``offset`` / ``pose`` (jaxface.quality.FRONTALNESS_METHODS; the quality of every stored face
 is recomputed from its stored score, size and points) x vote gate off / |yaw| > 45 degrees / the default gate (|yaw| > 60). Everything else is the
 batch pass's default (unweighted votes, quality floor MIN_GROUP_QUALITY, groups take names from the run). Also the
 cost of reading the evidence with each frontalness (what relabel pays per stored recognition), medians of repeats.

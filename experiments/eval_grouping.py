@@ -531,8 +531,9 @@ def names_gallery(path: Path, clips, weights):
     """Three enrolment frames per clip (the labelled face) and the largest face of every photo of identities/
     (not unknown/), as the identity evaluation enrols them."""
     from experiments.identity_eval.data import _face_in_box, read_frame
-    from jaxface.detector import FaceDetector, read_image
+    from jaxface.detector import FaceDetector
     from jaxface.gallery import Gallery
+    from jaxface.images import read_image
     from jaxface.recognizer import Recognizer
 
     det, rec = FaceDetector(weights), Recognizer(weights)
@@ -991,8 +992,9 @@ def build_partial_gallery(path: Path, weights, rec: str, threshold: float | None
     the labelled face, and every photo of identities/ of the two hamilton people (Lin-Manuel Miranda, Alex
     Lacamoire; largest face) so that hamilton's tracks can be named too."""
     from experiments.identity_eval.data import _face_in_box, read_frame
-    from jaxface.detector import FaceDetector, read_image
+    from jaxface.detector import FaceDetector
     from jaxface.gallery import Gallery
+    from jaxface.images import read_image
     from jaxface.recognizer import Recognizer
 
     det, recog = FaceDetector(weights), Recognizer(weights, rec)

@@ -115,7 +115,7 @@ def faces_and_landmarks(weights, items):
 def conversion_check(faces) -> dict:
     from jaxface.landmarks import FIVE_FROM_17, crop_boxes
     from jaxface.pose import pose_from_5, pose_from_17
-    from jaxface.trackstore import frontalness
+    from jaxface.quality import frontalness
 
     lm5 = np.stack([f["lm5"] for f in faces]).astype(np.float64)
     lm17 = np.stack([f["lm17"] for f in faces]).astype(np.float64)
@@ -311,7 +311,7 @@ def labelled(rows, cams_by_path, run_cams):
 def pose_sources(rows, lm17):
     """name -> (frontal score per recognition in [0, 1], angles or None)."""
     from jaxface.pose import pose_from_5, pose_from_17, pose_quality
-    from jaxface.trackstore import frontalness
+    from jaxface.quality import frontalness
 
     lm5 = np.stack([r["lm5"] for r in rows])
     a5, a17 = pose_from_5(lm5), pose_from_17(lm17)
@@ -359,7 +359,8 @@ def names_with_quality(run_dir, cams, gallery, rows, sources, thresholds) -> dic
     from experiments.eval_grouping import score_names
     from jaxface import batch
     from jaxface.gallery import Gallery
-    from jaxface.trackstore import open_store, size_term
+    from jaxface.quality import size_term
+    from jaxface.trackstore import open_store
 
     db = open_store(run_dir)
     # the quality as this measurement was made (nose-offset frontalness); experiments/eval_face_quality.py compares
@@ -438,7 +439,7 @@ def cost(weights, repeats: int) -> dict:
 
     from jaxface.landmarks import LandmarkDetector
     from jaxface.pose import MODEL17_MM, pose_from_5, pose_from_5_batch, pose_from_17, project
-    from jaxface.trackstore import frontalness
+    from jaxface.quality import frontalness
 
     lmk = LandmarkDetector(weights, "pfld17")
     rng = np.random.default_rng(0)

@@ -72,7 +72,7 @@ def list_video_frames(root: Path, per_clip: int) -> list[tuple[str, Path, tuple[
 
 def detect_main_faces(detector, photos, min_score: float = 0.5, centres=None):
     """Per photo: (image, landmarks (5, 2) of the largest face, box, score, number of faces) or None."""
-    from jaxface.detector import read_image
+    from jaxface.images import read_image
 
     images = [read_image(path)[0] for _, path in photos]
     results = []

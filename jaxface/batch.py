@@ -46,6 +46,7 @@ from jaxface.gallery import (
     default_threshold,
 )
 from jaxface.pose import pose_from_5_batch, pose_frontalness
+from jaxface.quality import FRONTALNESS, face_quality, size_term
 from jaxface.report import thumbnail_header_problem, write_report
 from jaxface.rundir import (
     BATCH_PLAN,
@@ -70,14 +71,11 @@ from jaxface.rundir import (
     with_identity,
 )
 from jaxface.trackstore import (
-    FRONTALNESS,
     STORE_FILE,
     TENTATIVE_TABLE,
     THUMBNAILS_PER_TRACK,
     StoreError,
-    face_quality,
     open_store,
-    size_term,
     store_meta,
 )
 

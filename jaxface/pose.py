@@ -28,7 +28,7 @@ makes the result independent of where the face is in the frame and of its size.
 
 Pure numpy / OpenCV functions of their arguments (host side; solvePnP has no XLA form): about 0.1 ms per face
 (0.3-2.5 ms on the loaded 2-core machine). :func:`pose_frontalness` turns a pose into the face quality's frontalness
-term (jaxface.trackstore.frontalness) and :data:`VOTE_MAX_YAW_DEG` is the batch pass's vote gate (docs/pose.md).
+term (jaxface.quality.frontalness) and :data:`VOTE_MAX_YAW_DEG` is the batch pass's vote gate (docs/pose.md).
 """
 
 import math

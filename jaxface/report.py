@@ -48,6 +48,7 @@ from pathlib import Path
 from jaxface._fs import write_text_atomically
 from jaxface._sqlite import sqlite_uri
 from jaxface._text import displayable
+from jaxface.images import image_header
 from jaxface.rundir import (
     MAX_SUMMARY_BYTES,
     REPORT_FILE,
@@ -446,13 +447,11 @@ _DECLARES = "its JPEG header declares"
 
 def thumbnail_header_problem(data) -> str | None:
     """None when ``data`` may be decoded as a thumbnail: JPEG whose header (read without decoding, by the photo
-    reader's parser, :func:`jaxface.detector.image_header`) declares 1 to MAX_THUMB_PIXELS pixels; else why not
+    reader's parser, :func:`jaxface.images.image_header`) declares 1 to MAX_THUMB_PIXELS pixels; else why not
     (``'not JPEG data...'``, ``'its JPEG header declares W x H pixels...'``). Call it before any decode of a
     stored thumbnail."""
     if not isinstance(data, bytes) or len(data) < 4 or data[:3] != b"\xff\xd8\xff":
         return "not JPEG data"
-    from jaxface.detector import image_header
-
     header = image_header(data)
     if header is None or header.format != "JPEG":
         return "not JPEG data (no frame header)"

@@ -221,7 +221,7 @@ def _array_frame(frame):
     if frame.dtype == np.uint8 and (
         frame.ndim == 2 or (frame.ndim == 3 and frame.shape[2] in (1, 4))
     ):
-        from jaxface.detector import as_bgr_frame
+        from jaxface.images import as_bgr_frame
 
         frame = as_bgr_frame(frame)[0]
     if frame.ndim != 3 or frame.shape[2] != 3 or frame.dtype != np.uint8 or 0 in frame.shape:
@@ -243,7 +243,7 @@ def _imread(path: Path):
 
 def _imread_or_problem(path: Path):
     """(BGR uint8 frame, None), or (None, what is wrong with the file). Grayscale and BGRA frames become BGR."""
-    from jaxface.detector import ImageError, read_image
+    from jaxface.images import ImageError, read_image
 
     try:
         return read_image(path)[0], None

@@ -16,13 +16,12 @@ import pytest
 from jaxface import batch
 from jaxface.batch import BatchError, decide_name, enroll_from_run, finalize, group_tracks, relabel
 from jaxface.gallery import Gallery, GalleryError
+from jaxface.quality import face_quality, frontalness
 from jaxface.trackstore import (
     SCHEMA_VERSION,
     STORE_FILE,
     StoreError,
     create_store,
-    face_quality,
-    frontalness,
 )
 
 IDENTITY = {
@@ -362,7 +361,7 @@ def footage(weights_dir, tmp_path_factory):
     clip), gallery 2 also Aishwarya Rai (three frames of hers)."""
     from conftest import require_shared
 
-    from jaxface.detector import read_image
+    from jaxface.images import read_image
     from jaxface.pipeline import FacePipeline
 
     video = require_shared("data", "videos", "fr_short_hamilton_clip.mp4")

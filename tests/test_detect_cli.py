@@ -67,7 +67,8 @@ def test_detect_no_face_photo_and_zero_size_array(weights_dir, capsys):
     )
     assert rc == 0
     assert "0 face(s)" in capsys.readouterr().out
-    from jaxface.detector import FaceDetector, ImageError
+    from jaxface.detector import FaceDetector
+    from jaxface.images import ImageError
 
     det = FaceDetector(weights_dir)
     try:

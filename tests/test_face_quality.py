@@ -21,14 +21,12 @@ from jaxface.pose import (
     pose_frontalness,
     project,
 )
+from jaxface.quality import face_quality, frontalness, pose_frontalness5
 from jaxface.trackstore import (
     SCHEMA_VERSION,
     STORE_FILE,
     create_store,
-    face_quality,
-    frontalness,
     open_store,
-    pose_frontalness5,
 )
 
 IDENTITY = {

@@ -25,8 +25,8 @@ from hypothesis import strategies as st
 
 from jaxface import runner
 from jaxface.cli import main
-from jaxface.detector import read_image
 from jaxface.gallery import Gallery
+from jaxface.images import read_image
 from jaxface.pipeline import FacePipeline, PipelineConfig
 from jaxface.rundir import (
     CHECKPOINT_DIR,

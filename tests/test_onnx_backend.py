@@ -271,8 +271,8 @@ def _hamilton(count):
 def test_job_rows_equal_with_either_backend(weights_dir, tmp_path):
     """The same job with backend 'jax' and 'onnxruntime': two cameras of different sizes (so one runs on a larger
     canvas), a gallery of the clip's two people; the same rows, track ids and names, boxes to 0.05 px."""
-    from jaxface.detector import read_image
     from jaxface.gallery import Gallery
+    from jaxface.images import read_image
     from jaxface.pipeline import FacePipeline, PipelineConfig
 
     frames = _hamilton(120)[90:120]  # Lin-Manuel Miranda alone on stage

@@ -41,7 +41,8 @@ def converted(checkpoint):
 @pytest.fixture(scope="module")
 def real_faces(weights_dir):
     """The frontal faces (score > 0.9) of one photo: (image, box, RetinaFace five points)."""
-    from jaxface.detector import FaceDetector, read_image
+    from jaxface.detector import FaceDetector
+    from jaxface.images import read_image
 
     image, _ = read_image(require_shared("data", "photos", "fr_obama_and_biden.jpg"))
     d = FaceDetector(weights_dir).detect([image])[0]

@@ -22,14 +22,14 @@ from conftest import require_shared
 from jaxface._text import spreadsheet_safe
 from jaxface.cli import main
 from jaxface.commands.common import unique_output_names
-from jaxface.detector import (
+from jaxface.gallery import Gallery, GalleryError
+from jaxface.images import (
     MAX_DECODE_PIXELS,
     ImageError,
     image_header,
     load_photo,
     read_image,
 )
-from jaxface.gallery import Gallery, GalleryError
 
 SIZE = 320
 
@@ -170,7 +170,7 @@ def test_large_photo_is_downscaled_with_a_note(tmp_path):
 
 RSS_PROBE = """
 import resource, sys
-from jaxface.detector import PHOTO_MAX_PIXELS, load_photo
+from jaxface.images import PHOTO_MAX_PIXELS, load_photo
 before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
 photo = load_photo(sys.argv[1], max_pixels=PHOTO_MAX_PIXELS)
 after = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss

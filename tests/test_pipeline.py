@@ -10,8 +10,8 @@ import pytest
 from conftest import require_shared
 
 from jaxface.cli import main
-from jaxface.detector import read_image
 from jaxface.gallery import Gallery
+from jaxface.images import read_image
 from jaxface.pipeline import FacePipeline, PipelineConfig, TrackIdentities, detect_track_step
 
 pytestmark = pytest.mark.slow

@@ -166,7 +166,7 @@ def runs(weights_dir, tmp_path_factory):
     Rai (three of her frames)."""
     from conftest import require_shared
 
-    from jaxface.detector import read_image
+    from jaxface.images import read_image
     from jaxface.pipeline import FacePipeline
     from jaxface.run import run_to_directory
     from jaxface.scale.local import run_segmented

@@ -537,7 +537,7 @@ def guarded_decoder(monkeypatch):
     """cv2.imdecode, failing the test when it is handed data whose header declares more than a thumbnail."""
     import cv2
 
-    from jaxface.detector import image_header
+    from jaxface.images import image_header
     from jaxface.report import MAX_THUMB_PIXELS
 
     real = cv2.imdecode
@@ -554,7 +554,7 @@ def guarded_decoder(monkeypatch):
 def test_the_hand_made_jpeg_is_one_a_decoder_takes():
     import cv2
 
-    from jaxface.detector import image_header
+    from jaxface.images import image_header
 
     data = tiny_jpeg(64, 48)
     assert image_header(data)[:3] == ("JPEG", 64, 48)

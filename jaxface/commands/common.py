@@ -54,13 +54,13 @@ def add_max_pixels_argument(parser: argparse.ArgumentParser) -> None:
         default=None,
         metavar="N",
         help="photos of more pixels are detected downscaled to N pixels, with boxes still given in the "
-        "photo's own pixels (default: 4194304 = 2048x2048, jaxface.detector.PHOTO_MAX_PIXELS)",
+        "photo's own pixels (default: 4194304 = 2048x2048, jaxface.images.PHOTO_MAX_PIXELS)",
     )
 
 
 def max_pixels(args) -> int:
     """``--max-pixels`` or the default; ValueError for a value below 32 x 32."""
-    from jaxface.detector import PHOTO_MAX_PIXELS
+    from jaxface.images import PHOTO_MAX_PIXELS
 
     value = PHOTO_MAX_PIXELS if getattr(args, "max_pixels", None) is None else args.max_pixels
     if value < 32 * 32:

@@ -72,7 +72,8 @@ def draw_detections(image, det, min_score: float = 0.0):
 
 
 def run(args) -> int:
-    from jaxface.detector import DetectorConfig, FaceDetector, ImageError, load_photo
+    from jaxface.detector import DetectorConfig, FaceDetector
+    from jaxface.images import ImageError, load_photo
     from jaxface.weights import WeightsError
 
     files, errors = expand_inputs(args.inputs)

@@ -72,7 +72,7 @@ def add_parser(sub) -> None:
 def run(args) -> int:
     import numpy as np
 
-    from jaxface.detector import ImageError, load_photo
+    from jaxface.images import ImageError, load_photo
     from jaxface.recognizer import CLI_BUCKETS, Recognizer
     from jaxface.weights import WeightsError
 

@@ -279,8 +279,8 @@ def enroll_folder(
     out = out if out is not None else sys.stdout
     import numpy as np
 
-    from jaxface.detector import PHOTO_MAX_PIXELS, ImageError, load_photo
     from jaxface.gallery import GalleryError
+    from jaxface.images import PHOTO_MAX_PIXELS, ImageError, load_photo
 
     limit = PHOTO_MAX_PIXELS if max_pixels is None else max_pixels
     report = EnrollReport()

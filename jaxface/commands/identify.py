@@ -96,7 +96,7 @@ def identify_images(
 ) -> list[dict]:
     """One record per image: {'source', 'faces': [{'box', 'score', 'name', 'similarity', 'known', 'closest'}]},
     plus 'error' when its faces could not be matched (non-finite embeddings). ``to_original``: per image the (x, y)
-    factors from image pixels to the file's pixels (:attr:`jaxface.detector.Photo.to_original`) for the boxes."""
+    factors from image pixels to the file's pixels (:attr:`jaxface.images.Photo.to_original`) for the boxes."""
     records = []
     detections = detector.detect(images, sources, min_score=min_score)
     to_original = to_original or [(1.0, 1.0)] * len(images)
@@ -154,8 +154,9 @@ def csv_rows(records) -> list[list]:
 
 
 def run(args) -> int:
-    from jaxface.detector import DetectorConfig, FaceDetector, ImageError, load_photo
+    from jaxface.detector import DetectorConfig, FaceDetector
     from jaxface.gallery import Gallery, GalleryError
+    from jaxface.images import ImageError, load_photo
     from jaxface.recognizer import CLI_BUCKETS, Recognizer
     from jaxface.weights import WeightsError
 
