@@ -24,8 +24,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from jaxface.cli import main
-from jaxface.detector import read_image
 from jaxface.gallery import Gallery
+from jaxface.images import read_image
 from jaxface.job import checkpoint as job_checkpoint
 from jaxface.job import sinks
 from jaxface.job.config import PipelineConfig

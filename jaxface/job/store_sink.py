@@ -16,18 +16,15 @@ import numpy as np
 import jaxface
 from jaxface.gallery import default_threshold
 from jaxface.job.cameras import processed_hw
+from jaxface.quality import FRONTALNESS, frontalness, pose_frontalness5, size_term
 from jaxface.rundir import ONLINE_DIR, STORE_FILE
 from jaxface.trackstore import (
-    FRONTALNESS,
     SCHEMA_VERSION,
     TENTATIVE_TABLE,
     THUMBNAILS_PER_TRACK,
     StoreError,
     create_store,
-    frontalness,
     open_store,
-    pose_frontalness5,
-    size_term,
     thumbnail_jpeg,
 )
 
