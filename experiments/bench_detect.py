@@ -1,6 +1,6 @@
 """Detection throughput: RetinaFace + decoding + NMS, jitted, over batches of camera frames, on this machine.
 
-    python experiments/bench_detect.py [--weights DIR] [--repeats 7] [--iters 8]
+    python -m experiments.bench_detect [--weights DIR] [--repeats 7] [--iters 8]
 
 Each camera count runs in its own process (its own compile and peak memory). Inside it, the batched step and the
 one-camera-at-a-time step are timed in alternation, so the batched/unbatched ratio is measured side by side. The
@@ -11,10 +11,15 @@ import argparse
 import json
 import sys
 import time
-from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _bench_common import hamilton_frames, machine, median, peak_rss_mb, run_worker, write_results  # noqa: E402
+from experiments._common import (
+    hamilton_frames,
+    machine,
+    median,
+    peak_rss_mb,
+    run_worker,
+    write_results,
+)
 
 
 def _frames(height: int, width: int, count: int):
@@ -99,7 +104,7 @@ def main(argv=None) -> int:
     )
     rows = []
     for cams, h, w in ((1, 360, 640), (4, 360, 640), (8, 360, 640), (4, 320, 320)):
-        r = run_worker(__file__, [str(cams), str(h), str(w), *extra])
+        r = run_worker("experiments.bench_detect", [str(cams), str(h), str(w), *extra])
         rows.append(r)
         print(
             f"{r['size']:>8} x{cams}: {r['ms_per_frame']:6.1f} ms/frame  {r['camera_frames_per_s']:6.1f} frames/s  "

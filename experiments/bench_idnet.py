@@ -4,7 +4,7 @@ examples/s.
 Reproduce::
 
     MALLOC_MMAP_THRESHOLD_=33554432 MALLOC_TRIM_THRESHOLD_=4294967296 \
-    python experiments/bench_idnet.py --out experiments/results/bench_idnet.json
+    python -m experiments.bench_idnet --out experiments/results/bench_idnet.json
 
 Every measurement compiles and warms up first (compile time reported separately), then times ``--repeats`` calls with
 ``block_until_ready``; the whole sweep runs ``--rounds`` times, interleaved, and the reported time is the median of the
@@ -29,7 +29,7 @@ from pathlib import Path
 
 import numpy as np
 
-HERE = Path(__file__).resolve().parent
+from experiments._common import RESULTS
 
 
 def timeit(fn, repeats: int, warmup: int = 1) -> dict:
@@ -54,7 +54,7 @@ def timeit(fn, repeats: int, warmup: int = 1) -> dict:
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description="Identity-network benchmark.")
-    p.add_argument("--out", default=str(HERE / "results" / "bench_idnet.json"), help="result JSON")
+    p.add_argument("--out", default=str(RESULTS / "bench_idnet.json"), help="result JSON")
     p.add_argument(
         "--cameras", type=int, nargs="+", default=[1, 4, 8], help="camera counts (default 1 4 8)"
     )
@@ -259,7 +259,7 @@ def main(argv: list[str] | None = None) -> int:
         "malloc_env": {
             k: os.environ.get(k) for k in ("MALLOC_MMAP_THRESHOLD_", "MALLOC_TRIM_THRESHOLD_")
         },
-        "command": "python experiments/bench_idnet.py "
+        "command": "python -m experiments.bench_idnet "
         + " ".join(argv if argv is not None else sys.argv[1:]),
     }
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)

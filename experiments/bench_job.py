@@ -1,7 +1,7 @@
 """The whole job as users run it (`jaxface track`, whole process, wall time), against the upstream torch job.
 
-    python experiments/bench_job.py                                 # 1, 4, 8 cameras; --detect-every 1 and 2
-    python experiments/bench_job.py --cameras 4 --detect-every 1 2 3 --devices 1 2 --repeats 3
+    python -m experiments.bench_job                                 # 1, 4, 8 cameras; --detect-every 1 and 2
+    python -m experiments.bench_job --cameras 4 --detect-every 1 2 3 --devices 1 2 --repeats 3
 
 Every camera is a copy of the 640x360 hamilton clip (275 frames; copies in a temporary folder, because an input given
 twice is refused), the gallery is `jaxface enroll ../shared/data/identities` (12 people), the settings are the
@@ -26,8 +26,7 @@ import tempfile
 import time
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _bench_common import machine, write_results  # noqa: E402
+from experiments._common import machine, write_results
 
 UPSTREAM_S_PER_CAMERA = 11.9  # 47.7 s / 4 cameras (issue 13)
 UPSTREAM_4_CAMERAS_S = 47.7

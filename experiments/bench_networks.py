@@ -1,6 +1,6 @@
 """The two networks at this machine's speed: formulations of the same RetinaFace / MobileFaceNet side by side.
 
-    python experiments/bench_networks.py [--weights DIR] [--rounds 25] [--batch 4] [--faces 128]
+    python -m experiments.bench_networks [--weights DIR] [--rounds 25] [--batch 4] [--faces 128]
         [--what detector recognizer devices malloc] [--out experiments/results/bench_networks.json]
 
 Every variant computes the same function with the same params (their outputs are compared to the first variant's
@@ -28,9 +28,7 @@ import subprocess
 import sys
 from pathlib import Path
 
-HERE = Path(__file__).resolve().parent
-sys.path.insert(0, str(HERE))
-from _bench_common import MALLOC_ENV, alternate, machine, median, write_results  # noqa: E402
+from experiments._common import MALLOC_ENV, alternate, machine, median, write_results
 
 
 def _table(fns: dict, rounds: int, per: int, unit: str, outputs: dict) -> dict:
@@ -77,7 +75,8 @@ def _max_diff(a, b) -> float:
 def _frames(batch: int, h: int, w: int):
     import cv2
     import numpy as np
-    from _bench_common import hamilton_frames
+
+    from experiments._common import hamilton_frames
 
     frames = [cv2.resize(f, (w, h), interpolation=cv2.INTER_AREA) for f in hamilton_frames(batch)]
     rng = np.random.default_rng(0)
@@ -260,7 +259,15 @@ def devices_table(args) -> dict:
 
 
 def _worker(table: str, args, env: dict) -> dict:
-    cmd = [sys.executable, __file__, "--worker", table, "--rounds", str(args.rounds)]
+    cmd = [
+        sys.executable,
+        "-m",
+        "experiments.bench_networks",
+        "--worker",
+        table,
+        "--rounds",
+        str(args.rounds),
+    ]
     cmd += ["--batch", str(args.batch), "--weights", str(args.weights), "--faces", str(args.faces)]
     cmd += ["--height", str(args.height), "--width", str(args.width)]
     out = subprocess.run(cmd, env=env, capture_output=True, text=True)

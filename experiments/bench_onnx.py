@@ -1,6 +1,6 @@
 """The two networks in Flax/XLA:CPU and in onnxruntime (jaxface.ort_backend), side by side in one process.
 
-    python experiments/bench_onnx.py [--weights DIR] [--rounds 15] [--threads N]
+    python -m experiments.bench_onnx [--weights DIR] [--rounds 15] [--threads N]
         [--what detector step recognizer] [--out experiments/results/bench_onnx.json]
 
 Tables (every variant of a table is built first, then all are called in round-robin order for ``--rounds`` rounds,
@@ -30,9 +30,7 @@ from pathlib import Path
 
 import numpy as np
 
-HERE = Path(__file__).resolve().parent
-sys.path.insert(0, str(HERE))
-from _bench_common import alternate, hamilton_frames, machine, median, write_results  # noqa: E402
+from experiments._common import alternate, hamilton_frames, machine, median, write_results
 
 
 def _diff(a, b) -> float:

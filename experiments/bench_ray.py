@@ -15,8 +15,8 @@ cameras), the segments' own time, the merge and batch pass, Ray's overhead per t
 time for a task minus the worker's own), the cores each one-CPU worker used (its CPU time / wall time) and each
 worker's resident memory after every task (flat = no growth after the first).
 
-    python experiments/bench_ray.py --quick          # 1 repeat, 4 x 120 frames and 1,100 frames (a few minutes)
-    python experiments/bench_ray.py --repeats 3      # 4 x 275 frames and 2,200 frames
+    python -m experiments.bench_ray --quick          # 1 repeat, 4 x 120 frames and 1,100 frames (a few minutes)
+    python -m experiments.bench_ray --repeats 3      # 4 x 275 frames and 2,200 frames
 
 The footage is written to a temporary folder and deleted (it is third-party data: never into the repository).
 Weights: ``--weights`` (default $JAXFACE_WEIGHTS or ~/.cache/jaxface/weights; converted from ../shared into the
@@ -33,8 +33,7 @@ import tempfile
 import time
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _bench_common import MALLOC_ENV, RESULTS, hamilton_frames  # noqa: E402
+from experiments._common import MALLOC_ENV, RESULTS, hamilton_frames
 
 
 def _load() -> list[float]:

@@ -1,6 +1,6 @@
 """Alignment + embedding throughput on this machine: faces per second at batch sizes 1, 8, 32, 128.
 
-    python experiments/bench_recognition.py [--weights DIR] [--repeats 7] [--variants mobilefacenet ...]
+    python -m experiments.bench_recognition [--weights DIR] [--repeats 7] [--variants mobilefacenet ...]
 
 Each measurement runs in a fresh worker process (own compile cache; the malloc settings of ENGINEERING.md section 1
 for every contender). The timed call is the pure jitted ``embed_faces``: N faces (the 12 real faces of the align.npz
@@ -20,9 +20,7 @@ import sys
 import time
 from pathlib import Path
 
-HERE = Path(__file__).resolve().parent
-sys.path.insert(0, str(HERE.parent))
-sys.path.insert(0, str(HERE))
+from experiments._common import RESULTS
 
 BATCHES = (1, 8, 32, 128)
 # Upstream torch (foamliu MobileFaceNet, network only) on the same machine class, ENGINEERING.md section 8.
@@ -35,8 +33,8 @@ def worker(args) -> dict:
     import jax
     import jax.numpy as jnp
     import numpy as np
-    from _bench_common import median
 
+    from experiments._common import median
     from jaxface._shared import shared_path
     from jaxface.recognizer import Recognizer, compiled_functions
 
@@ -95,7 +93,7 @@ def main(argv=None) -> int:
         default=[0, 1, 2, 4, 8, 16, 32],
         help="chunk sizes swept at batch 128 (0: no chunking)",
     )
-    parser.add_argument("--out", type=Path, default=HERE / "results" / "bench_recognition.json")
+    parser.add_argument("--out", type=Path, default=RESULTS / "bench_recognition.json")
     parser.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
     parser.add_argument("--variant", default="mobilefacenet", help=argparse.SUPPRESS)
     parser.add_argument("--batch", type=int, default=1, help=argparse.SUPPRESS)
@@ -109,8 +107,7 @@ def main(argv=None) -> int:
         print(json.dumps(worker(args)))
         return 0
 
-    from _bench_common import machine, run_worker, write_results
-
+    from experiments._common import machine, run_worker, write_results
     from jaxface.recognizer import Recognizer
 
     default_chunk = Recognizer.__init__.__kwdefaults__["chunk_size"]
@@ -157,7 +154,7 @@ def main(argv=None) -> int:
     }
     path = (
         write_results("bench_recognition", payload)
-        if args.out == HERE / "results" / "bench_recognition.json"
+        if args.out == RESULTS / "bench_recognition.json"
         else (args.out.write_text(json.dumps(payload, indent=2)) and args.out)
     )
     print(f"wrote {path}")

@@ -1,6 +1,6 @@
 """Whole-process time of every command: cache off, cold cache (empty folder) and warm cache.
 
-    python experiments/bench_startup.py [--repeats 3] [--weights DIR] [--only tracker88,detect]
+    python -m experiments.bench_startup [--repeats 3] [--weights DIR] [--only tracker88,detect]
 
 Each command runs as its users run it (``python -m tracking ...``, ``python -m jaxface ...``), in a
 fresh process, with the persistent compilation cache turned off (``JAXFACE_CACHE=off``), on with
@@ -23,17 +23,14 @@ import tempfile
 import time
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _bench_common import MALLOC_ENV, machine, median, write_results  # noqa: E402
+from experiments._common import MALLOC_ENV, ROOT, machine, median, write_results
 
-ROOT = Path(__file__).resolve().parent.parent
 REFERENCE_SORT_11_S = (
     5.8  # the reference SORT on the 11 MOT15 sequences (issue 13, its author's figure)
 )
 
 
 def _shared(*parts):
-    sys.path.insert(0, str(ROOT))
     from jaxface._shared import shared_path
 
     path = shared_path(*parts)
@@ -202,9 +199,10 @@ def main(argv=None) -> int:
                     )
                 if name == "tracker88":
                     out = work / f"numpy{repeat}"
-                    script = ROOT / "experiments" / "sort_numpy_loop.py"
                     wall, cpu = _timed(
-                        [sys.executable, script, *inputs["det88"], "--out", out], env
+                        [sys.executable, "-m", "experiments.sort_numpy_loop", *inputs["det88"]]
+                        + ["--out", out],
+                        env,
                     )
                     results[name]["numpy"].append(
                         {"wall_s": round(wall, 3), "cpu_s": round(cpu, 3)}
@@ -257,8 +255,7 @@ def main(argv=None) -> int:
         "runs": results,
         "failures": failures,
     }
-    suffix = "" if not args.only else "_" + "_".join(names)
-    path = write_results(f"bench_startup{suffix}", payload)
+    path = write_results("bench_startup", payload)
     print()
     print(
         "| command | cache off s | cold cache s | warm cache s | warm vs off (wall / cpu) | entries |"

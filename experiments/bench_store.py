@@ -16,7 +16,7 @@ peak during the batch pass, wall time, and from the job's own timings the store'
 around the call, report page included), over the job's ``elapsed_s`` + the batch pass. The child also reports what
 the store's sink keeps in RAM per track.
 
-    python experiments/bench_store.py [--frames 2200] [--repeats 1] [--gallery FILE | --no-gallery] [--weights DIR]
+    python -m experiments.bench_store [--frames 2200] [--repeats 1] [--gallery FILE | --no-gallery] [--weights DIR]
 
 Results: ``experiments/results/bench_store.json``.
 """
@@ -32,8 +32,7 @@ from pathlib import Path
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
+from experiments._common import RESULTS
 
 
 def build_frames(tmp: Path, frames: int) -> Path:
@@ -96,7 +95,7 @@ def _last_frame(out: Path) -> int:
 def run_child(folder: Path, out: Path, store: bool, args) -> dict:
     import psutil
 
-    cmd = [sys.executable, __file__, "--child", str(folder), str(out)]
+    cmd = [sys.executable, "-m", "experiments.bench_store", "--child", str(folder), str(out)]
     cmd += ["--child-store" if store else "--child-no-store"]
     if args.weights:
         cmd += ["--weights", args.weights]
@@ -231,9 +230,7 @@ def main(argv=None) -> int:
         help="no gallery: the run with the store embeds every face for grouping, the run without embeds none",
     )
     ap.add_argument("--no-compare", action="store_true", help="only the run with the store")
-    ap.add_argument(
-        "--out", type=Path, default=ROOT / "experiments" / "results" / "bench_store.json"
-    )
+    ap.add_argument("--out", type=Path, default=RESULTS / "bench_store.json")
     ap.add_argument("--child", nargs=2, help=argparse.SUPPRESS)
     ap.add_argument("--child-store", action="store_true", help=argparse.SUPPRESS)
     ap.add_argument("--child-no-store", action="store_true", help=argparse.SUPPRESS)
@@ -243,7 +240,7 @@ def main(argv=None) -> int:
         return 0
     uptime = lambda: subprocess.run(["uptime"], capture_output=True, text=True).stdout.strip()  # noqa: E731
     result = {
-        "command": "python experiments/bench_store.py " + " ".join(argv or sys.argv[1:]),
+        "command": "python -m experiments.bench_store " + " ".join(argv or sys.argv[1:]),
         "frames": args.frames,
         "footage": "fr_short_hamilton_clip.mp4 (640x360) looped, 1 camera",
         "gallery": args.gallery,

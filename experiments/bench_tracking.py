@@ -19,7 +19,7 @@ never numbers across runs.
 
 Usage::
 
-    python experiments/bench_tracking.py --repeats 5 --max-tracks 32 64
+    python -m experiments.bench_tracking --repeats 5 --max-tracks 32 64
 """
 
 import argparse
@@ -30,20 +30,17 @@ import statistics
 import sys
 import time
 
+import jax
 import numpy as np
 
-if __package__ in (None, ""):
-    sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-
-import jax  # noqa: E402
-
-import tracking  # noqa: E402
-from experiments.sort_numpy_loop import NumpySort, split_frames  # noqa: E402
-from jaxface._shared import shared_path  # noqa: E402
-from tracking.motio import pad_sequences, read_detections  # noqa: E402
+import tracking
+from experiments._common import RESULTS as RESULTS_DIR
+from experiments.sort_numpy_loop import NumpySort, split_frames
+from jaxface._shared import shared_path
+from tracking.motio import pad_sequences, read_detections
 
 CHUNK_FRAMES = 64  # S=1 scan: frames per call
-RESULTS = os.path.join(os.path.dirname(os.path.abspath(__file__)), "results", "bench_tracking.json")
+RESULTS = str(RESULTS_DIR / "bench_tracking.json")
 
 
 def machine() -> dict:
@@ -275,7 +272,7 @@ def main(argv=None) -> int:
             f"{row['speedup_vs_numpy']:8.1f}"
         )
     payload = {
-        "command": "python experiments/bench_tracking.py "
+        "command": "python -m experiments.bench_tracking "
         + " ".join(argv if argv is not None else sys.argv[1:]),
         "machine": {**machine_start, "load_avg_1m_end": os.getloadavg()[0]},
         "sequences": names,

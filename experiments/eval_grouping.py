@@ -29,16 +29,15 @@ What these cases cannot test: a person's two "cameras" are the same clip (same d
 this is easier than two real cameras; each person has one clip only; four labelled people is a small population
 (half of them: two, so a split can hardly tell variants apart); the hamilton people have no truth.
 
-    python experiments/eval_grouping.py [--weights DIR] [--recognizers A,B] [--scales 1,1/3] [--keep DIR]
+    python -m experiments.eval_grouping [--weights DIR] [--recognizers A,B] [--scales 1,1/3] [--keep DIR]
                                         [--out experiments/results/eval_grouping.json]
-    python experiments/eval_grouping.py --names           # final vs online names, identity evaluation footage
-    python experiments/eval_grouping.py --relabel-hours H # relabel time on a synthetic run
+    python -m experiments.eval_grouping --names           # final vs online names, identity evaluation footage
+    python -m experiments.eval_grouping --relabel-hours H # relabel time on a synthetic run
 """
 
 import argparse
 import json
 import os
-import sys
 import tempfile
 import time
 from collections import Counter, defaultdict
@@ -47,17 +46,16 @@ from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-from experiments.identity_eval.data import load_clips  # noqa: E402
-from jaxface import batch  # noqa: E402
-from jaxface._shared import shared_path  # noqa: E402
-from jaxface.trackstore import open_store, store_meta  # noqa: E402
+from experiments._common import RESULTS
+from experiments.identity_eval.data import load_clips
+from jaxface import batch
+from jaxface._shared import shared_path
+from jaxface.trackstore import open_store, store_meta
 
 MIN_QUALITIES = [0.0, 0.05, 0.1, 0.2, 0.3]
 # The grouping cut of each recogniser: its gallery threshold as experiments/eval_recognition.py chooses it on the
 # photos of ../shared/data/identities (the middle of the error-free plateau, not on these clips): foamliu 0.44 (the
-# library default); InsightFace's y1 0.44 (`python experiments/eval_recognition.py --variants
+# library default); InsightFace's y1 0.44 (`python -m experiments.eval_recognition --variants
 # mobilefacenet_insightface_y1_128d`, experiments/results/eval_grouping_recognizers_photos.json; the library's
 # fallback for an uncalibrated 'insightface' variant is 0.35).
 THRESHOLDS_FROM_PHOTOS = {"mobilefacenet": 0.44, "mobilefacenet_insightface_y1_128d": 0.44}
@@ -824,7 +822,7 @@ def main(argv=None) -> int:
     ap.add_argument(
         "--out",
         type=Path,
-        default=Path(__file__).resolve().parent / "results" / "eval_grouping.json",
+        default=RESULTS / "eval_grouping.json",
     )
     ap.add_argument("--no-hamilton", action="store_true", help="leave the hamilton camera out")
     ap.add_argument(
@@ -862,7 +860,7 @@ def main(argv=None) -> int:
         with tempfile.TemporaryDirectory() as tmp:
             result = relabel_scale(Path(tmp), args.relabel_hours)
         result = {
-            "command": f"python experiments/eval_grouping.py --relabel-hours {args.relabel_hours}",
+            "command": f"python -m experiments.eval_grouping --relabel-hours {args.relabel_hours}",
             **result,
         }
         args.out.with_name("eval_grouping_relabel.json").write_text(json.dumps(result, indent=1))
@@ -875,7 +873,7 @@ def main(argv=None) -> int:
             tmp.mkdir(parents=True, exist_ok=True)
             result = names_eval(args.weights, tmp, [1.0, 1 / 3], [0.35, JOB_THRESHOLD])
         result = {
-            "command": "python experiments/eval_grouping.py --names",
+            "command": "python -m experiments.eval_grouping --names",
             "jax": jax.__version__,
             "backend": jax.default_backend(),
             **result,
@@ -917,7 +915,7 @@ def main(argv=None) -> int:
                     continue
                 runs.append(evaluate_recognizer(args.weights, tmp, cams, inputs, rec, scale))
     out = {
-        "command": "python experiments/eval_grouping.py"
+        "command": "python -m experiments.eval_grouping"
         + (" --no-hamilton" if args.no_hamilton else ""),
         "cameras": [
             f"{c[1]} {'first' if str(c[0]).endswith('_a') else 'last'} third ({len(c[2])} frames)"

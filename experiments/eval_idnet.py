@@ -3,7 +3,7 @@
 Reproduce (after ``experiments/train_idnet.py``; about 10 minutes on 2 vCPU)::
 
     MALLOC_MMAP_THRESHOLD_=33554432 MALLOC_TRIM_THRESHOLD_=4294967296 \
-    python experiments/eval_idnet.py --weights /work/weights/idnet/run1 --out experiments/results/idnet_eval.json
+    python -m experiments.eval_idnet --weights /work/weights/idnet/run1 --out experiments/results/eval_idnet.json
 
 Protocol (written into the JSON as well):
 
@@ -31,10 +31,8 @@ from pathlib import Path
 
 import numpy as np
 
-HERE = Path(__file__).resolve().parent
-sys.path.insert(0, str(HERE))
-
-import idnet_data  # noqa: E402
+from experiments import train_idnet
+from experiments._common import RESULTS
 
 
 def select_samples(
@@ -161,7 +159,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument(
         "--weights", default="/work/weights/idnet/run1", help="trained run or export folder"
     )
-    p.add_argument("--out", default=str(HERE / "results" / "idnet_eval.json"), help="result JSON")
+    p.add_argument("--out", default=str(RESULTS / "eval_idnet.json"), help="result JSON")
     p.add_argument(
         "--frame-step", type=int, default=3, help="evaluate every n-th frame (default 3)"
     )
@@ -202,12 +200,12 @@ def main(argv: list[str] | None = None) -> int:
     meta_path = meta_path if meta_path.is_file() else Path(args.weights) / "idnet.json"
     meta = json.loads(meta_path.read_text()).get("meta", {})
     data_info = meta.get("data", {})
-    video = idnet_data.read_mot17_video()
-    gt = idnet_data.read_mot17_gt()
+    video = train_idnet.read_mot17_video()
+    gt = train_idnet.read_mot17_gt()
     if data_info.get("test_ids"):
         test_ids = np.asarray(data_info["test_ids"])
     else:
-        test_ids = idnet_data.split_identities(gt["identity"])[1]
+        test_ids = train_idnet.split_identities(gt["identity"])[1]
     frames = np.arange(0, len(video), args.frame_step)
     samples = select_samples(gt, test_ids, frames, args.min_visibility, args.min_height)
     frames = np.unique(gt["frame"][samples])
@@ -262,7 +260,7 @@ def main(argv: list[str] | None = None) -> int:
         },
         "results": results,
         "thesis_reference": {"rank1": 0.608, "dataset": "PRW, 134 test identities (thesis table)"},
-        "command": "python experiments/eval_idnet.py "
+        "command": "python -m experiments.eval_idnet "
         + " ".join(argv if argv is not None else sys.argv[1:]),
         "jax_version": jax.__version__,
         "device": str(jax.devices()[0]),

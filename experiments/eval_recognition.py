@@ -1,6 +1,6 @@
 """Recognition on real people: verification and open-set identification on ``../shared/data/identities/``.
 
-    python experiments/eval_recognition.py [--weights DIR] [--splits 50] [--video-frames 8] [--out FILE.json]
+    python -m experiments.eval_recognition [--weights DIR] [--splits 50] [--video-frames 8] [--out FILE.json]
 
 Data: 12 named people (1-11 photos each) and ``unknown/`` (14 single photos of 14 other people). Every photo is run
 through the detector (RetinaFace, min score 0.5, photos scaled to at most 640 px on a 640x640 canvas so that one
@@ -33,9 +33,7 @@ from pathlib import Path
 
 import numpy as np
 
-HERE = Path(__file__).resolve().parent
-sys.path.insert(0, str(HERE.parent))
-sys.path.insert(0, str(HERE))
+from experiments._common import RESULTS
 
 CANVAS = 640
 DEFAULT_VARIANTS = ("mobilefacenet", "mobilefacenet_xiaoccer", "mobilefacenet512")
@@ -121,8 +119,10 @@ def detect_main_faces(detector, photos, min_score: float = 0.5, centres=None):
 
 
 def roc_auc(genuine, impostor) -> float:
-    """Mann-Whitney AUC with ties counted half."""
-    scores = np.concatenate([genuine, impostor])
+    """Mann-Whitney AUC with ties counted half: P(genuine score > impostor score); NaN when either is empty."""
+    if len(genuine) == 0 or len(impostor) == 0:
+        return float("nan")
+    scores = np.concatenate([genuine, impostor]).astype(np.float64)
     order = scores.argsort(kind="mergesort")
     ranks = np.empty(len(scores), np.float64)
     sorted_scores = scores[order]
@@ -279,11 +279,10 @@ def main(argv=None) -> int:
         default=8,
         help="frames per YouTube Faces clip used as extra strangers (0: none; default: 8)",
     )
-    parser.add_argument("--out", type=Path, default=HERE / "results" / "recognition_eval.json")
+    parser.add_argument("--out", type=Path, default=RESULTS / "eval_recognition.json")
     args = parser.parse_args(argv)
 
-    from _bench_common import machine
-
+    from experiments._common import machine
     from jaxface._shared import shared_path
     from jaxface.detector import FaceDetector
     from jaxface.recognizer import Recognizer

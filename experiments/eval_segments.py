@@ -1,6 +1,6 @@
 """What time segments change against one unsegmented run (docs/scale.md, "Time segments").
 
-    python experiments/eval_segments.py [--weights DIR] [--out experiments/results/eval_segments.json]
+    python -m experiments.eval_segments [--weights DIR] [--out experiments/results/eval_segments.json]
                                         [--settings 50:10,100:10,100:25,200:25] [--no-identity] [--no-mot]
 
 * **Tracking only** (SORT, float32, default parameters): the 11 MOT15 training sequences (public detections) and
@@ -28,15 +28,12 @@ from pathlib import Path
 
 import numpy as np
 
-if __package__ in (None, ""):
-    sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+from experiments._common import RESULTS
+from jaxface._shared import shared_path
+from tracking.metrics import evaluate
+from tracking.stitch import Part, TrackRows, chain_parts, compare_tracks, merge_rows
 
-from experiments.mot_eval import evaluate  # noqa: E402
-from jaxface._shared import shared_path  # noqa: E402
-from tracking.stitch import Part, TrackRows, chain_parts, compare_tracks, merge_rows  # noqa: E402
-
-REPO = Path(__file__).resolve().parents[1]
-DEFAULT_OUT = REPO / "experiments" / "results" / "eval_segments.json"
+DEFAULT_OUT = RESULTS / "eval_segments.json"
 MOT15 = (
     "ADL-Rundle-6",
     "ADL-Rundle-8",

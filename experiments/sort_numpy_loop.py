@@ -7,7 +7,7 @@ numpy arrays with full 7x7 covariances (batched over the tracks of the stream), 
 
 Run it on MOTChallenge files::
 
-    python experiments/sort_numpy_loop.py ../shared/data/mot15/TUD-Campus/det.txt --out /tmp/np_out
+    python -m experiments.sort_numpy_loop ../shared/data/mot15/TUD-Campus/det.txt --out /tmp/np_out
 """
 
 import argparse

@@ -2,8 +2,6 @@
 vmap over cameras), triplet loss and mining against brute force, training, orbax save/restore and resume."""
 
 import math
-import sys
-from pathlib import Path
 
 import chex
 import jax
@@ -639,25 +637,3 @@ def test_resumed_training_equals_uninterrupted(tmp_path):
 def test_main_reports_a_missing_dataset(tmp_path, capsys):
     assert main(["--dataset", str(tmp_path / "none.npz"), "--out", str(tmp_path / "run")]) == 2
     assert "error:" in capsys.readouterr().err
-
-
-# --- the shared data --------------------------------------------------------------------------------------------------
-
-
-def test_mot17_data_reader():
-    from conftest import require_shared
-
-    seq = require_shared("data", "mot17", "MOT17-13")
-    sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "experiments"))
-    import idnet_data
-
-    gt = idnet_data.read_mot17_gt(seq / "gt.txt")
-    assert len(gt["frame"]) == 11642 and len(np.unique(gt["identity"])) == 110
-    assert gt["frame"].min() == 0 and gt["frame"].max() <= 749
-    # boxes may reach past the frame (people entering or leaving), but each one overlaps the 960x540 video
-    assert np.all(gt["box_xyxy"][:, 0] < 960) and np.all(gt["box_xyxy"][:, 1] < 540)
-    assert np.all(gt["box_xyxy"][:, 2] > 0) and np.all(gt["box_xyxy"][:, 3] > 0)
-    frames = idnet_data.read_mot17_video(seq / "video_960x540.h265", max_frames=3)
-    assert frames.shape == (3, 540, 960, 3) and frames.dtype == np.uint8
-    train_ids, test_ids = idnet_data.split_identities(gt["identity"])
-    assert len(train_ids) + len(test_ids) == 110 and not set(train_ids) & set(test_ids)

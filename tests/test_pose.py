@@ -138,14 +138,3 @@ def test_pose_quality():
     q = P.pose_quality(np.array([[0, 0, 0], [0, 25, 0], [20, 0, 90], [0, 90, 0], [0, -25, 0]]))
     np.testing.assert_allclose(q[:3], [1.0, math.exp(-0.5), math.exp(-0.5)])
     assert q[3] < 0.01 and q[4] == q[1]
-
-
-def test_eval_pose_auc():
-    """The separation measure of experiments/eval_pose.py: P(positive > negative), ties counted half."""
-    from experiments.eval_pose import auc
-
-    assert auc([0.9, 0.8], [0.1, 0.2]) == 1.0
-    assert auc([0.1], [0.9]) == 0.0
-    assert auc([0.5, 0.5], [0.5]) == 0.5
-    assert auc([0.9, 0.3], [0.5, 0.1]) == 0.75
-    assert math.isnan(auc([], [0.1]))

@@ -9,8 +9,8 @@ import os
 import pytest
 from conftest import require_shared
 
-from experiments.mot_eval import compare_to_reference, evaluate
 from tracking.__main__ import main
+from tracking.metrics import compare_to_reference, evaluate
 from tracking.motio import read_mot_rows
 
 NUM_SEQUENCES = 11

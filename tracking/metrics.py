@@ -1,5 +1,9 @@
 """MOT metrics (MOTA, IDF1, identity switches) and tracker-parity checks for MOTChallenge files.
 
+Public: :func:`evaluate` (scores tracker rows against ground truth), :func:`compare_to_reference` (parity of two
+result files up to a relabelling of ids), :func:`clean_ground_truth` and ``IOU_THRESHOLD``. NumPy and SciPy only;
+no JAX and nothing of jaxface (docs/tracking.md, "Scoring").
+
 Written from the published definitions, no py-motmetrics:
 
 * CLEAR-MOT (Bernardin and Stiefelhagen 2008): per frame, a ground-truth object and a hypothesis can
@@ -16,22 +20,20 @@ Ground-truth rows with a zero in the 7th column (MOT16+ "ignore" flag) are dropp
 
 Usage::
 
-    python experiments/mot_eval.py --gt SEQ/gt.txt RESULT.txt [RESULT2.txt ...]
-    python experiments/mot_eval.py --reference SEQ/reference_sort.txt RESULT.txt
+    python -m tracking.metrics --gt SEQ/gt.txt RESULT.txt [RESULT2.txt ...]
+    python -m tracking.metrics --reference SEQ/reference_sort.txt RESULT.txt
 """
 
 import argparse
 import json
-import os
 import sys
 
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 
-if __package__ in (None, ""):
-    sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+from tracking.motio import read_mot_rows
 
-from tracking.motio import read_mot_rows  # noqa: E402
+__all__ = ["IOU_THRESHOLD", "clean_ground_truth", "compare_to_reference", "evaluate"]
 
 IOU_THRESHOLD = 0.5
 

@@ -1,4 +1,8 @@
-"""Helpers shared by the benchmarks: medians, peak memory, machine description, JSON output."""
+"""Helpers shared by the experiments: medians, peak memory, machine description, workers, JSON output.
+
+Every experiment is a module run from the repository root (``python -m experiments.NAME``) and writes its current
+result to ``experiments/results/NAME.json`` (:func:`write_results`).
+"""
 
 import json
 import os
@@ -13,7 +17,10 @@ from pathlib import Path
 # glibc malloc returns multi-MB buffers to the OS and faults them in again on every call on these VMs
 # (../shared/docs/ENGINEERING.md section 1); every contender in every benchmark runs with the same setting.
 MALLOC_ENV = {"MALLOC_MMAP_THRESHOLD_": "33554432", "MALLOC_TRIM_THRESHOLD_": "4294967296"}
-RESULTS = Path(__file__).resolve().parent / "results"
+ROOT = (
+    Path(__file__).resolve().parent.parent
+)  # the repository root (python -m experiments.NAME runs from here)
+RESULTS = ROOT / "experiments" / "results"
 
 
 def peak_rss_mb() -> float:
@@ -39,11 +46,16 @@ def machine() -> dict:
     }
 
 
-def run_worker(script: str, args: list[str]) -> dict:
-    """Run ``script --worker ARGS`` in a fresh process (own compile cache, own peak memory); returns its JSON."""
+def run_worker(module: str, args: list[str]) -> dict:
+    """Run ``python -m MODULE --worker ARGS`` in a fresh process from the repository root (own compile cache, own
+    peak memory); returns the JSON of its last output line."""
     env = {**os.environ, **MALLOC_ENV}
     out = subprocess.run(
-        [sys.executable, script, "--worker", *args], env=env, capture_output=True, text=True
+        [sys.executable, "-m", module, "--worker", *args],
+        cwd=ROOT,
+        env=env,
+        capture_output=True,
+        text=True,
     )
     if out.returncode != 0:
         raise RuntimeError(f"worker {args} failed:\n{out.stderr[-3000:]}")
@@ -89,3 +101,25 @@ def alternate(fns: dict, rounds: int) -> dict:
             wall[k].append(time.perf_counter() - t0)
             cpu[k].append(time.process_time() - c0)
     return {"wall": wall, "cpu": cpu}
+
+
+GALLERY_PEOPLE = ("lin_manuel_miranda", "alex_lacamoire", "obama")
+
+
+def small_gallery(pipe, path, people=GALLERY_PEOPLE):
+    """A gallery at ``path`` of ``people`` from ../shared/data/identities, each photo with exactly one face enrolled
+    with ``pipe``'s detector and recogniser (the hamilton clip's people, and one who is not in it)."""
+    from jaxface._shared import shared_path
+    from jaxface.detector import read_image
+    from jaxface.gallery import Gallery
+
+    gallery = Gallery.create(path, pipe.recognizer.identity)
+    for person in people:
+        for photo in sorted(shared_path("data", "identities", person).iterdir()):
+            image, _ = read_image(photo)
+            det = pipe.detector.detect([image])[0]
+            if len(det) == 1:
+                gallery.add_photo(
+                    person, pipe.recognizer.embed_image(image, det.landmarks)[0], str(photo)
+                )
+    return gallery

@@ -1,14 +1,36 @@
 """experiments/identity_eval: the scoring rules on a hand-built slice (values computed by hand), the data split, and a
 small real-data run of the documented command (native, a few frames per clip, no distractors)."""
 
+import io
 import math
 
 import numpy as np
 import pytest
-from conftest import require_shared
 
 from experiments.identity_eval import data, protocol, scoring
 from experiments.identity_eval.scoring import Prediction as P
+from jaxface._shared import shared_path
+from weights_convert.__main__ import convert_folder
+
+
+def require_shared(*parts: str):
+    """A path inside ../shared (or $JAXFACE_SHARED), skipping the test when it is absent."""
+    path = shared_path(*parts)
+    if path is None:
+        pytest.skip(f"{'/'.join(parts)} not found in the shared data folder (set JAXFACE_SHARED)")
+    return path
+
+
+@pytest.fixture(scope="module")
+def weights_dir(tmp_path_factory):
+    """The two networks the evaluation runs (RetinaFace, foamliu's MobileFaceNet), converted from ../shared."""
+    source = tmp_path_factory.mktemp("checkpoints")
+    for name in ("retinaface_mnet025.pth", "mobilefacenet_foamliu_112x112.pt"):
+        (source / name).symlink_to(require_shared("weights", name))
+    target = tmp_path_factory.mktemp("weights")
+    log = io.StringIO()
+    assert convert_folder(source, target, out=log) == 0, log.getvalue()
+    return target
 
 
 def _hand_slice():

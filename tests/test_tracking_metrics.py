@@ -1,9 +1,9 @@
-"""MOT metrics and the parity comparison of experiments/mot_eval.py on hand-made cases."""
+"""MOT metrics and the parity comparison of tracking.metrics on hand-made cases."""
 
 import numpy as np
 import pytest
 
-from experiments.mot_eval import compare_to_reference, evaluate
+from tracking.metrics import compare_to_reference, evaluate
 
 
 def rows(*entries):
