@@ -47,7 +47,7 @@ UNKNOWN = "unknown"
 GROUP_PREFIX = "unknown-"
 _RESERVED = re.compile(f"{re.escape(UNKNOWN)}|{re.escape(GROUP_PREFIX)}[0-9]+")
 # Default cosine thresholds per variant, chosen by experiments/eval_recognition.py on ../shared/data/identities plus
-# YouTube Faces frames as extra strangers (docs/recognition.md, experiments/results/recognition_eval.json): the middle
+# YouTube Faces frames as extra strangers (docs/recognition.md, experiments/results/eval_recognition.json): the middle
 # of the range with perfect open-set accuracy and no false accepts (foamliu 0.32-0.55, xiaoccer 0.37-0.55).
 DEFAULT_THRESHOLDS = {
     "foamliu": 0.44,

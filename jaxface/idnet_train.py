@@ -7,8 +7,9 @@ rotations within 15 degrees and scalings within 30 %. Unlike the thesis, trainin
 batch and mines its negative in the same batch.
 
 Data (:class:`TrackData`): frames plus one row per annotated box (frame, box, identity or -1 for people that only
-appear in the person mask, optional landmarks). ``experiments/idnet_data.py`` builds it from MOT17-13 and the YouTube
-Faces clips and can write it as an ``.npz`` for ``python -m jaxface.idnet_train --dataset FILE --out DIR``.
+appear in the person mask, optional landmarks). ``python -m experiments.train_idnet`` builds it from MOT17-13 and the
+YouTube Faces clips and, with ``--dataset-out FILE``, writes it as an ``.npz`` for ``python -m jaxface.idnet_train
+--dataset FILE --out DIR``.
 
 Checkpoints: ``DIR/ckpt/<step>`` (orbax ``CheckpointManager``: params, Adam state, step, PRNG key); a run started again
 with the same ``--out`` resumes from the latest one. The params are also exported for inference to ``DIR/idnet``
@@ -721,7 +722,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--dataset",
         required=True,
-        help="TrackData .npz (built by experiments/idnet_data.py --out FILE)",
+        help="TrackData .npz (built by python -m experiments.train_idnet --dataset-out FILE)",
     )
     p.add_argument(
         "--out", required=True, help="run folder: ckpt/ (orbax), idnet/ (exported params), run.json"
