@@ -8,7 +8,7 @@
   Gallery rather than through the pipeline, because even ``recognize_every=1`` sums votes along a track. Detections
   down to ``STORE_MIN_SCORE`` are kept (embedded outside the timed part) so that the threshold and the detector score
   can be swept offline and the breakdown can tell "not detected" from "detected below min_face_score".
-* **tracking** (:func:`run_tracking`): ``FacePipeline`` exactly as users run it (``jaxface.runner.run_job`` with a
+* **tracking** (:func:`run_tracking`): ``FacePipeline`` exactly as users run it (``jaxface.job.loop.run_job`` with a
   ``MemorySink``, which is what ``FacePipeline.process`` does, kept here to read the run report with its timings).
 
 Both return predictions in the labels' pixels (native 320x240), one list per camera and frame.
@@ -45,7 +45,7 @@ def scaled_hw(hw, scale: float) -> tuple[int, int]:
 
 
 def canvas_for(proc_hw: list[tuple[int, int]]) -> tuple[int, int]:
-    """The canvas the runner letterboxes a step's frames on (``jaxface.runner.run_job``: the exact largest
+    """The canvas the runner letterboxes a step's frames on (``jaxface.job.loop.run_job``: the exact largest
     processed size), mirrored so that both modes give the detector the same input."""
     return max(h for h, _ in proc_hw), max(w for _, w in proc_hw)
 
