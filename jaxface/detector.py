@@ -29,6 +29,7 @@ from jaxface.models.retinaface import RetinaFace, RetinaFaceConfig, prior_boxes,
 from jaxface.ops.boxes import decode_boxes, decode_landmarks
 from jaxface.ops.conv import ConvImpl
 from jaxface.ops.nms import nms_fixed
+from jaxface.weights import default_weights_dir, load_model
 
 
 @dataclass(frozen=True)
@@ -300,7 +301,6 @@ class FaceDetector:
         config: DetectorConfig = DetectorConfig(),
         batch_size: int = 4,
     ):
-        from jaxface.weights import default_weights_dir, load_model
 
         weights_dir = (
             Path(weights_dir).expanduser() if weights_dir is not None else default_weights_dir()

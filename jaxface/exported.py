@@ -34,6 +34,11 @@ from pathlib import Path
 
 import jax
 
+import jaxface
+from jaxface import compile_cache
+from jaxface._fs import write_bytes_atomically
+from jaxface.compile_cache import seal, unseal
+
 _SUBDIR = "exported"
 _MAGIC = b"JAXFACE-EXPORT-1\n"
 _SUFFIX = ".jaxexp"
@@ -57,7 +62,6 @@ def _count(name: str) -> None:
 @functools.lru_cache(maxsize=1)
 def _source_digest() -> str:
     """A digest of every Python source of the packages whose code a trace runs (jaxface, tracking)."""
-    import jaxface
     import tracking
 
     h = hashlib.blake2b(digest_size=16)
@@ -178,7 +182,6 @@ def _spec(leaf):
 def _pack(header: dict, blob: bytes) -> bytes:
     """A file's bytes: a checksummed entry (jaxface.compile_cache.seal) of the header's length, the header (JSON)
     and the serialized program."""
-    from jaxface.compile_cache import seal
 
     head = json.dumps(header, sort_keys=True).encode()
     return seal(struct.pack("<I", len(head)) + head + blob, _MAGIC)
@@ -186,7 +189,6 @@ def _pack(header: dict, blob: bytes) -> bytes:
 
 def _unpack(data: bytes) -> tuple[dict, bytes] | None:
     """(header, serialized program) of a file's bytes, or None when they are not an intact file of ours."""
-    from jaxface.compile_cache import unseal
 
     payload, _ = unseal(data, _MAGIC)
     if payload is None or len(payload) < 4:
@@ -227,9 +229,8 @@ class CachedJit:
         return BoundCachedJit(self, static)
 
     def __call__(self, *args, **kwargs):
-        from jaxface.compile_cache import active_cache_dir
 
-        folder = active_cache_dir()
+        folder = compile_cache.active_cache_dir()
         if folder is None or set(kwargs) - set(self._static):
             return self._plain(*args, **kwargs)
         leaves, treedef = jax.tree.flatten(args)
@@ -327,8 +328,6 @@ class CachedJit:
             return None
         _count("exported")
         try:
-            from jaxface._fs import write_bytes_atomically
-
             path.parent.mkdir(parents=True, exist_ok=True)
             write_bytes_atomically(path, _pack({"namedtuples": names}, bytes(blob)))
             _count("written")

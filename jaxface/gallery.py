@@ -37,6 +37,7 @@ from pathlib import Path
 
 import numpy as np
 
+from jaxface import __version__
 from jaxface._sqlite import sqlite_uri
 
 FORMAT_VERSION = 1
@@ -226,7 +227,6 @@ class Gallery:
             raise GalleryError(f"folder {path.parent} does not exist")
         if threshold is not None:
             check_threshold(threshold)
-        from jaxface import __version__
 
         db = sqlite3.connect(sqlite_uri(path, "rwc"), uri=True)
         with db:
@@ -335,8 +335,6 @@ class Gallery:
                 f"{self.path}: gallery format version {version!r}, expected the integer {FORMAT_VERSION}"
             )
         if int(version) > FORMAT_VERSION:
-            from jaxface import __version__
-
             raise GalleryError(
                 f"{self.path}: gallery format version {version} was written by a newer jaxface "
                 f"({meta.get('jaxface_version', '?')}); this jaxface ({__version__}) reads format version "

@@ -24,6 +24,7 @@ import numpy as np
 
 from jaxface.models.pfld import PFLD, PFLDConfig, preprocess
 from jaxface.ops.align import landmarks98_to_5, warp_affine
+from jaxface.weights import default_weights_dir, load_model
 
 # The 17 points of abyssss52's PFLD (``PFLDConfig.abyssss52_17``), as WFLW indices, in the model's output order:
 # brow ends (33, 37 | 42, 46), eye corners (60, 64 | 68, 72), nostril bottoms (55, 59), mouth corners (76, 82),
@@ -172,7 +173,6 @@ class LandmarkDetector:
     """
 
     def __init__(self, weights_dir: str | Path | None = None, name: str = DEFAULT_LANDMARK_MODEL):
-        from jaxface.weights import default_weights_dir, load_model
 
         weights_dir = (
             Path(weights_dir).expanduser() if weights_dir is not None else default_weights_dir()

@@ -27,6 +27,11 @@ from pathlib import Path
 
 import numpy as np
 
+from jaxface._fs import write_bytes_atomically
+from jaxface.models.mobilefacenet import MobileFaceNetConfig
+from jaxface.models.retinaface import RetinaFaceConfig
+from jaxface.weights import WeightsError, load_model
+
 OPSET = 17
 IR_VERSION = 8  # read by every onnxruntime since 1.10
 
@@ -206,7 +211,6 @@ def _upsample_nearest_to(g: _Graph, x: str, like: str) -> str:
 
 def retinaface_graph(params: dict, config=None, *, border_exact: bool = True):
     """The RetinaFace-MobileNet0.25 network as an onnx.ModelProto (see the module docstring for its signature)."""
-    from jaxface.models.retinaface import RetinaFaceConfig
 
     c = config if config is not None else RetinaFaceConfig()
     g = _Graph("retinaface")
@@ -358,14 +362,10 @@ def mobilefacenet_graph(params: dict, config):
 
 def graph_for(weights_dir, name: str, **kwargs):
     """(onnx.ModelProto, model.json record) of a converted model: kind 'retinaface' or 'mobilefacenet'."""
-    from jaxface.weights import load_model
 
     params, meta = load_model(Path(weights_dir).expanduser(), name, ("retinaface", "mobilefacenet"))
     if meta["kind"] == "retinaface":
-        from jaxface.models.retinaface import RetinaFaceConfig
-
         return retinaface_graph(params, RetinaFaceConfig.from_dict(meta["config"]), **kwargs), meta
-    from jaxface.models.mobilefacenet import MobileFaceNetConfig
 
     return mobilefacenet_graph(params, MobileFaceNetConfig.from_dict(meta["config"])), meta
 
@@ -373,7 +373,6 @@ def graph_for(weights_dir, name: str, **kwargs):
 def export(model, path: str | Path) -> Path:
     """Write an onnx.ModelProto to ``path`` through a unique temporary file beside it, synced and renamed once (a
     failed write leaves no half-written file and raises OSError)."""
-    from jaxface._fs import write_bytes_atomically
 
     path = Path(path)
     write_bytes_atomically(path, model.SerializeToString())
@@ -394,7 +393,6 @@ def main(argv=None) -> int:
         help="RetinaFace without the image_hw input (frames fill their canvas)",
     )
     args = ap.parse_args(argv)
-    from jaxface.weights import WeightsError
 
     try:
         kwargs = {"border_exact": False} if args.no_border_exact else {}

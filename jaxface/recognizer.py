@@ -18,6 +18,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxface.exported import cached_jit
 from jaxface.models.mobilefacenet import (
     MobileFaceNet,
     MobileFaceNetConfig,
@@ -25,6 +26,7 @@ from jaxface.models.mobilefacenet import (
     preprocess,
 )
 from jaxface.ops.align import align_faces, template_for
+from jaxface.weights import default_weights_dir, load_model
 
 DEFAULT_RECOGNIZER = "mobilefacenet"
 # Face-count buckets of Recognizer.embed_aligned (more faces go in chunks of the largest bucket).
@@ -129,7 +131,6 @@ def compiled_functions(config: MobileFaceNetConfig, chunk_size: int | None):
     """(embed_aligned, embed_faces, align) jitted for one config; shared by every Recognizer of that config, so a
     second instance (or a second CLI command in one process) reuses the compiled code. The two embeddings keep
     their traced programs between processes (jaxface.exported) while the compilation cache is on."""
-    from jaxface.exported import cached_jit
 
     crop_hw = tuple(config.input_size)
     static = {"config": config, "chunk_size": chunk_size}
@@ -177,7 +178,6 @@ class Recognizer:
         chunk_size: int | None = 4,
         buckets: tuple[int, ...] = BATCH_BUCKETS,
     ):
-        from jaxface.weights import default_weights_dir, load_model
 
         weights_dir = (
             Path(weights_dir).expanduser() if weights_dir is not None else default_weights_dir()

@@ -14,6 +14,8 @@ from pathlib import Path
 
 import numpy as np
 
+from jaxface.images import ImageError, as_bgr_frame, read_image
+
 IMAGE_SUFFIXES = (
     ".jpg",
     ".jpeg",
@@ -221,8 +223,6 @@ def _array_frame(frame):
     if frame.dtype == np.uint8 and (
         frame.ndim == 2 or (frame.ndim == 3 and frame.shape[2] in (1, 4))
     ):
-        from jaxface.images import as_bgr_frame
-
         frame = as_bgr_frame(frame)[0]
     if frame.ndim != 3 or frame.shape[2] != 3 or frame.dtype != np.uint8 or 0 in frame.shape:
         return None, f"is {frame.shape} {frame.dtype}, expected (H, W, 3) uint8 BGR"
@@ -243,7 +243,6 @@ def _imread(path: Path):
 
 def _imread_or_problem(path: Path):
     """(BGR uint8 frame, None), or (None, what is wrong with the file). Grayscale and BGRA frames become BGR."""
-    from jaxface.images import ImageError, read_image
 
     try:
         return read_image(path)[0], None

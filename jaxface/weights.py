@@ -32,7 +32,8 @@ from typing import Any
 
 import numpy as np
 
-from jaxface._fs import current_umask, fsync_dir
+from jaxface import __version__, compile_cache
+from jaxface._fs import current_umask, fsync_dir, write_text_atomically
 
 FORMAT_VERSION = 1
 MAX_NAME_LENGTH = 64
@@ -161,10 +162,7 @@ def _shapes_cache_file(kind: str, cfg) -> "Path | None":
     import flax
     import jax
 
-    from jaxface import __version__
-    from jaxface.compile_cache import active_cache_dir
-
-    folder = active_cache_dir()
+    folder = compile_cache.active_cache_dir()
     if folder is None:
         return None
     h = hashlib.blake2b(digest_size=16)
@@ -210,8 +208,6 @@ def _expected_shapes_cached(kind: str, cfg) -> tuple[tuple[str, tuple[int, ...]]
     shapes = _trace_expected_shapes(kind, cfg)
     if cache_file is not None:
         try:
-            from jaxface._fs import write_text_atomically
-
             cache_file.parent.mkdir(parents=True, exist_ok=True)
             write_text_atomically(cache_file, json.dumps([[k, list(v)] for k, v in shapes]))
         except OSError:

@@ -38,6 +38,7 @@ import warnings
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
+from jaxface import compile_cache
 from jaxface._fs import write_text_atomically
 from jaxface.compile_cache import cache_stats, enable_compilation_cache
 from jaxface.job.checkpoint import pipeline_metadata
@@ -679,10 +680,8 @@ def _run_tasks_on_ray(
 ) -> str:
     """Start (or join) Ray, check the cluster and run ``tasks`` on actors; returns complete / interrupted. A Ray
     this call started is shut down again unless ``engine_options.keep_ray``."""
-    from jaxface.compile_cache import active_cache_dir, configured_cache_dir
-
     o = engine_options
-    cache_dir = active_cache_dir() or configured_cache_dir()
+    cache_dir = compile_cache.active_cache_dir() or compile_cache.configured_cache_dir()
     gpus = None if o.gpus_per_worker > 0 else 0
     ray, started_here = None, False
     try:
