@@ -1,8 +1,8 @@
 """The public face of the job: :class:`FacePipeline` loads the networks once and runs whole jobs.
 
-``FacePipeline`` is the online pass's :class:`~jaxface.job.engine.Engine` plus two entry points: :meth:`process`
-(in-memory footage, rows back) and :meth:`run` (files in, a run folder out, the batch pass after the online pass:
-:func:`jaxface.run.run_to_directory`). Identity on tracks, as the framework does it: a track is recognised when it
+``FacePipeline`` is the online pass's :class:`~jaxface.job.engine.Engine` (whose :meth:`process` runs the job on
+in-memory footage and gives the rows back) plus :meth:`run`: files in, a run folder out, the batch pass after the
+online pass (:func:`jaxface.run.run_to_directory`). Identity on tracks, as the framework does it: a track is recognised when it
 is born, all live tracks are recognised again every ``recognize_every`` frames, and in between the identity is read
 from the track. The pure, jitted steps are re-exported here: :func:`detect_track_step`, :func:`predict_track_step`.
 """
@@ -11,8 +11,7 @@ from pathlib import Path
 
 from jaxface.job.config import PipelineConfig
 from jaxface.job.engine import Engine
-from jaxface.job.loop import run_job
-from jaxface.job.sinks import MemorySink
+from jaxface.job.options import RunOptions
 from jaxface.job.steps import detect_track_step, predict_track_step
 from jaxface.run import run_to_directory
 from jaxface.rundir import TrackRow
@@ -28,21 +27,7 @@ class FacePipeline(Engine):
     >>> pipe.run(["cam0.mp4", "cam1/"], "out/")                        # doctest: +SKIP
     """
 
-    # ---- the whole job ------------------------------------------------------------------------------------------
-    def process(self, cameras: list, fps: float = 25.0) -> list[list[TrackRow]]:
-        """Run the job on in-memory footage: ``cameras`` is a list of (F, H, W, 3) uint8 BGR arrays (or lists of
-        frames, or paths). Returns every reported row of every camera."""
-        sink = MemorySink()
-        run_job(
-            self,
-            cameras,
-            sink,
-            names=[f"camera{i}" for i in range(len(cameras))],
-            fps=fps,
-            progress=False,
-        )
-        return sink.rows
-
-    def run(self, inputs: list, out_dir: str | Path, **kwargs):
-        """Run the job on files and write the outputs (see :func:`jaxface.run.run_to_directory`)."""
-        return run_to_directory(self, inputs, out_dir, **kwargs)
+    def run(self, inputs: list, out_dir: str | Path, options: RunOptions | None = None, **kwargs):
+        """Run the job on files and write the outputs: ``options`` (:class:`~jaxface.job.options.RunOptions`) or its
+        fields as keyword arguments (see :func:`jaxface.run.run_to_directory`)."""
+        return run_to_directory(self, inputs, out_dir, options, **kwargs)

@@ -19,6 +19,8 @@ from jaxface.detector import FaceDetector
 from jaxface.gallery import Gallery
 from jaxface.job.config import EMBED_BUCKETS, UNKNOWN, PipelineConfig
 from jaxface.job.identities import TrackIdentities
+from jaxface.job.loop import run_job
+from jaxface.job.sinks import MemorySink
 from jaxface.job.steps import (
     _align_gathered,
     _embed_gathered,
@@ -398,3 +400,18 @@ class Engine:
                     )
             out.append(rows)
         return out
+
+    # ---- the whole job ------------------------------------------------------------------------------------------
+    def process(self, cameras: list, fps: float = 25.0) -> list[list[TrackRow]]:
+        """Run the job on in-memory footage: ``cameras`` is a list of (F, H, W, 3) uint8 BGR arrays (or lists of
+        frames, or paths). Returns every reported row of every camera."""
+        sink = MemorySink()
+        run_job(
+            self,
+            cameras,
+            sink,
+            names=[f"camera{i}" for i in range(len(cameras))],
+            fps=fps,
+            progress=False,
+        )
+        return sink.rows
