@@ -19,6 +19,7 @@ import os
 import stat
 from dataclasses import dataclass
 from pathlib import Path, PurePosixPath
+from typing import NamedTuple
 
 import numpy as np
 
@@ -30,7 +31,7 @@ SUMMARY_FILE = "summary.json"  # who appeared where and when, per camera its fra
 STORE_FILE = (
     "tracks.db"  # the track store (jaxface.trackstore): every recognition, thumbnails, tracks
 )
-REPORT_FILE = "report.html"  # the page (jaxface.report)
+REPORT_FILE = "report.html"  # the page (jaxface.batch.report)
 CHECKPOINT_DIR = ".jaxface_checkpoint"  # checkpoint.jxc: what --resume continues
 CHECKPOINT_FILE = "checkpoint.jxc"
 RESERVE_FILE = ".jaxface_reserve"  # room for the final summary on a full disk, while the job runs
@@ -365,6 +366,15 @@ def json_default(obj):
     return str(obj)
 
 
+class SummaryRow(NamedTuple):
+    """What :meth:`SummaryBuilder.add` reads of a row (a :class:`TrackRow` has it too), for the writers that hold
+    only a CSV line's frame, track id and label (the batch pass, the merge of time segments)."""
+
+    frame: int
+    track_id: int
+    identity: str
+
+
 class SummaryBuilder:
     """Who appeared where and when, accumulated row by row (constant memory per identity and camera segment)."""
 
@@ -375,7 +385,7 @@ class SummaryBuilder:
         # (hours of an unenrolled crowd make thousands of tracks per camera); rebuilt from the lists when needed
         self._track_sets: dict = {}
 
-    def add(self, camera: str, fps: float, row: TrackRow) -> None:
+    def add(self, camera: str, fps: float, row: TrackRow | SummaryRow) -> None:
         ident = self.data.setdefault(row.identity, {})
         cam = ident.setdefault(
             camera,

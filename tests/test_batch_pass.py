@@ -8,14 +8,24 @@ import json
 import os
 import shutil
 import sqlite3
+from pathlib import Path
 
 import cv2
 import numpy as np
 import pytest
 
 from jaxface import batch
-from jaxface.batch import BatchError, decide_name, enroll_from_run, finalize, group_tracks, relabel
+from jaxface.batch import (
+    BatchError,
+    decide_name,
+    enroll_from_run,
+    final,
+    finalize,
+    group_tracks,
+    relabel,
+)
 from jaxface.gallery import Gallery, GalleryError
+from jaxface.rundir import ONLINE_DIR, PENDING_DIR
 from jaxface.trackstore import (
     SCHEMA_VERSION,
     STORE_FILE,
@@ -286,7 +296,7 @@ def test_bad_run_folders_and_galleries_give_clear_errors(tmp_path):
         f.write("2,1,oops\n")
     with pytest.raises(BatchError, match=r"cam.csv line 2: expected 12"):
         relabel(broken)
-    assert not (broken / batch.PENDING_DIR).exists()
+    assert not (broken / PENDING_DIR).exists()
 
 
 @pytest.mark.parametrize("fail_at", ["before_commit", "after_commit"])
@@ -298,29 +308,32 @@ def test_interrupted_relabel_leaves_consistent_outputs(tmp_path, monkeypatch, fa
     g = tmp_path / "g.db"
     _gallery(g, [("bob", p)]).close()
     if fail_at == "before_commit":
-        original = batch._fsync_write
+        original = final.write_text_atomically
 
         def write(path, data):
             if path.name == "summary.json":
                 raise KeyboardInterrupt
             return original(path, data)
 
-        monkeypatch.setattr(batch, "_fsync_write", write)
+        monkeypatch.setattr(final, "write_text_atomically", write)
     else:
         calls = []
         original = os.replace
 
         def replace(src, dst):  # the first CSV is moved into place, then the process dies
-            calls.append(dst)
-            if len(calls) == 2:
-                raise KeyboardInterrupt
+            if (
+                Path(dst).parent == run
+            ):  # a move of recover's (the pending files are written by rename too)
+                calls.append(dst)
+                if len(calls) == 2:
+                    raise KeyboardInterrupt
             return original(src, dst)
 
-        monkeypatch.setattr(batch.os, "replace", replace)
+        monkeypatch.setattr(os, "replace", replace)
     with pytest.raises(KeyboardInterrupt):
         relabel(run, g)
     monkeypatch.undo()
-    assert (run / batch.PENDING_DIR).exists()
+    assert (run / PENDING_DIR).exists()
     # the next reader finishes or undoes it: outputs agree with the store in both cases
     assert batch.recover(run) == ("rolled back" if fail_at == "before_commit" else "rolled forward")
     tracks = _consistent(run)
@@ -535,10 +548,10 @@ def test_the_jobs_own_csvs_are_kept_for_resume_and_put_back_only_when_it_goes_ah
     assert (run / "cam.csv").read_bytes() == online  # what the job's checkpoint recorded
     undo()  # the resume was refused: the final names are back, the job's CSVs kept again
     assert (run / "cam.csv").read_bytes() == final
-    assert (run / batch.ONLINE_DIR / "cam.csv").read_bytes() == online
+    assert (run / ONLINE_DIR / "cam.csv").read_bytes() == online
     _undo, done = batch.restore_online(run)
     done()
-    assert (run / "cam.csv").read_bytes() == online and not (run / batch.ONLINE_DIR).exists()
+    assert (run / "cam.csv").read_bytes() == online and not (run / ONLINE_DIR).exists()
     assert batch.restore_online(run) is None
     # a final CSV edited after the pass is not swapped: the job's own check then refuses the resume
     finalize(run, None, keep_online=True)

@@ -18,8 +18,9 @@ import cv2
 import numpy as np
 import pytest
 
-from jaxface import report as rp
-from jaxface.report import ReportError, build_report, write_report
+from jaxface.batch import report as rp
+from jaxface.batch import report_data
+from jaxface.batch.report import ReportError, build_report, write_report
 
 GREEN_BGR = (0, 200, 0)
 ORANGE_BGR = (0, 128, 255)
@@ -231,7 +232,7 @@ def test_page_budget_bounds_the_images(tmp_path, monkeypatch):
         [("cam0", i + 1, f"p{i:02d}") for i in range(10)],
         [("cam0", i + 1, 0, 1, 0.5, one) for i in range(10)],
     )
-    monkeypatch.setattr(rp, "THUMB_BUDGET_BYTES", 3 * len(one) + 10)
+    monkeypatch.setattr(report_data, "THUMB_BUDGET_BYTES", 3 * len(one) + 10)
     rep = build_report(out)
     assert len(Dom(rep.html).tags("img")) == 3
     assert any("fewer thumbnails than available" in n for n in rep.notes)
@@ -252,7 +253,7 @@ def test_a_small_budget_gives_every_card_one_face_before_a_second(tmp_path, monk
         [("cam0", t, "many") for t in range(1, 6)] + [("cam0", 6, "one"), ("cam0", 7, "unknown-1")],
         [("cam0", t, 0, t, 1.0 - t / 10, crop) for t in range(1, 8)],
     )
-    monkeypatch.setattr(rp, "THUMB_BUDGET_BYTES", 4 * len(crop))
+    monkeypatch.setattr(report_data, "THUMB_BUDGET_BYTES", 4 * len(crop))
     page = build_report(out).html
     per_card = [len(Dom(c).tags("img")) for c in re.split(r'<section class="card', page)[1:]]
     assert per_card == [2, 1, 1]
@@ -506,7 +507,7 @@ def test_write_replaces_atomically_and_leaves_no_temporary(tmp_path, monkeypatch
         raise OSError(28, "No space left on device")
 
     (out / "report.html").write_text("old page")
-    monkeypatch.setattr(rp.os, "replace", fail)
+    monkeypatch.setattr(os, "replace", fail)
     with pytest.raises(ReportError, match="report.html: cannot be written: No space left"):
         write_report(out)
     assert (out / "report.html").read_text() == "old page"
@@ -682,3 +683,12 @@ def test_report_of_a_real_run_with_its_track_store(weights_dir, tmp_path):
             assert crop is not None and min(crop.shape[:2]) >= 64
             shown += 1
     assert shown >= 1
+
+
+def test_the_documented_module_gives_the_report_api():
+    """docs/api.md documents ``from jaxface.report import write_report``: that module names the batch layer's."""
+    import jaxface.report
+
+    assert jaxface.report.write_report is write_report
+    assert jaxface.report.build_report is build_report
+    assert jaxface.report.ReportError is ReportError

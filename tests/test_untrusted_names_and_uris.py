@@ -206,7 +206,7 @@ def test_every_sqlite_connect_in_jaxface_goes_through_sqlite_uri():
     # the track store (2), the gallery (2), the segment merge, the report
     assert len(calls) >= 5, calls
     assert all(calls.values()), [where for where, ok in calls.items() if not ok]
-    assert any(w.startswith("report.py") for w in calls)
+    assert any(w.startswith("batch/report_data.py") for w in calls)
 
 
 def test_a_run_folder_named_with_uri_characters_gets_its_batch_pass(
@@ -537,8 +537,8 @@ def guarded_decoder(monkeypatch):
     """cv2.imdecode, failing the test when it is handed data whose header declares more than a thumbnail."""
     import cv2
 
+    from jaxface.batch.report import MAX_THUMB_PIXELS
     from jaxface.detector import image_header
-    from jaxface.report import MAX_THUMB_PIXELS
 
     real = cv2.imdecode
 
@@ -564,7 +564,7 @@ def test_the_hand_made_jpeg_is_one_a_decoder_takes():
 
 
 def test_the_thumbnail_cap_fits_what_jaxface_writes():
-    from jaxface.report import MAX_THUMB_PIXELS
+    from jaxface.batch.report import MAX_THUMB_PIXELS
     from jaxface.trackstore import THUMBNAIL_SIZE
 
     assert THUMBNAIL_SIZE**2 <= MAX_THUMB_PIXELS <= (4 * THUMBNAIL_SIZE) ** 2
@@ -575,7 +575,7 @@ def test_the_thumbnail_cap_fits_what_jaxface_writes():
 def test_thumbnail_problem_refuses_every_oversized_header_before_decoding(width, height):
     import cv2
 
-    from jaxface import report
+    from jaxface.batch import report
 
     calls = []
     real = cv2.imdecode
@@ -599,7 +599,7 @@ def test_thumbnail_problem_refuses_every_oversized_header_before_decoding(width,
 def test_report_leaves_out_a_thumbnail_declaring_23000_by_23000(
     group_run, tmp_path, guarded_decoder, capsys
 ):
-    from jaxface.report import write_report
+    from jaxface.batch.report import write_report
 
     # the run folder's name holds a terminal title sequence and U+202E: the warning shows them escaped
     run = _copy(group_run, tmp_path / "run\x1b]0;owned\x07\u202e")

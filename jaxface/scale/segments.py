@@ -49,6 +49,7 @@ from jaxface.rundir import (
     JobError,
     OutputError,
     RunFolderError,
+    SummaryRow,
     csv_fields,
     csv_name,
     file_digest,
@@ -393,13 +394,6 @@ def run_segment(
 
 
 # ---- merging -------------------------------------------------------------------------------------------------------
-class _Row:
-    __slots__ = ("frame", "track_id", "identity")
-
-    def __init__(self, frame, track_id, identity):
-        self.frame, self.track_id, self.identity = frame, track_id, identity
-
-
 def _read_segment_csv(path: Path):
     """(lines, frames, ids, boxes xyxy, identities) of a segment's CSV."""
     lines, frames, ids, boxes, names = [], [], [], [], []
@@ -656,7 +650,7 @@ def merge_segments(
         write_text_atomically(out / csv_name(cam), "".join(line for line, *_ in rows))
         fps = merged.cameras_json.get(cam, {}).get("fps") or 25.0
         for _line, f, i, n in rows:
-            summaries.add(cam, fps, _Row(f, i, n))
+            summaries.add(cam, fps, SummaryRow(f, i, n))
     for cam in by_camera:
         if cam not in merged.cameras_json:
             merged.failed_cameras.append(cam)
