@@ -110,8 +110,8 @@ def small_gallery(pipe, path, people=GALLERY_PEOPLE):
     """A gallery at ``path`` of ``people`` from ../shared/data/identities, each photo with exactly one face enrolled
     with ``pipe``'s detector and recogniser (the hamilton clip's people, and one who is not in it)."""
     from jaxface._shared import shared_path
-    from jaxface.images import read_image
     from jaxface.gallery import Gallery
+    from jaxface.images import read_image
 
     gallery = Gallery.create(path, pipe.recognizer.identity)
     for person in people:

@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from jaxface._sqlite import sqlite_uri
+from jaxface.images import image_header
 from jaxface.rundir import STORE_FILE, RunFolderError, member
 
 SCHEMA_VERSION = "1"
@@ -76,6 +77,32 @@ def thumbnail_jpeg(frame, box_xyxy, size: int = THUMBNAIL_SIZE) -> bytes:
     if not ok:
         raise ValueError("JPEG encoding of a thumbnail failed")
     return data.tobytes()
+
+
+# the most pixels a stored thumbnail's JPEG header may declare before it is decoded: jaxface writes THUMBNAIL_SIZE
+# (112) px square crops; 4 times that on a side is room enough (a 2 KB JPEG can declare 23000 x 23000, which decodes
+# into gigabytes). Every reader of a stored thumbnail (the batch pass, the report) checks this first.
+MAX_THUMB_PIXELS = (4 * 112) ** 2
+THUMBNAIL_DECLARES = "its JPEG header declares"
+
+
+def thumbnail_header_problem(data) -> str | None:
+    """None when ``data`` may be decoded as a thumbnail: JPEG whose header (read without decoding, by the photo
+    reader's parser, :func:`jaxface.images.image_header`) declares 1 to MAX_THUMB_PIXELS pixels; else why not
+    (``'not JPEG data...'``, ``'its JPEG header declares W x H pixels...'``). Call it before any decode of a
+    stored thumbnail."""
+    if not isinstance(data, bytes) or len(data) < 4 or data[:3] != b"\xff\xd8\xff":
+        return "not JPEG data"
+    header = image_header(data)
+    if header is None or header.format != "JPEG":
+        return "not JPEG data (no frame header)"
+    w, h = header.width, header.height
+    if w < 1 or h < 1 or w * h > MAX_THUMB_PIXELS:
+        return (
+            f"{THUMBNAIL_DECLARES} {w} x {h} pixels, not 1 to {MAX_THUMB_PIXELS} "
+            f"(jaxface stores 112 x 112 crops; refused without decoding)"
+        )
+    return None
 
 
 # ---- opening ---------------------------------------------------------------------------------------------------
