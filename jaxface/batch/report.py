@@ -41,7 +41,6 @@ from jaxface._fs import write_text_atomically
 from jaxface._text import displayable
 from jaxface.batch.report_data import (
     MAX_THUMB_BYTES,
-    MAX_THUMB_PIXELS,
     MAX_THUMBS_PER_LABEL,
     REPORT_NAME,
     STORE_NAME,
@@ -55,10 +54,10 @@ from jaxface.batch.report_data import (
     Thumb,
     load_summary,
     read_store,
-    thumbnail_header_problem,
     thumbnail_problem,
 )
 from jaxface.batch.report_page import MAX_PROBLEMS_SHOWN, MAX_TRACK_IDS, TIMELINE_BINS, render
+from jaxface.trackstore import MAX_THUMB_PIXELS, thumbnail_header_problem
 
 __all__ = [
     "MAX_PROBLEMS_SHOWN",
