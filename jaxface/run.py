@@ -2,7 +2,7 @@
 the batch pass.
 
 The online pass (:func:`jaxface.job.loop.run_job`) writes the CSVs, ``summary.json``, the checkpoint and the track
-store (:class:`jaxface.trackstore.StoreSink`); when it completes with the store whole, the batch pass
+store (:class:`jaxface.job.store_sink.StoreSink`); when it completes with the store whole, the batch pass
 (:func:`jaxface.batch.finalize`) gives every track its final name, groups the unnamed ones and writes the report.
 Neither pass starts the other: this module composes them (docs/architecture.md).
 """

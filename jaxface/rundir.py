@@ -50,9 +50,12 @@ RAY_STATE_DIR = (
 )
 CSV_SUFFIX = ".csv"
 # every name a job (its batch pass, its segments, Ray) writes at the top of OUTDIR besides each camera's files
+SUMMARY_PARTIAL_FILE = (
+    f"{SUMMARY_FILE}.partial"  # the summary while a job is being written (removed at the end)
+)
 JOB_FILES = (
     SUMMARY_FILE,
-    f"{SUMMARY_FILE}.partial",
+    SUMMARY_PARTIAL_FILE,
     f".{SUMMARY_FILE}.tmp",
     RESERVE_FILE,
     WRITE_TEST_FILE,

@@ -443,7 +443,7 @@ def _run_ray(args, pipe, config) -> int:
 
 
 def _run_segmented(args, pipe) -> int:
-    """The job in time segments in this process (jaxface.scale.segments.run_segmented); exit codes as for the job."""
+    """The job in time segments in this process (jaxface.scale.local.run_segmented); exit codes as for the job."""
     from jaxface.rundir import JobError, OutputError
     from jaxface.scale.local import run_segmented
 

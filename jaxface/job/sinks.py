@@ -59,11 +59,13 @@ from jaxface.job.checkpoint import (
 from jaxface.rundir import (
     CHECKPOINT_DIR,
     CHECKPOINT_FILE,
+    JOB_FILES,
     MANIFEST_FILE,
     MAX_CHECKPOINT_BYTES,
+    REPORT_FILE,
     RESERVE_FILE,
-    STORE_FILE,
     SUMMARY_FILE,
+    SUMMARY_PARTIAL_FILE,
     WRITE_TEST_FILE,
     InputGuard,
     JobError,
@@ -92,15 +94,8 @@ if TYPE_CHECKING:  # the job loop is driven by the facade and never imports it
 RESERVE_BYTES = (
     4 * 2**20
 )  # room for the final summary on a full disk (summaries of long runs are ~100 kB)
-_FIXED_OUTPUTS = (
-    SUMMARY_FILE,
-    "summary.json.partial",
-    f".{SUMMARY_FILE}.tmp",
-    RESERVE_FILE,
-    WRITE_TEST_FILE,
-    STORE_FILE,  # the track store (jaxface.trackstore) and its SQLite journal
-    f"{STORE_FILE}-journal",
-)
+# a job's own files at the top of OUTDIR before its batch pass (which adds the report)
+_FIXED_OUTPUTS = tuple(n for n in JOB_FILES if n != REPORT_FILE)
 
 
 class Sink(Protocol):
@@ -534,7 +529,7 @@ class DirectorySink:
                 w.release()
         for tmp in (
             self.ckpt_dir / f".{CHECKPOINT_FILE}.tmp",
-            self.out_dir / "summary.json.partial",
+            self.out_dir / SUMMARY_PARTIAL_FILE,
         ):
             try:
                 tmp.unlink()
