@@ -66,7 +66,9 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     with cli_warnings():
         try:
-            _start_cache(args.no_cache)
+            # the persistent compilation cache (which starts JAX) only for a command that compiles
+            if getattr(args, "compiles", lambda a: True)(args):
+                _start_cache(args.no_cache)
             return int(args.run(args) or 0)
         except KeyboardInterrupt:
             print("interrupted", file=sys.stderr)

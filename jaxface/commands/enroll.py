@@ -134,7 +134,12 @@ def add_parser(sub) -> None:
         "--name", default=None, metavar="NAME", help="the person's name, with --from-run"
     )
     add_max_pixels_argument(p)
-    p.set_defaults(run=run)
+    p.set_defaults(run=run, compiles=_compiles)
+
+
+def _compiles(args) -> bool:
+    """Only enrolling photos runs the networks; --list, --remove and --from-run (stored embeddings) start no JAX."""
+    return not (args.list or args.remove or args.from_run is not None)
 
 
 def say(text, file=None) -> None:

@@ -43,7 +43,7 @@ def add_parser(sub) -> None:
         "gallery threshold, recorded in tracks.db)",
     )
     p.add_argument("--quiet", action="store_true", help="print nothing on success")
-    p.set_defaults(run=run)
+    p.set_defaults(run=run, compiles=lambda args: False)  # no network runs: no JAX to start
 
 
 def run(args) -> int:
