@@ -28,6 +28,7 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jax import lax
 
 from tracking import assignment, kalman
@@ -167,23 +168,26 @@ def init_state(config: SortConfig, num_streams: int) -> SortState:
     _check_int("num_streams", num_streams, 1)
     dtype = _dtype(config)
     streams, tracks = num_streams, config.max_tracks
-    int_zeros = jnp.zeros((streams, tracks), jnp.int32)
-    stream_zeros = jnp.zeros((streams,), jnp.int32)
-    return SortState(
-        mean=jnp.zeros((streams, tracks, 7), dtype),
-        cov=jnp.zeros((streams, tracks, 4, 3), dtype),
+    # built on the host and placed with one transfer: eager jnp.zeros would compile a tiny program per field in
+    # every process (about 10 ms each at start-up)
+    int_zeros = np.zeros((streams, tracks), np.int32)
+    stream_zeros = np.zeros((streams,), np.int32)
+    host = SortState(
+        mean=np.zeros((streams, tracks, 7), dtype),
+        cov=np.zeros((streams, tracks, 4, 3), dtype),
         age=int_zeros,
         hits=int_zeros,
         hit_streak=int_zeros,
         time_since_update=int_zeros,
         ids=int_zeros,
-        alive=jnp.zeros((streams, tracks), bool),
-        next_id=jnp.ones((streams,), jnp.int32),
+        alive=np.zeros((streams, tracks), bool),
+        next_id=np.ones((streams,), np.int32),
         frame_count=stream_zeros,
         dropped_detections=stream_zeros,
         overflow_frames=stream_zeros,
         invalid_detections=stream_zeros,
     )
+    return jax.device_put(host)
 
 
 def _reported(config: SortConfig, state: SortState) -> jnp.ndarray:

@@ -170,9 +170,12 @@ def camera_scales(pipe: "Engine", sources) -> tuple[list[float], dict]:
 
 
 def slice_state(state, cams: list[int]):
-    """The tracker state of cameras ``cams`` (every leaf has the stream axis first)."""
+    """The tracker state of cameras ``cams`` (every leaf has the stream axis first), on the host (indexing device
+    arrays eagerly would compile a small program per leaf); all cameras in order: the state itself."""
+    if list(cams) == list(range(len(state[0]))):
+        return state
     index = np.asarray(cams)
-    return type(state)(*(leaf[index] for leaf in state))
+    return type(state)(*(np.asarray(leaf)[index] for leaf in state))
 
 
 def merge_states(states, groups, num: int):
