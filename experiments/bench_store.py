@@ -62,7 +62,7 @@ def build_frames(tmp: Path, frames: int) -> Path:
 
 
 def one_person_gallery(path: Path, folder: Path, weights) -> Path:
-    """Lin-Manuel Miranda, the largest face of frame 130 (as tests/test_batch_pass.py enrols him): both runs then
+    """Lin-Manuel Miranda, the largest face of frame 130 (as tests/batch/test_batch_pass.py enrols him): both runs then
     recognise the same faces, so the runs with and without the store differ by the store only."""
     from jaxface.detector import FaceDetector
     from jaxface.gallery import Gallery

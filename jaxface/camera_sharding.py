@@ -6,7 +6,7 @@ can run each device's share of the cameras on its own thread: :class:`CameraShar
 camera mask and tracker state on a one-axis mesh over the cameras (``jax.sharding``), with the detector's params
 replicated, and ``detect_track_step`` is partitioned by XLA along that axis. Every camera's computation is its own
 (the detector and the tracker are batched over cameras), so the rows are the same as on one device
-(``tests/test_job_sharding.py`` checks byte-identical CSVs).
+(``tests/job/test_job_sharding.py`` checks byte-identical CSVs).
 
 A camera count that the devices do not divide is padded with invalid cameras (no frame, no detections, an empty
 tracker) up to ``shards * per_device``, where ``per_device = ceil(cameras / devices)`` and ``shards`` the fewest

@@ -149,7 +149,7 @@ def detect_faces(
 
     A frame gives the same detections on any canvas as alone (up to float32 rounding): the network zeroes the
     activations outside each frame's valid region before every convolution wider than 1x1, and only the priors of
-    the frame's valid feature maps are candidates (tests/test_border_exact.py).
+    the frame's valid feature maps are candidates (tests/ops/test_border_exact.py).
     """
     x = frames_uint8.astype(jnp.float32) - jnp.asarray(model_config.mean_bgr, jnp.float32)
     image_hw = jnp.asarray(image_hw, jnp.int32)

@@ -18,7 +18,7 @@ Flax HWIO to ONNX OIHW; a depthwise kernel (kh, kw, 1, C) becomes (C, 1, kh, kw)
   folded into the first convolution's input channels.
 
 :func:`export` writes either to a file; ``python -m jaxface.onnx_export WEIGHTS_DIR NAME OUT.onnx`` does it from the
-command line. Parity with the upstream golden fixtures: tests/test_onnx_backend.py.
+command line. Parity with the upstream golden fixtures: tests/components/test_onnx_backend.py.
 """
 
 import argparse

@@ -13,7 +13,7 @@ around them stays the JAX code it is on the JAX path:
 Sessions run with ``intra_op_num_threads`` = the cores given to the process (``os.sched_getaffinity``) unless told
 otherwise, one inter-op thread, sequential execution and all graph optimisations; they are created once and reused
 for every shape (the graphs have dynamic batch and, for the detector, dynamic height and width). Parity against
-the upstream golden fixtures: tests/test_onnx_backend.py.
+the upstream golden fixtures: tests/components/test_onnx_backend.py.
 """
 
 import os

@@ -253,7 +253,7 @@ def head_pose_batch(
 ) -> np.ndarray:
     """:func:`head_pose` for many faces at once in NumPy only (no per-face solver call): the same camera, start
     and reprojection error, minimised by Levenberg-Marquardt steps taken for all faces together (forward-difference
-    Jacobians). Agrees with ``cv2.solvePnP`` to a small fraction of a degree on real faces (tests/test_face_quality.py;
+    Jacobians). Agrees with ``cv2.solvePnP`` to a small fraction of a degree on real faces (tests/components/test_face_quality.py;
     experiments/eval_face_quality.py, in git at 169ccd5) at a fraction of its cost per face. (..., K, 2) -> (..., 3)
     degrees, NaN where :func:`head_pose` gives NaN."""
     model = np.asarray(model_mm, np.float64)

@@ -15,7 +15,7 @@ from jaxface.gallery import GROUP_PREFIX, UNKNOWN
 # not count (decide_name); None: every face votes. Measured in docs/batch.md ("Face quality from head pose"): 45 and
 # 60 both removed the false names of a profile face (five-point yaw 65-75) at no recall cost on the identity
 # evaluation; 45 also silenced a correctly enrolled three-quarter face (Aaron_Guiel's first frames, five-point yaw
-# 47-69, tests/test_job_hardening.py), so the gate sits at 60.
+# 47-69, tests/job/test_job_faults_and_resume.py), so the gate sits at 60.
 VOTE_MAX_YAW = 60.0
 # A group close to the tracks of a person the gallery named in the same run takes that name (name_groups_from_run):
 # on by default because it was measured to keep precision (experiments/eval_grouping.py: no wrong name added on

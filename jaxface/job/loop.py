@@ -451,7 +451,7 @@ def run_job(
 
     Each camera runs at its own processed size (``scales``, one per input, else the config's scale, else chosen
     per camera by :func:`camera_scales`); cameras of one canvas bucket share one compiled step, and every step
-    advances every camera by one frame. A camera's rows are those it gets alone (``tests/test_camera_groups.py``).
+    advances every camera by one frame. A camera's rows are those it gets alone (``tests/job/test_camera_groups.py``).
     Time segments of one camera should decide the scale once (``camera_scales``) and pass it here.
 
     Cameras that cannot be opened are reported and left out; the others run. A camera that fails mid-way or a bad

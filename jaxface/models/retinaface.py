@@ -6,7 +6,7 @@ that is already mean-subtracted and returns ``(heads, intermediates)``; decoding
 
 Border-exact canvases: given ``valid_hw`` (the real size of each frame in the top-left corner of its canvas), every
 convolution wider than 1x1 sees zeros outside the frame's valid region of its input, which is the zero padding the
-frame alone gets; so the heads in the valid region equal those of the frame alone (tests/test_border_exact.py).
+frame alone gets; so the heads in the valid region equal those of the frame alone (tests/ops/test_border_exact.py).
 """
 
 from dataclasses import dataclass, field

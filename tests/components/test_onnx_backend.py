@@ -1,5 +1,5 @@
 """The onnxruntime path (jaxface.onnx_export + jaxface.ort_backend) against the SAME golden fixtures and tolerances as
-tests/test_retinaface.py and tests/test_mobilefacenet.py; border-exact canvases, odd sizes, batches of 1 and 4."""
+tests/models/test_retinaface.py and tests/models/test_mobilefacenet.py; border-exact canvases, odd sizes, batches of 1 and 4."""
 
 import jax
 import jax.numpy as jnp
@@ -17,9 +17,9 @@ from jaxface.ort_backend import BACKENDS, OrtDetector, OrtRecognizer  # noqa: E4
 from jaxface.recognizer import Recognizer  # noqa: E402
 
 FIXTURES = RETINAFACE_FIXTURES
-ATOL, RTOL = 1e-4, 1e-5  # tests/test_retinaface.py's raw-head tolerance
-MARGIN = (37, 5)  # tests/test_border_exact.py's odd canvas margins
-RECOGNIZERS = {  # converted name -> fixture (tests/test_mobilefacenet.py's VARIANTS)
+ATOL, RTOL = 1e-4, 1e-5  # tests/models/test_retinaface.py's raw-head tolerance
+MARGIN = (37, 5)  # tests/ops/test_border_exact.py's odd canvas margins
+RECOGNIZERS = {  # converted name -> fixture (tests/models/test_mobilefacenet.py's VARIANTS)
     "mobilefacenet": "mobilefacenet_foamliu.npz",
     "mobilefacenet_xiaoccer": "mobilefacenet_xiaoccer.npz",
     "mobilefacenet512": "mobilefacenet512_random_init.npz",

@@ -17,7 +17,7 @@ import pytest
 
 from jaxface import compile_cache
 
-ROOT = Path(__file__).resolve().parent.parent
+ROOT = Path(__file__).resolve().parents[2]
 
 # A process that runs one command's main() and reports JAX's cache events and ours as JSON.
 _RUNNER = textwrap.dedent(

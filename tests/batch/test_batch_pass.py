@@ -154,7 +154,7 @@ def test_frontalness_is_one_frontal_zero_in_profile_and_roll_invariant():
     angle = np.deg2rad(35)
     rot = np.array([[np.cos(angle), -np.sin(angle)], [np.sin(angle), np.cos(angle)]])
     assert frontalness(half @ rot.T) == pytest.approx(0.5)
-    # the nose-offset measure (method="offset"); the default pose-based one is tests/test_face_quality.py's
+    # the nose-offset measure (method="offset"); the default pose-based one is tests/components/test_face_quality.py's
     q = face_quality(
         [0.99, 0.99, 0.99], [80, 14, 80], np.stack([FRONTAL, FRONTAL, PROFILE]), method="offset"
     )

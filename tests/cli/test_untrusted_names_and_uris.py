@@ -185,7 +185,7 @@ def test_sqlite_uri_keeps_undecodable_bytes_and_refuses_what_cannot_be_a_file(tm
 
 def test_every_sqlite_connect_in_jaxface_goes_through_sqlite_uri():
     """No URI built by string formatting (and no plain connect: SQLite takes a name starting 'file:' as a URI)."""
-    package = Path(__file__).resolve().parent.parent / "jaxface"
+    package = Path(__file__).resolve().parents[2] / "jaxface"
     calls = {}
     for source in sorted(package.rglob("*.py")):
         for node in ast.walk(ast.parse(source.read_text(encoding="utf-8"))):
