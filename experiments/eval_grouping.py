@@ -819,6 +819,370 @@ def relabel_scale(tmp: Path, hours: float) -> dict:
     return out
 
 
+# ---- people seen in several recordings (issue 24) -----------------------------------------------------------------
+# Cameras where one person is seen in several recordings: each enrolled person's photo folder of
+# ../shared/data/identities as one camera (every photo letterboxed into CANVAS, shown PHOTO_REPEAT frames, then
+# PHOTO_GAP black frames, so each photo is its own short track: photos of one person taken on different days), the
+# 14 single photos of identities/unknown/ as one camera of strangers (each their own person), and every YouTube Faces
+# clip cut into quarters played as four cameras with another look each (MULTI_LOOKS: as filmed, dark, small and
+# heavily compressed, bright and soft). The hamilton clip is a camera of distractors; its two people's photos
+# (HAMILTON_PEOPLE) are left out, since their hamilton tracks carry no truth.
+CANVAS = (480, 640)  # height, width
+PHOTO_REPEAT = 4
+PHOTO_GAP = 2
+MULTI_LOOKS = ("plain", "dark", "small_jpeg", "bright_soft")
+
+
+def _look(image: np.ndarray, look: str) -> np.ndarray:
+    import cv2
+
+    if look == "dark":  # under-exposed: x0.45, then gamma 1.3
+        x = (image.astype(np.float32) / 255.0 * 0.45) ** 1.3
+        return np.clip(x * 255.0, 0, 255).astype(np.uint8)
+    if (
+        look == "small_jpeg"
+    ):  # a lower-resolution camera (0.6x) that compresses hard (JPEG quality 15)
+        small = cv2.resize(image, None, fx=0.6, fy=0.6, interpolation=cv2.INTER_AREA)
+        ok, buf = cv2.imencode(".jpg", small, [cv2.IMWRITE_JPEG_QUALITY, 15])
+        return cv2.imdecode(buf, cv2.IMREAD_COLOR)
+    if look == "bright_soft":  # over-exposed, low contrast, out of focus
+        x = image.astype(np.float32) * 0.6 + 110.0
+        return cv2.GaussianBlur(np.clip(x, 0, 255).astype(np.uint8), (5, 5), 1.5)
+    return image
+
+
+def _letterbox(image: np.ndarray) -> np.ndarray:
+    import cv2
+
+    h, w = image.shape[:2]
+    s = min(1.0, CANVAS[1] / w, CANVAS[0] / h)
+    if s < 1.0:
+        image = cv2.resize(image, (round(w * s), round(h * s)), interpolation=cv2.INTER_AREA)
+    h, w = image.shape[:2]
+    out = np.zeros((*CANVAS, 3), np.uint8)
+    y, x = (CANVAS[0] - h) // 2, (CANVAS[1] - w) // 2
+    out[y : y + h, x : x + w] = image
+    return out
+
+
+def make_multi_cameras(tmp: Path) -> list[dict]:
+    """Write the cameras (frame folders) under ``tmp``. Returns one dict per camera: folder, kind ('photos' or
+    'clip'), the person ('' for the strangers), and per frame the photo's truth label or None (photos) / the
+    labelled box (clips, in the camera's pixels)."""
+    import cv2
+
+    from jaxface.images import read_image
+
+    cams = []
+    root = shared_path("data", "identities")
+    people = sorted(p for p in root.iterdir() if p.is_dir() and p.name not in HAMILTON_PEOPLE)
+    for person in people:
+        stranger = person.name == "unknown"
+        folder = tmp / ("strangers_photos" if stranger else f"{person.name}_photos")
+        folder.mkdir()
+        labels, n = [], 0
+        for photo in sorted(person.iterdir()):
+            try:
+                image, _ = read_image(photo)
+            except Exception:  # noqa: BLE001 - a photo that does not read is left out
+                continue
+            frame = _letterbox(np.ascontiguousarray(image[..., :3]))
+            label = f"stranger:{photo.stem}" if stranger else person.name
+            for k in range(PHOTO_REPEAT + PHOTO_GAP):
+                n += 1
+                img = frame if k < PHOTO_REPEAT else np.zeros_like(frame)
+                cv2.imwrite(str(folder / f"{n:05d}.png"), img)
+                labels.append(label if k < PHOTO_REPEAT else None)
+        cams.append(
+            {
+                "folder": folder,
+                "kind": "photos",
+                "person": "" if stranger else person.name,
+                "frames": labels,
+            }
+        )
+    for clip in load_clips():
+        n = len(clip.frames)
+        q = n // len(MULTI_LOOKS)
+        for part, look in enumerate(MULTI_LOOKS):
+            folder = tmp / f"{clip.person}_{look}"
+            folder.mkdir()
+            scale = 0.6 if look == "small_jpeg" else 1.0
+            boxes = []
+            for i in range(part * q, (part + 1) * q):
+                img = _look(cv2.imread(str(clip.frames[i])), look)
+                cv2.imwrite(str(folder / f"{i + 1:05d}.png"), img)
+                boxes.append([float(v) * scale for v in clip.boxes[i]])
+            cams.append({"folder": folder, "kind": "clip", "person": clip.person, "frames": boxes})
+    return cams
+
+
+def multi_truths(out_dir: Path, cams: list[dict]) -> dict:
+    """(camera, track id) -> truth: the person, ``stranger:<photo>``, ``other:<camera>:<id>`` (a background face:
+    not the largest face of its photo, or outside a clip's labelled box) or None (hamilton: no truth)."""
+    summary = json.loads((out_dir / "summary.json").read_text())
+    by_path = {str(c["folder"]): c for c in cams}
+    out = {}
+    for cam, info in summary["cameras"].items():
+        rows = [line.split(",") for line in (out_dir / info["csv"]).read_text().splitlines()]
+        c = by_path.get(info["path"])
+        if c is None:
+            for f in rows:
+                out[(cam, int(f[1]))] = None
+            continue
+        votes = defaultdict(Counter)
+        if c["kind"] == "photos":
+            largest = {}
+            for f in rows:
+                area = float(f[4]) * float(f[5])
+                if area > largest.get(int(f[0]), (0.0, None))[0]:
+                    largest[int(f[0])] = (area, int(f[1]))
+            for f in rows:
+                frame, tid = int(f[0]), int(f[1])
+                label = c["frames"][frame - 1]
+                votes[tid][label if label is not None and largest[frame][1] == tid else None] += 1
+        else:
+            for f in rows:
+                frame, tid = int(f[0]), int(f[1])
+                x, y, w, h = (float(v) for v in f[2:6])
+                b = c["frames"][frame - 1]
+                inside = b[0] <= x + w / 2 <= b[2] and b[1] <= y + h / 2 <= b[3]
+                votes[tid][c["person"] if inside else None] += 1
+        for tid, v in votes.items():
+            label, count = v.most_common(1)[0]
+            out[(cam, tid)] = (
+                label if label is not None and count * 2 > sum(v.values()) else f"other:{cam}:{tid}"
+            )
+    return out
+
+
+def multi_run_dir(tmp: Path, rec: str) -> Path:
+    return tmp / f"multi_run_{rec}"
+
+
+def multi_job(weights, tmp: Path, rec: str = "mobilefacenet", hamilton: bool = True):
+    """The cameras and one job over all of them (both reused from ``tmp`` when there)."""
+    cams_dir = tmp / "multi_cams"
+    spec = tmp / "multi_cams.json"
+    if spec.is_file():
+        cams = json.loads(spec.read_text())
+        for c in cams:
+            c["folder"] = Path(c["folder"])
+    else:
+        if cams_dir.exists():
+            import shutil
+
+            shutil.rmtree(cams_dir)
+        cams_dir.mkdir(parents=True)
+        cams = make_multi_cameras(cams_dir)
+        spec.write_text(json.dumps([{**c, "folder": str(c["folder"])} for c in cams]))
+    inputs = [c["folder"] for c in cams]
+    ham = shared_path("data", "videos", "fr_short_hamilton_clip.mp4")
+    if hamilton and ham is not None:
+        inputs.append(ham)
+    run_dir = multi_run_dir(tmp, rec)
+    if (run_dir / "report.json").is_file():
+        report = json.loads((run_dir / "report.json").read_text())
+    else:
+        report = run(weights, run_dir, inputs, rec)
+        (run_dir / "report.json").write_text(json.dumps(report, default=str))
+    return cams, run_dir, report
+
+
+def merges_of_people(pred: dict, truth: dict) -> int:
+    """How many times two people share a group: per group, the number of distinct people in it minus one, over the
+    tracks with a truth (the hamilton tracks, without truth, count as one more person when they share a group with
+    a labelled track; among themselves they are not scored)."""
+    groups = defaultdict(set)
+    for k, g in pred.items():
+        groups[g].add(truth.get(k) or "distractor")
+    return sum(max(0, len(p) - 1) for p in groups.values() if p != {"distractor"})
+
+
+def multi_split(truth: dict, people: set) -> dict:
+    """The truth of ``people`` only: every other track (other people, strangers, background faces) is a
+    distractor (it counts against precision when grouped with a kept person)."""
+    return {k: (v if v in people else None) for k, v in truth.items()}
+
+
+def grouping_variants() -> dict:
+    """The grouping variants compared on the evaluation: name -> decide() keyword arguments (in the order that
+    breaks ties when choosing: the grouping before first, then the stricter settings)."""
+    from jaxface.batch.grouping import GroupingRule
+
+    before = GroupingRule(weak_evidence=0.0)
+    out = {"average (before)": {"grouping": before}}
+    out["average, unweighted templates"] = {"grouping": before, "weighted_templates": False}
+    out["exemplar similarity, average"] = {"template": "exemplars"}
+    out["medoid, average"] = {"template": "medoid"}
+    for w in (0.5, 1.0, 2.0):
+        for m in (0.2, 0.15, 0.1):
+            out[f"weak < {w} held out (strong +{m})"] = {
+                "grouping": GroupingRule(weak_evidence=w, strong_margin=m)
+            }
+    for lm in (0.15, 0.1, 0.06, 0.03, 0.0):
+        for fl in (0.3, 0.25, 0.2):
+            out[f"linked +{lm} floor {fl}"] = {
+                "grouping": GroupingRule(weak_evidence=0.0, link_margin=lm, link_floor=fl)
+            }
+            for w in (0.5, 1.0):
+                out[f"linked +{lm} floor {fl}, weak < {w} (strong +0.2)"] = {
+                    "grouping": GroupingRule(
+                        weak_evidence=w, strong_margin=0.2, link_margin=lm, link_floor=fl
+                    )
+                }
+    out["default (GroupingRule())"] = {"grouping": GroupingRule()}
+    return out
+
+
+def score_variants(evidence, csv_tracks, order, truth, parts: dict, threshold: float) -> list[dict]:
+    """Every variant of :func:`grouping_variants` scored on each part (name -> (truth, people))."""
+    rows = []
+    for name, kwargs in grouping_variants().items():
+        t0 = time.perf_counter()
+        d = batch.decide(
+            evidence,
+            csv_tracks,
+            None,
+            1.0,
+            threshold,
+            order,
+            min_group_quality=batch.MIN_GROUP_QUALITY,
+            **kwargs,
+        )
+        row = {"variant": name, "decide_s": round(time.perf_counter() - t0, 4)}
+        pred = {
+            k: (v.identity if v.identity != batch.UNKNOWN else f"unknown:{k[0]}:{k[1]}")
+            for k, v in d.items()
+        }
+        for part, (t, people) in parts.items():
+            e = _brief(score_entry(d, t, csv_tracks, people))
+            e["merges_of_two_people"] = merges_of_people(pred, truth if part == "all" else t)
+            row[part] = e
+        rows.append(row)
+    return rows
+
+
+def choose(rows: list[dict], on: str, todays: dict | None = None) -> dict:
+    """The variant chosen on part ``on``: fewest merges of two people there, then fewest on today's cases
+    (``todays``: variant -> its scores there; the issue's no-regression rule), then the highest face-level BCubed
+    F, then track-level F; ties: the earlier variant."""
+    todays = todays or {}
+    return max(
+        enumerate(rows),
+        key=lambda ir: (
+            -ir[1][on]["merges_of_two_people"],
+            -todays.get(ir[1]["variant"], {}).get("merges_of_two_people", 0),
+            ir[1][on]["face_level"]["bcubed_f"],
+            ir[1][on]["track_level"]["bcubed_f"],
+            -ir[0],
+        ),
+    )[1]
+
+
+def evaluate_multi(weights, tmp: Path, rec: str, base_dirs: list | None = None) -> dict:
+    """The people seen in several recordings: the job, the variants on all people and on each half, a variant
+    chosen on one half and reported on the other; and the same variants on today's cases (``base_dirs``: run
+    folders of :func:`evaluate_recognizer`, with their cameras) for regressions."""
+    cams, run_dir, report = multi_job(weights, tmp, rec)
+    truth = multi_truths(run_dir, cams)
+    db = open_store(run_dir)
+    evidence = batch.load_evidence(db)
+    db.close()
+    summary = json.loads((run_dir / "summary.json").read_text())
+    csv_tracks = batch.read_csv_tracks(run_dir, summary["cameras"])
+    order = list(summary["cameras"])
+    people = sorted({v for v in truth.values() if v and ":" not in v})
+    halves = [set(people[0::2]), set(people[1::2])]
+    scored = multi_split(truth, set(people))
+    parts = {"all": (scored, people)}
+    for h, half in enumerate(halves):
+        parts[f"half{h}"] = (multi_split(truth, half), sorted(half))
+    cut = THRESHOLDS_FROM_PHOTOS.get(rec, float(store_meta(open_store(run_dir))["group_threshold"]))
+    rows = score_variants(evidence, csv_tracks, order, truth, parts, cut)
+    counts = Counter(
+        "hamilton (no truth)"
+        if v is None
+        else v.split(":")[0]
+        if ":" in v
+        else "person seen in several recordings"
+        for v in truth.values()
+    )
+    out = {
+        "recognizer": rec,
+        "cut": cut,
+        "job": {k: report.get(k) for k in ("status", "camera_frames", "faces_embedded", "wall_s")},
+        "tracks": dict(counts),
+        "people": people,
+        "halves": [sorted(h) for h in halves],
+        "variants": rows,
+    }
+    base = []
+    for bdir, bcams in base_dirs or []:
+        bt = truths(bdir, bcams)
+        db = open_store(bdir)
+        bev = batch.load_evidence(db)
+        db.close()
+        bs = json.loads((bdir / "summary.json").read_text())
+        bct = batch.read_csv_tracks(bdir, bs["cameras"])
+        bpeople = sorted({p for _, p, _ in bcams})
+        brows = score_variants(bev, bct, list(bs["cameras"]), bt, {"all": (bt, bpeople)}, cut)
+        base.append({"run": bdir.name, "variants": brows})
+    out["todays_cases"] = base
+    todays = {r["variant"]: r["all"] for b in base for r in b["variants"]}
+    folds = []
+    for h in (0, 1):
+        c = choose(rows, f"half{h}", todays)
+        rep = f"half{1 - h}"
+        before = rows[0]
+        folds.append(
+            {
+                "chosen_on": sorted(halves[h]),
+                "reported_on": sorted(halves[1 - h]),
+                "chosen": c["variant"],
+                "chosen_on_report_half": c[rep],
+                "before_on_report_half": before[rep],
+            }
+        )
+    out["folds"] = folds
+    return out
+
+
+def print_multi(out: dict) -> None:
+    print(
+        f"\n== people seen in several recordings, {out['recognizer']}, cut {out['cut']}: {out['tracks']}"
+    )
+    base = {r["variant"]: r["all"] for b in out["todays_cases"] for r in b["variants"]}
+    print(
+        "variant: all people faces F (P/R) tracks F, merges | half0 faces F, merges | half1 faces F, merges"
+        " | today's cases tracks F / faces F, merges"
+    )
+    for r in out["variants"]:
+        a, h0, h1 = r["all"], r["half0"], r["half1"]
+        b = base.get(r["variant"])
+        bs = (
+            f"{b['track_level']['bcubed_f']:.3f} / {b['face_level']['bcubed_f']:.3f}, "
+            f"{b['merges_of_two_people']}"
+            if b
+            else "-"
+        )
+        print(
+            f"  {r['variant'][:52]:52s} {a['face_level']['bcubed_f']:.3f} ({a['face_level']['bcubed_precision']:.3f}/"
+            f"{a['face_level']['bcubed_recall']:.3f}) {a['track_level']['bcubed_f']:.3f}, {a['merges_of_two_people']}"
+            f" | {h0['face_level']['bcubed_f']:.3f}, {h0['merges_of_two_people']} | "
+            f"{h1['face_level']['bcubed_f']:.3f}, {h1['merges_of_two_people']} | {bs}"
+        )
+    for f in out["folds"]:
+        c, b = f["chosen_on_report_half"], f["before_on_report_half"]
+        print(
+            f"  chosen on half {f['chosen_on']}: {f['chosen']!r} -> on the other half faces F "
+            f"{c['face_level']['bcubed_f']:.3f} (P {c['face_level']['bcubed_precision']:.3f}), tracks F "
+            f"{c['track_level']['bcubed_f']:.3f}, merges {c['merges_of_two_people']}; before: faces F "
+            f"{b['face_level']['bcubed_f']:.3f} (P {b['face_level']['bcubed_precision']:.3f}), tracks F "
+            f"{b['track_level']['bcubed_f']:.3f}, merges {b['merges_of_two_people']}"
+        )
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--weights", default=None, help="converted weights folder")

@@ -26,7 +26,7 @@ from jaxface.batch.evidence import (
     read_csv_tracks,
     thumbnail_exposure,
 )
-from jaxface.batch.grouping import MIN_GROUP_QUALITY
+from jaxface.batch.grouping import MIN_GROUP_QUALITY, GroupingRule
 from jaxface.batch.naming import NAME_GROUPS, VOTE_MAX_YAW, decide
 from jaxface.batch.report import write_report
 from jaxface.gallery import GROUP_PREFIX, UNKNOWN
@@ -143,6 +143,8 @@ def finalize(
             else {}
         )
         order = list(cameras)
+        rule = GroupingRule()
+        explain: dict = {}
         decisions = decide(
             evidence,
             csv_tracks,
@@ -154,6 +156,8 @@ def finalize(
             min_group_quality,
             name_groups=name_groups,
             max_yaw=max_yaw,
+            grouping=rule,
+            explain=explain,
         )
         if online:
             for d in decisions.values():
@@ -166,6 +170,7 @@ def finalize(
         if not online:
             pending.mkdir()
             files += _write_final_csvs(out_dir, cameras, decisions, early, summary, keep_online)
+            _explain_groups(summary, explain, group_threshold)
         info = {
             "names": "online" if online else "final",
             "id": batch_id,
@@ -177,7 +182,7 @@ def finalize(
             "min_group_quality": min_group_quality,
             "frontalness": FRONTALNESS,
             "vote_max_yaw_deg": max_yaw,
-            "clustering": "scipy.cluster.hierarchy average linkage, cosine distance, cannot-link by co-occurrence",
+            "clustering": rule.describe(),
             "groups_take_names_from_run": name_groups,
             **_decision_counts(decisions, evidence, early),
             "elapsed_s": round(time.perf_counter() - t0, 3),
@@ -238,6 +243,24 @@ def _write_final_csvs(out_dir, cameras, decisions, early, summary, keep_online) 
         if k.startswith(GROUP_PREFIX)
     }
     return files
+
+
+def _explain_groups(summary: dict, explain: dict, cut: float) -> None:
+    """Each group's ``grouping`` entry in the summary: how sure the grouping is (docs/outputs.md)."""
+    for label, entry in summary.get("groups", {}).items():
+        how = explain.get(label)
+        if how is None:
+            continue
+
+        def r(x):
+            return None if x is None else round(float(x), 4)
+
+        entry["grouping"] = {
+            "tracks": how["tracks"],
+            "weakest_link": r(how["weakest_link"]),
+            "closest_other": r(how["closest_other"]),
+            "cut": r(cut),
+        }
 
 
 def _decision_counts(decisions, evidence, early) -> dict:

@@ -2,13 +2,13 @@
 the online rule for comparison (:func:`online_name`), the groups of the unnamed ones and the groups that take the
 name of a person named elsewhere in the run (:func:`name_groups_from_run`), all in :func:`decide`."""
 
-from collections import defaultdict
+from collections import Counter, defaultdict
 from dataclasses import dataclass
 
 import numpy as np
 
 from jaxface.batch.evidence import CsvTracks
-from jaxface.batch.grouping import group_tracks, track_similarity
+from jaxface.batch.grouping import GroupingRule, cluster_tracks, group_tracks, track_similarity
 from jaxface.gallery import GROUP_PREFIX, UNKNOWN
 
 # Name votes of faces turned further than this (|yaw| degrees, five-point pose: jaxface.pose.VOTE_MAX_YAW_DEG) do
@@ -124,13 +124,19 @@ def decide(
     linkage: str = "average",
     name_groups: bool = False,
     max_yaw: float | None = VOTE_MAX_YAW,
+    grouping: GroupingRule | None = None,
+    explain: dict | None = None,
 ) -> dict[tuple[str, int], Decision]:
     """Final label of every reported track (a gallery name, ``unknown-<k>`` or ``unknown``). An unnamed track
     whose best face quality is below ``min_group_quality`` has no usable face: it stays ``unknown``. Groups are
     formed by ``template`` similarity (TEMPLATE_MODES) and ``linkage`` (LINKAGES); with ``name_groups`` a group
     close to the tracks of one person named in this run takes that name (:func:`name_groups_from_run`). With
     ``max_yaw`` (default VOTE_MAX_YAW) faces turned further cast no name vote; a track left without a vote is
-    treated as unnamed: grouped when it has a usable face, else ``unknown``."""
+    treated as unnamed: grouped when it has a usable face, else ``unknown``. ``grouping``: the GroupingRule of
+    mean templates with average linkage (default GroupingRule(): jaxface.batch.grouping.GROUPING); the other
+    ``template`` / ``linkage`` choices use :func:`group_tracks` alone. ``explain``: a dict that receives, per
+    ``unknown-<k>`` label, how sure its grouping is (:func:`cluster_tracks`: weakest link, closest other group,
+    tracks)."""
     keys = sorted(csv_tracks.rows, key=lambda k: (camera_order.index(k[0]), k[1]))
     out: dict[tuple[str, int], Decision] = {}
     unnamed = []
@@ -174,7 +180,19 @@ def decide(
         sim = track_similarity([evidence[k] for k in every], template, weighted_templates)
         n = len(unnamed)
         links = [(i, j) for i, j in together if i < n and j < n]
-        labels = group_tracks(None, links, group_threshold, linkage, similarity=sim[:n, :n])
+        if template == "mean" and linkage == "average":
+            labels, how = cluster_tracks(
+                [evidence[k] for k in unnamed],
+                links,
+                group_threshold,
+                grouping,
+                similarity=sim[:n, :n],
+            )
+        else:
+            labels, how = (
+                group_tracks(None, links, group_threshold, linkage, similarity=sim[:n, :n]),
+                {},
+            )
         taken = {}
         if named:
             groups = defaultdict(list)
@@ -197,4 +215,9 @@ def decide(
         for k, lab in zip(unnamed, labels):
             if lab in rank:
                 out[k].identity = f"{GROUP_PREFIX}{rank[lab]}"
+        if explain is not None:
+            sizes = Counter(int(lab) for lab in labels)
+            for lab, r in rank.items():
+                info = how.get(int(lab), {"weakest_link": None, "closest_other": None})
+                explain[f"{GROUP_PREFIX}{r}"] = {**info, "tracks": sizes[int(lab)]}
     return out
