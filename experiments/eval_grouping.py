@@ -1220,8 +1220,48 @@ def main(argv=None) -> int:
     ap.add_argument(
         "--scales", default="1,1/3", help="comma-separated camera scales (default: native and 1/3)"
     )
+    ap.add_argument(
+        "--multi",
+        action="store_true",
+        help="instead: the people seen in several recordings (writes eval_grouping_multi.json); with --keep DIR "
+        "today's cases are scored too when DIR holds their runs",
+    )
     args = ap.parse_args(argv)
     import jax
+
+    if args.multi:
+        with tempfile.TemporaryDirectory() as tmp:
+            tmp = Path(args.keep) if args.keep else Path(tmp)
+            tmp.mkdir(parents=True, exist_ok=True)
+            base_dirs = []
+            cams = []
+            if (tmp / "cams").is_dir():  # today's cases kept by an earlier call with the same DIR
+                cams = make_cameras(Path(tempfile.mkdtemp()))
+                cams = [((tmp / "cams").resolve() / c[0].name, *c[1:]) for c in cams]
+            results = []
+            for rec in [r for r in args.recognizers.split(",") if r]:
+                if not _converted(args.weights, rec):
+                    print(
+                        f"note: recogniser {rec!r} is not converted in the weights folder; skipped"
+                    )
+                    continue
+                run_dir = tmp / f"run_{rec}"
+                base_dirs = (
+                    [(run_dir.resolve(), cams)]
+                    if cams and (run_dir / "summary.json").is_file()
+                    else []
+                )
+                results.append(evaluate_multi(args.weights, tmp, rec, base_dirs))
+        result = {
+            "command": "python -m experiments.eval_grouping --multi",
+            "jax": jax.__version__,
+            "backend": jax.default_backend(),
+            "runs": results,
+        }
+        args.out.with_name("eval_grouping_multi.json").write_text(json.dumps(result, indent=1))
+        for r in results:
+            print_multi(r)
+        return 0
 
     if args.relabel_hours is not None:
         with tempfile.TemporaryDirectory() as tmp:

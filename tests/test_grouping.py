@@ -260,3 +260,92 @@ def test_a_dark_thumbnail_ranks_after_a_well_exposed_one(tmp_path):
     db.close()
     # 0.6 x 1 > 0.5 x 0.43 > 0.9 x 0.11; the undecodable crop is dropped (3 kept)
     assert ranks == {0: pytest.approx(0.6), 1: pytest.approx(0.5), 2: pytest.approx(0.9)}
+
+
+# ---- grouping across recordings: weak tracks, the rule before, the explanation ----------------------------------
+def _at(cos, axis=1):
+    """A unit vector at cosine ``cos`` to axis 0."""
+    return _e((0, cos), (axis, np.sqrt(1 - cos**2)))
+
+
+def test_a_weak_track_joins_a_group_only_on_strong_evidence():
+    from jaxface.batch.grouping import WEAK_EVIDENCE, GroupingRule, cluster_tracks
+
+    strong = [_ev(_e((0, 1)), _e((0, 1)), quality=[0.9, 0.9]) for _ in range(2)]
+    near = _ev(_at(0.55), quality=[0.3])  # over the cut, under cut + STRONG_MARGIN; evidence 0.3
+    close = _ev(_at(0.8, 2), quality=[0.3])  # over cut + STRONG_MARGIN
+    assert 0.3 < WEAK_EVIDENCE
+    tracks = strong + [near, close]
+    labels, how = cluster_tracks(tracks, [], 0.44)
+    assert labels[0] == labels[1] == labels[3] != labels[2]
+    assert how[int(labels[0])]["weakest_link"] == pytest.approx(
+        0.8
+    )  # the weak track's link is the weakest
+    assert how[int(labels[2])]["weakest_link"] is None  # one track
+    # the grouping before (every usable track in one average-linkage pass) takes the near one in as well
+    before, _ = cluster_tracks(tracks, [], 0.44, GroupingRule(weak_evidence=0.0))
+    assert len(set(before)) == 1
+    # the same face with enough evidence is not weak: it joins at the ordinary cut
+    labels, _ = cluster_tracks(strong + [_ev(_at(0.55), _at(0.55), quality=[0.3, 0.3])], [], 0.44)
+    assert len(set(labels)) == 1
+    # cannot-link holds for a weak track: seen together with a member, it stays out
+    labels, _ = cluster_tracks(tracks, [(3, 0)], 0.44)
+    assert labels[3] != labels[0]
+    # a weak track that two groups would take is ambiguous: it stays out
+    other = [_ev(_e((3, 1)), _e((3, 1)), quality=[0.9, 0.9]) for _ in range(2)]
+    mid = _ev(_e((0, 1), (3, 1)), quality=[0.3])  # cosine 0.71 to both groups
+    labels, _ = cluster_tracks(strong + other + [mid], [], 0.44)
+    assert labels[0] != labels[2] and labels[4] not in (labels[0], labels[2])
+    # weak tracks close only to each other are grouped among themselves, at the strong cut
+    pair = [_ev(_e((5, 1)), quality=[0.3]), _ev(_e((5, 1), (6, 0.2)), quality=[0.3])]
+    labels, _ = cluster_tracks(strong + pair, [], 0.44)
+    assert labels[2] == labels[3] != labels[0]
+
+
+def test_no_weak_evidence_is_the_average_linkage_before():
+    from jaxface.batch.grouping import GroupingRule, cluster_tracks
+
+    rng = np.random.default_rng(3)
+    centres = rng.standard_normal((4, 8))
+    tracks = []
+    for i in range(24):
+        v = centres[i % 4] + 0.6 * rng.standard_normal(8)
+        tracks.append(_ev(_unit(v), quality=[0.1 + 0.8 * rng.random()]))
+    cannot = [(0, 4), (1, 5), (2, 10)]
+    sim = track_similarity(tracks)
+    old = group_tracks(None, cannot, 0.44, similarity=sim)
+    new, how = cluster_tracks(tracks, cannot, 0.44, GroupingRule(weak_evidence=0.0), similarity=sim)
+
+    def partition(labels):
+        return sorted(sorted(np.flatnonzero(labels == x).tolist()) for x in set(labels.tolist()))
+
+    assert partition(old) == partition(new) and len(set(old.tolist())) > 1
+    for info in how.values():  # a group's weakest link reaches the cut; another group does not
+        if info["weakest_link"] is not None:
+            assert info["weakest_link"] >= 0.44 - 1e-9
+        assert info["closest_other"] is None or info["closest_other"] < 0.44 + 1e-9
+    with pytest.raises(ValueError, match="weak_evidence and strong_margin must be >= 0"):
+        GroupingRule(weak_evidence=-1.0)
+
+
+def test_summary_says_how_sure_each_group_is(tmp_path):
+    a, b = _e((0, 1)), _e((0, 1), (1, 0.5))  # cosine 0.894
+    cams = {
+        "camA": {1: [(1, a, 0.9), (2, a, 0.9)], 2: [(1, _e((4, 1)), 0.9), (2, _e((4, 1)), 0.9)]},
+        "camB": {3: [(5, b, 0.9), (6, b, 0.9)]},
+    }
+    run = _run(tmp_path / "run", cams)
+    info = finalize(run, None)
+    summary = json.loads((run / "summary.json").read_text())
+    groups = summary["groups"]
+    assert info["groups"] == 2 and set(groups) == {"unknown-1", "unknown-2"}
+    two = next(g for g in groups.values() if g["grouping"]["tracks"] == 2)
+    one = next(g for g in groups.values() if g["grouping"]["tracks"] == 1)
+    assert two["grouping"]["weakest_link"] == pytest.approx(float(a @ b), abs=1e-4)
+    assert one["grouping"]["weakest_link"] is None
+    # camA's two tracks are seen together: never candidates for one another; camB's is
+    assert two["grouping"]["closest_other"] is None
+    assert one["grouping"]["closest_other"] is None
+    assert two["grouping"]["cut"] == 0.5
+    assert {"cameras", "total_frames"} <= set(two)  # the existing fields stay
+    assert "evidence <" in summary["run"]["batch"]["clustering"]
