@@ -70,6 +70,8 @@ class Entry:
     thumbs: list[Thumb] = field(default_factory=list)
     thumbs_available: int = 0
     thumbs_cut_by_budget: bool = False
+    # a group's grouping certainty from summary.json (weakest_link, closest_other, cut; None where absent)
+    grouping: dict | None = None
 
     @property
     def seconds(self) -> float:
@@ -264,8 +266,33 @@ def parse_entries(summary: dict, problems: list[str]) -> list[Entry]:
             else:
                 kind = "person"
             seen.add(label)
-            entries.append(Entry(label, kind, cams, total))
+            entries.append(
+                Entry(label, kind, cams, total, grouping=_grouping(where, raw, problems))
+            )
     return entries
+
+
+def _grouping(where: str, raw: dict, problems: list[str]) -> dict | None:
+    """A group's ``grouping`` entry: its finite numbers (weakest_link, closest_other, cut), or None."""
+    block = raw.get("grouping")
+    if block is None:
+        return None
+    if not isinstance(block, dict):
+        problems.append(f"{where}.grouping: expected an object, got {short_repr(block)}; left out")
+        return None
+    out = {}
+    for key in ("weakest_link", "closest_other", "cut"):
+        value = block.get(key)
+        if value is None:
+            out[key] = None
+        elif is_finite(value) and -1.0 <= value <= 1.0:
+            out[key] = float(value)
+        else:
+            problems.append(
+                f"{where}.grouping.{key}: expected a cosine in [-1, 1], got {short_repr(value)}"
+            )
+            out[key] = None
+    return out
 
 
 def parse_cameras(summary: dict, entries: list[Entry], problems: list[str]) -> dict[str, dict]:

@@ -188,6 +188,23 @@ def _axis(axis_s: float) -> str:
     return f'<div class="axis" title="{tip}">{"".join(parts)}</div>'
 
 
+def _grouping_stats(e: Entry) -> list[str]:
+    """How sure a group is (summary.json's ``grouping``): its weakest link against the cut, and how close the
+    nearest other group comes; a link near the cut or a close other group is the one to check before naming it."""
+    g = e.grouping
+    if e.kind != "group" or not g:
+        return []
+    out = []
+    if g.get("weakest_link") is not None:
+        cut = f" (cut {g['cut']:.2f})" if g.get("cut") is not None else ""
+        out.append(_stat("weakest link", f"{g['weakest_link']:.2f}{cut}"))
+    elif g.get("cut") is not None:
+        out.append(_stat("grouping", "one track"))
+    if g.get("closest_other") is not None:
+        out.append(_stat("closest other group", f"{g['closest_other']:.2f}"))
+    return out
+
+
 def _card(e: Entry, index: int, cameras: list[str], axis_s: float, store: Store | None) -> str:
     title = e.label if e.label else "(empty name)"
     if e.kind == "person":
@@ -203,6 +220,7 @@ def _card(e: Entry, index: int, cameras: list[str], axis_s: float, store: Store 
             _stat("cameras", f"{len(seen_on)}"),
             _stat("frames", f"{e.total_frames}"),
             _stat("tracks", f"{e.num_tracks}"),
+            *_grouping_stats(e),
         ]
     )
     rows = []

@@ -456,6 +456,40 @@ def test_malformed_entries_are_reported_and_the_rest_shown(tmp_path):
     assert "Problems in the run folder" in page
 
 
+def test_a_group_card_says_how_sure_its_grouping_is(tmp_path):
+    summary = base_summary()
+    summary["groups"]["unknown-1"]["grouping"] = {
+        "tracks": 3,
+        "weakest_link": 0.4812,
+        "closest_other": 0.3125,
+        "cut": 0.44,
+    }
+    summary["groups"]["unknown-2"] = entry({"cam1": span([(70.0, 75.0)], [9])})
+    summary["groups"]["unknown-2"]["grouping"] = {
+        "weakest_link": None,
+        "cut": 0.44,
+        "closest_other": 7,
+    }
+    summary["groups"]["unknown-3"] = entry({"cam1": span([(80.0, 85.0)], [10])})
+    summary["groups"]["unknown-3"]["grouping"] = "sure"
+    out = make_run(tmp_path, summary, store=False)
+    problems = []
+    page = write_report(out, problems=problems).read_text()
+    cards = {
+        c.split("</h3>")[0].rsplit(">", 1)[-1]: c for c in page.split('<section class="card')[1:]
+    }
+    assert "weakest link <b>0.48 (cut 0.44)</b>" in cards["unknown-1"]
+    assert "closest other group <b>0.31</b>" in cards["unknown-1"]
+    assert "grouping <b>one track</b>" in cards["unknown-2"]
+    assert "closest other group" not in cards["unknown-2"]  # 7 is no cosine: named below, not shown
+    assert "weakest link" not in cards["unknown-3"] and "weakest link" not in cards["alice"]
+    joined = "\n".join(problems)
+    assert (
+        "groups['unknown-2'].grouping.closest_other: expected a cosine in [-1, 1], got 7" in joined
+    )
+    assert "groups['unknown-3'].grouping: expected an object, got 'sure'" in joined
+
+
 @pytest.mark.parametrize(
     "content, message",
     [
