@@ -110,6 +110,14 @@ def _run(pipe, folders: dict, names, out: Path, **kw) -> dict:
     return json.loads((out / "summary.json").read_text())
 
 
+@pytest.fixture(scope="module")
+def mixed(pipe, footage, tmp_path_factory):
+    """The three cameras of three sizes in one run (ham, ytf, small; checkpoints every 5 steps), read-only: the
+    reference of the tests below (the rows do not depend on the checkpoint interval)."""
+    out = tmp_path_factory.mktemp("mixed") / "run"
+    return out, _run(pipe, footage, ["ham", "ytf", "small"], out, checkpoint_every=5)
+
+
 def _recognitions(out: Path, camera: str) -> list:
     with sqlite3.connect(out / "tracks.db") as db:
         rows = db.execute(
@@ -121,12 +129,12 @@ def _recognitions(out: Path, camera: str) -> list:
 
 
 @pytest.mark.slow
-def test_mixed_sizes_give_each_camera_its_own_rows(pipe, footage, tmp_path):
+def test_mixed_sizes_give_each_camera_its_own_rows(pipe, footage, mixed, tmp_path):
     """3 cameras of 3 sizes in one run: 3 groups (3 canvases, not one of the largest), and each camera's CSV and
     track-store recognitions byte-identical to that camera run alone (ids per camera from 1)."""
     names = ["ham", "ytf", "small"]
-    mixed = _run(pipe, footage, names, tmp_path / "mixed")
-    processing = mixed["run"]["processing"]
+    mixed_out, summary = mixed
+    processing = summary["run"]["processing"]
     assert processing["groups"] == [["ham"], ["ytf"], ["small"]]
     canvases = [processing["cameras"][n]["canvas"] for n in names]
     assert canvases[:2] == [[640, 360], [320, 240]] and len({tuple(c) for c in canvases}) == 3
@@ -137,22 +145,22 @@ def test_mixed_sizes_give_each_camera_its_own_rows(pipe, footage, tmp_path):
         alone_out = tmp_path / f"alone_{n}"
         alone = _run(pipe, footage, [n], alone_out)
         assert alone["run"]["processing"]["cameras"][n] == processing["cameras"][n]
-        rows = (tmp_path / "mixed" / f"{n}.csv").read_bytes()
+        rows = (mixed_out / f"{n}.csv").read_bytes()
         assert rows, f"{n}: no rows, the comparison would prove nothing"
         assert rows == (alone_out / f"{n}.csv").read_bytes(), n
-        rec = _recognitions(tmp_path / "mixed", n)
+        rec = _recognitions(mixed_out, n)
         assert rec and rec == _recognitions(alone_out, n), n
     # boxes of the 320x180 copy are in its own pixels, whatever scale it was processed at
-    small = [r for r in (tmp_path / "mixed" / "small.csv").read_text().splitlines()]
+    small = [r for r in (mixed_out / "small.csv").read_text().splitlines()]
     assert all(float(r.split(",")[2]) < 320 and float(r.split(",")[3]) < 180 for r in small)
 
 
 @pytest.mark.slow
-def test_cameras_of_one_bucket_share_a_batch_and_keep_their_ids(pipe, footage, tmp_path):
+def test_cameras_of_one_bucket_share_a_batch_and_keep_their_ids(pipe, footage, mixed, tmp_path):
     """Two cameras of one size run as one batch (one group) beside a third camera; every camera's CSV equals its
-    CSV of a run with another companion."""
-    first = _run(pipe, footage, ["ham", "small", "ytf"], tmp_path / "a")
-    assert first["run"]["processing"]["groups"] == [["ham"], ["small"], ["ytf"]]
+    CSV of a run with another companion (the mixed run: each camera alone in its group)."""
+    first_out, first = mixed
+    assert first["run"]["processing"]["groups"] == [["ham"], ["ytf"], ["small"]]
     folders = {**footage, "ham2": footage["ham"]}
     # the same frames under a second name would be refused as the same input: copy them
     copy = tmp_path / "ham2"
@@ -163,18 +171,16 @@ def test_cameras_of_one_bucket_share_a_batch_and_keep_their_ids(pipe, footage, t
     second = _run(pipe, folders, ["ham2", "ytf", "ham"], tmp_path / "b")
     assert second["run"]["processing"]["groups"] == [["ham2", "ham"], ["ytf"]]
     for n in ("ham", "ytf"):
-        assert (tmp_path / "a" / f"{n}.csv").read_bytes() == (
-            tmp_path / "b" / f"{n}.csv"
-        ).read_bytes()
+        assert (first_out / f"{n}.csv").read_bytes() == (tmp_path / "b" / f"{n}.csv").read_bytes()
     assert (tmp_path / "b" / "ham2.csv").read_bytes() == (tmp_path / "b" / "ham.csv").read_bytes()
 
 
 @pytest.mark.slow
-def test_grouped_run_interrupted_resumes_identically(pipe, footage, tmp_path, monkeypatch):
+def test_grouped_run_interrupted_resumes_identically(pipe, footage, mixed, tmp_path, monkeypatch):
     """A checkpoint of a grouped run holds the job-wide tracker state (cameras in job order) and resumes: a run
     interrupted mid-step (KeyboardInterrupt in a write of step 17) and resumed writes the uninterrupted CSVs."""
     names = ["ham", "ytf", "small"]
-    _run(pipe, footage, names, tmp_path / "full", checkpoint_every=5)
+    full = mixed[0]  # the uninterrupted run, also checkpointed every 5 steps
     original = runner.DirectorySink.write
     calls = {"n": 0}
 
@@ -199,6 +205,4 @@ def test_grouped_run_interrupted_resumes_identically(pipe, footage, tmp_path, mo
     monkeypatch.setattr(runner.DirectorySink, "write", original)
     _run(pipe, footage, names, tmp_path / "part", checkpoint_every=5, resume=True)
     for n in names:
-        assert (tmp_path / "full" / f"{n}.csv").read_bytes() == (
-            tmp_path / "part" / f"{n}.csv"
-        ).read_bytes(), n
+        assert (full / f"{n}.csv").read_bytes() == (tmp_path / "part" / f"{n}.csv").read_bytes(), n

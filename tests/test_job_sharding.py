@@ -155,15 +155,12 @@ def test_cli_csvs_are_byte_identical_with_one_and_two_host_devices(weights_dir, 
         shutil.copyfile(f, tmp_path / "ytf" / f.name)
     cams.append(str(tmp_path / "ytf"))
     gallery = tmp_path / "g.db"
-    env = {**_env(1), "JAXFACE_WEIGHTS": str(weights_dir), "JAXFACE_CACHE": str(tmp_path / "c")}
-    enrol = subprocess.run(
-        [sys.executable, "-m", "jaxface", "enroll", str(people), "--gallery", str(gallery)],
-        env=env,
-        capture_output=True,
-        text=True,
-        timeout=900,
+    # the gallery is only this test's input: enrolled in this process (one process start and compile less)
+    from jaxface.cli import main
+
+    assert (
+        main(["enroll", str(people), "--gallery", str(gallery), "--weights", str(weights_dir)]) == 0
     )
-    assert enrol.returncode == 0, enrol.stderr[-3000:]
     outs = {}
     for devices in (1, 2):
         out_dir = tmp_path / f"out{devices}"

@@ -40,10 +40,10 @@ def _ytf_clip(person):
 
 
 def _enrol(pipe, gallery_path, items):
-    """items: (name, image) pairs; each image must show one detected face."""
+    """items: (name, image) or (name, image, its detections) tuples; each image must show a detected face."""
     gallery = Gallery.create(gallery_path, pipe.recognizer.identity)
-    for name, image in items:
-        det = pipe.detector.detect([image])[0]
+    for name, image, *known in items:
+        det = known[0] if known else pipe.detector.detect([image])[0]
         assert len(det) >= 1, name
         biggest = int(
             np.argmax((det.boxes[:, 2] - det.boxes[:, 0]) * (det.boxes[:, 3] - det.boxes[:, 1]))
@@ -126,8 +126,9 @@ def hamilton_gallery(weights_dir, tmp_path_factory):
         folder = require_shared("data", "identities", person)
         for photo in sorted(folder.iterdir()):
             image, _ = read_image(photo)
-            if len(pipe.detector.detect([image])[0]) == 1:
-                items.append((person, image))
+            det = pipe.detector.detect([image])[0]
+            if len(det) == 1:
+                items.append((person, image, det))  # detected once, not again when enrolled
     path = tmp_path_factory.mktemp("gallery") / "people.db"
     _enrol(pipe, path, items).close()
     return path
