@@ -349,3 +349,31 @@ def test_summary_says_how_sure_each_group_is(tmp_path):
     assert two["grouping"]["cut"] == 0.5
     assert {"cameras", "total_frames"} <= set(two)  # the existing fields stay
     assert "evidence <" in summary["run"]["batch"]["clustering"]
+
+
+def test_the_optional_link_pass_joins_groups_whose_best_faces_agree():
+    from jaxface.batch.grouping import GroupingRule, best_face_similarity, cluster_tracks
+
+    # one person in two recordings: the best (sharpest) faces agree, the rest differ, so the mean templates are
+    # only 0.33 alike (under the cut) while the best faces are one face
+    e0, e1, e2 = _e((0, 1)), _e((1, 1)), _e((2, 1))
+    one = _ev(e0, e0, e1, e1, e1, quality=[0.95, 0.95, 0.9, 0.9, 0.9])
+    two = _ev(e0, e0, e2, e2, e2, quality=[0.95, 0.95, 0.9, 0.9, 0.9])
+    other = _ev(_e((4, 1)), _e((4, 1)), quality=[0.9, 0.9])
+    tracks = [one, two, other]
+    assert track_similarity(tracks)[0, 1] == pytest.approx(0.331, abs=0.01)
+    np.testing.assert_allclose(best_face_similarity(tracks)[0, 1], 1.0, atol=1e-6)
+    labels, _ = cluster_tracks(tracks, [], 0.44)  # the default: no link pass
+    assert len(set(labels.tolist())) == 3
+    rule = GroupingRule(link_margin=0.06)
+    labels, how = cluster_tracks(tracks, [], 0.44, rule)
+    assert labels[0] == labels[1] != labels[2]
+    assert how[int(labels[0])]["weakest_link"] == pytest.approx(1.0, abs=1e-6)
+    assert "best face pairs reach the cut + 0.06" in rule.describe()
+    # seen together once, the two are never joined; a floor over their mean faces keeps them apart too
+    labels, _ = cluster_tracks(tracks, [(0, 1)], 0.44, rule)
+    assert labels[0] != labels[1]
+    labels, _ = cluster_tracks(tracks, [], 0.44, GroupingRule(link_margin=0.06, link_floor=0.5))
+    assert labels[0] != labels[1]
+    with pytest.raises(ValueError, match="link_faces and link_pairs must be >= 1"):
+        GroupingRule(link_faces=0)

@@ -82,3 +82,28 @@ def test_parity_reports_deviation_conflicts_and_count_differences():
     assert compare_to_reference(swapped, reference)["id_conflicts"]
     report = compare_to_reference(reference[:-1], reference)
     assert report["frames_with_different_counts"] == [3] and not report["identical"]
+
+
+def test_the_command_line_scores_files_and_compares_with_a_reference(tmp_path, capsys):
+    import json
+
+    from tracking.metrics import main
+
+    def write(name, table):
+        path = tmp_path / name
+        np.savetxt(path, table, fmt="%g", delimiter=",")
+        return str(path)
+
+    gt = write("gt.txt", rows(*(box(f, 1) for f in range(1, 5))))
+    good = write("good.txt", rows(*(box(f, 7) for f in range(1, 5))))
+    switch = write("switch.txt", rows(box(1, 10), box(2, 10), box(3, 20), box(4, 20)))
+    assert main(["--gt", gt, good, switch, "--json"]) == 0
+    report = json.loads(capsys.readouterr().out)
+    assert report[good]["mota"] == 1.0 and report[switch]["idsw"] == 1
+    assert main(["--gt", gt, good]) == 0
+    table = capsys.readouterr().out
+    assert "MOTA" in table and "100.00" in table
+    assert main(["--reference", good, switch]) == 0
+    assert "identical=False" in capsys.readouterr().out
+    assert main(["--reference", gt, good]) == 0
+    assert "identical=True" in capsys.readouterr().out
