@@ -64,26 +64,30 @@ def group_tracks(
     """Cluster unit templates (N, D) (or a precomputed (N, N) cosine ``similarity``) by hierarchical clustering
     on cosine distance (SciPy; ``method`` average or complete linkage), cut at distance ``1 - threshold``; pairs
     (i, j) in ``cannot_link`` never end in one cluster. Returns (N,) cluster indices 0..K-1 (arbitrary order)."""
-    from scipy.cluster.hierarchy import fcluster, linkage
-    from scipy.spatial.distance import squareform
-
     if method not in LINKAGES:
         raise ValueError(f"linkage must be one of {', '.join(LINKAGES)}, got {method!r}")
     if similarity is None:
         t = np.asarray(templates, np.float64)
         similarity = t @ t.T if len(t) else np.zeros((0, 0))
+    return _hierarchical(similarity, cannot_link, threshold, method)[0]
+
+
+def _hierarchical(similarity, cannot_link, threshold: float, method: str):
+    """Hierarchical clustering of an (N, N) cosine ``similarity`` on cosine distance with cannot-link pairs, cut at
+    distance ``1 - threshold``: (N,) labels 0..K-1 and SciPy's linkage matrix (None for fewer than two tracks)."""
+    from scipy.cluster.hierarchy import fcluster, linkage
+    from scipy.spatial.distance import squareform
+
     n = len(similarity)
-    if n == 0:
-        return np.zeros((0,), np.int64)
-    if n == 1:
-        return np.zeros((1,), np.int64)
+    if n < 2:
+        return np.zeros((n,), np.int64), None
     dist = np.clip(1.0 - np.asarray(similarity, np.float64), 0.0, 2.0)
     for i, j in cannot_link:
         dist[i, j] = dist[j, i] = CANNOT_LINK_DISTANCE
     np.fill_diagonal(dist, 0.0)
     z = linkage(squareform(dist, checks=False), method=method)
     labels = fcluster(z, t=1.0 - threshold, criterion="distance")
-    return labels.astype(np.int64) - 1
+    return labels.astype(np.int64) - 1, z
 
 
 # ---- grouping across recordings (docs/batch.md, "Groups") ----------------------------------------------------------
@@ -203,21 +207,8 @@ def _weakest_links(z, n: int, labels: np.ndarray) -> dict:
 
 def _average(sim: np.ndarray, cannot: list, threshold: float):
     """Average linkage over ``sim`` (cosine) with cannot-link pairs; returns (labels, weakest link per label)."""
-    from scipy.cluster.hierarchy import fcluster, linkage
-    from scipy.spatial.distance import squareform
-
-    n = len(sim)
-    if n == 0:
-        return np.zeros((0,), np.int64), {}
-    if n == 1:
-        return np.zeros((1,), np.int64), {}
-    dist = np.clip(1.0 - np.asarray(sim, np.float64), 0.0, 2.0)
-    for i, j in cannot:
-        dist[i, j] = dist[j, i] = CANNOT_LINK_DISTANCE
-    np.fill_diagonal(dist, 0.0)
-    z = linkage(squareform(dist, checks=False), method="average")
-    labels = fcluster(z, t=1.0 - threshold, criterion="distance").astype(np.int64) - 1
-    return labels, _weakest_links(z, n, labels)
+    labels, z = _hierarchical(sim, cannot, threshold, "average")
+    return labels, _weakest_links(z, len(sim), labels)
 
 
 def cluster_tracks(
