@@ -107,6 +107,28 @@ def _prepare_folder(
     claim_outputs(out, planned_names)
 
 
+# the options of a run in one pass that a segmented run (in this process or on Ray) has no use for
+NOT_SEGMENTED = ("video", "max_frames", "checkpoint_every", "store")
+
+
+def prepare_segmented_folder(pipe, inputs, names, out: Path, options, segmenting) -> None:
+    """The folder rules and the job record of a segmented run, in this process or on Ray (the same job: either
+    can --resume the other's segments)."""
+    record = job_record(
+        pipe, inputs, names, options.fps, segmenting.segment_frames, segmenting.frames_of_overlap
+    )
+    _prepare_folder(out, names, record, options.resume, options.force, inputs=inputs)
+    (out / SEGMENTS_DIR).mkdir(exist_ok=True)
+    write_text_atomically(out / SEGMENTS_DIR / JOB_FILE, json.dumps(record, indent=1))
+
+
+def split_done(out: Path, plan, fingerprints: dict, resume: bool) -> tuple[list, list]:
+    """(segments already done, segments to run): with ``resume``, a segment whose DONE record matches this job is
+    kept."""
+    done = [s for s in plan if resume and is_done(out, s, fingerprints[(s.camera, s.index)])]
+    return done, [s for s in plan if s not in done]
+
+
 def run_segmented(
     pipe,
     inputs,
@@ -128,7 +150,7 @@ def run_segmented(
     options = options_from(RunOptions, options, kwargs, "run_segmented")
     segmenting = options_from(SegmentOptions, segmenting, kwargs, "run_segmented")
     no_other_keywords(kwargs, "run_segmented")
-    options.refuse("segments", "video", "max_frames", "checkpoint_every", "store")
+    options.refuse("segments", *NOT_SEGMENTED)
     names, fps, resume, progress = options.names, options.fps, options.resume, options.progress
     segment_frames, overlap = segmenting.segment_frames, segmenting.frames_of_overlap
     cameras_per_task = segmenting.cameras_per_task
@@ -148,21 +170,14 @@ def run_segmented(
     for _name, message in open_errors:
         print(f"error: {message}", file=sys.stderr)
     out = Path(out_dir)
-    record = job_record(pipe, inputs, names, fps, segment_frames, overlap)
-    _prepare_folder(out, names, record, resume, options.force, inputs=inputs)
-    (out / SEGMENTS_DIR).mkdir(exist_ok=True)
-    write_text_atomically(out / SEGMENTS_DIR / JOB_FILE, json.dumps(record, indent=1))
+    prepare_segmented_folder(pipe, inputs, names, out, options, segmenting)
     t0 = time.perf_counter()
-    kept = ran = 0
+    ran = 0
     if cameras_per_task is not None:
         plan_tasks([], 1, cameras_per_task)  # a bad value is refused before any work
     seg_fps = segment_fingerprints(pipe, plan, fps)
-    todo = []
-    for seg in plan:
-        if resume and is_done(out, seg, seg_fps[(seg.camera, seg.index)]):
-            kept += 1
-        else:
-            todo.append(seg)
+    done, todo = split_done(out, plan, seg_fps, resume)
+    kept = len(done)
     tasks = plan_tasks(todo, 1, cameras_per_task, plan=plan)
     for task in tasks:
         if progress is not False and sys.stderr.isatty():

@@ -47,16 +47,14 @@ from jaxface.job.engine import Engine
 from jaxface.job.options import RunOptions, no_other_keywords, options_from
 from jaxface.job.progress import Progress
 from jaxface.rundir import (
-    JOB_FILE,
     RAY_STATE_DIR,
     SEGMENTS_DIR,
     JobError,
 )
-from jaxface.scale.local import _prepare_folder, job_record
+from jaxface.scale.local import NOT_SEGMENTED, prepare_segmented_folder, split_done
 from jaxface.scale.segments import (
     SegmentOptions,
     interrupted_report,
-    is_done,
     job_alignment,
     merge_segments,
     plan_segments,
@@ -533,7 +531,7 @@ def run_with_ray(
     segmenting = options_from(SegmentOptions, segmenting, kwargs, "run_with_ray")
     engine_options = options_from(RayOptions, engine_options, kwargs, "run_with_ray")
     no_other_keywords(kwargs, "run_with_ray")
-    options.refuse("Ray workers", "video", "max_frames", "checkpoint_every", "store")
+    options.refuse("Ray workers", *NOT_SEGMENTED)
     engine_options.check()
     try:
         plan_tasks([], engine_options.workers, segmenting.cameras_per_task)
@@ -587,19 +585,11 @@ def _prepare_run(pipe, inputs, out: Path, segments, options, segmenting, engine_
         if options.names is not None
         else camera_names([str(i) for i in inputs])
     )
-    record = job_record(
-        pipe, inputs, names, options.fps, segmenting.segment_frames, segmenting.frames_of_overlap
-    )
-    _prepare_folder(out, names, record, options.resume, options.force, inputs=inputs)
+    prepare_segmented_folder(pipe, inputs, names, out, options, segmenting)
     if not options.resume:
         shutil.rmtree(out / RAY_STATE_DIR, ignore_errors=True)  # status files of an interrupted run
-    (out / SEGMENTS_DIR).mkdir(exist_ok=True)
-    write_text_atomically(out / SEGMENTS_DIR / JOB_FILE, json.dumps(record, indent=1))
     fingerprints = segment_fingerprints(pipe, segments, options.fps)
-    done = [
-        s for s in segments if options.resume and is_done(out, s, fingerprints[(s.camera, s.index)])
-    ]
-    todo = [s for s in segments if s not in done]
+    done, todo = split_done(out, segments, fingerprints, options.resume)
     tasks = plan_tasks(todo, engine_options.workers, segmenting.cameras_per_task, plan=segments)
     if options.resume:
         print(
