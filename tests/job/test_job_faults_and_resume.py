@@ -657,6 +657,19 @@ def test_no_room_for_the_reserve_is_a_clear_error(
     assert list(out.iterdir()) == []
 
 
+def test_progress_bar_of_a_real_run_goes_to_stderr_and_changes_no_output(
+    pipe, cams, tmp_path, capsys
+):
+    quiet = pipe.run(cams, tmp_path / "quiet", progress=False, max_frames=6, store=False)
+    capsys.readouterr()
+    shown = pipe.run(cams, tmp_path / "shown", progress=True, max_frames=6, store=False)
+    captured = capsys.readouterr()
+    assert quiet["status"] == shown["status"] == "complete"
+    assert "6/16" in captured.err and "camera-frames/s" in captured.err and "step" in captured.err
+    assert captured.out == ""
+    assert _csvs(tmp_path / "shown") == _csvs(tmp_path / "quiet")
+
+
 def test_rows_are_on_disk_after_every_step(pipe, cams, tmp_path, monkeypatch):
     original = DirectorySink.write
     seen = []
