@@ -12,6 +12,10 @@ UNKNOWN = "unknown"
 # the job's face-count buckets: the network runs only the chunks holding faces (embed_faces compute_prefix), so few
 # buckets cost little compute and save a trace + compile (or cache load) per bucket in every process
 EMBED_BUCKETS = (8, 32, 128)
+# the default mode's embedding batch (jaxface.job.embedding_queue): faces of many steps embedded together, always in
+# batches of this many rows (the network runs only the chunks holding faces), so the network runs at its batched
+# speed and a face's embedding never depends on its companions
+EMBED_BATCH = 128
 # Capacity bounds of the compiled step. NMS compares the 4 x max_faces best candidates pairwise, so its memory grows
 # with max_faces squared: XLA's temporary buffers per camera (memory_analysis of detect_track_step, max_tracks 64)
 # measured 7 MB at max_faces 32 / 256, 37 MB at 1024 and 147 MB at 2048 on 640x360 frames, 68 MB at 1024 and

@@ -24,7 +24,9 @@ from jaxface.job.sinks import MemorySink
 from jaxface.job.steps import (
     _align_gathered,
     _embed_gathered,
+    align_for_network,
     detect_track_step,
+    embed_network_inputs,
     heads_track_step,
     predict_track_step,
 )
@@ -224,6 +226,47 @@ class Engine:
         return shard.state_out(state), shard.outputs(tracks)
 
     # ---- one step on the host ------------------------------------------------------------------------------------
+    def wanted_faces(
+        self,
+        step_index: int,
+        tracks,
+        identities: TrackIdentities,
+        camera_valid: np.ndarray,
+        detector_ran: bool,
+        recording: bool,
+    ) -> tuple[list[list[tuple[int, int]]], list[tuple[int, int, int]]]:
+        """The faces whose tracks need recognition on this step: per camera [(slot, detection index)], and all of
+        them flat [(camera, slot, detection index)]. None without a detection, or without a gallery and a sink that
+        records (``recording``)."""
+        num_cams = tracks.ids.shape[0]
+        wanted: list[list[tuple[int, int]]] = [[] for _ in range(num_cams)]
+        if not detector_ran or (self.gallery is None and not recording):
+            return wanted, []
+        full = step_index % self.config.recognize_every == 0
+        for c in range(num_cams):
+            if not camera_valid[c]:
+                continue
+            for slot in np.nonzero(tracks.alive[c] & (tracks.det_index[c] >= 0))[0]:
+                tid = int(tracks.ids[c, slot])
+                if (
+                    full
+                    or tracks.is_new[c, slot]
+                    or not identities.has(c, tid)
+                    or (self.config.retry_unknown and not identities.is_known(c, tid))
+                ):
+                    wanted[c].append((int(slot), int(tracks.det_index[c, slot])))
+        return wanted, [(c, slot, d) for c, items in enumerate(wanted) for slot, d in items]
+
+    @staticmethod
+    def _gathered(flat, detections, width: int):
+        """The cameras, landmarks (N, 1, 5, 2) and mask (N, 1) of ``flat``'s faces, padded to ``width``."""
+        cams = np.zeros((width,), np.int32)
+        lmk = np.zeros((width, 1, 5, 2), np.float32)
+        valid = np.zeros((width, 1), bool)
+        for j, (c, _, d) in enumerate(flat[:width]):
+            cams[j], lmk[j, 0], valid[j, 0] = c, detections.landmarks[c, d], True
+        return cams, lmk, valid
+
     def recognise(
         self,
         frames_device,
@@ -238,57 +281,27 @@ class Engine:
         """Embed and match the faces whose tracks need recognition on this step; returns how many were embedded.
         ``on_recognition(step, [(camera, track id, detection index)], embeddings (N, D), host detections)``: the
         sink's :meth:`~jaxface.job.sinks.Sink.add_recognitions` (the track store's); with it, faces are embedded even
-        without a gallery."""
-        hook = on_recognition
-        if not detector_ran or (self.gallery is None and hook is None):
-            return 0
-        full = step_index % self.config.recognize_every == 0
-        num_cams = tracks.ids.shape[0]
-        wanted: list[list[tuple[int, int]]] = [
-            [] for _ in range(num_cams)
-        ]  # per camera (slot, det index)
-        for c in range(num_cams):
-            if not camera_valid[c]:
-                continue
-            for slot in np.nonzero(tracks.alive[c] & (tracks.det_index[c] >= 0))[0]:
-                tid = int(tracks.ids[c, slot])
-                if (
-                    full
-                    or tracks.is_new[c, slot]
-                    or not identities.has(c, tid)
-                    or (self.config.retry_unknown and not identities.is_known(c, tid))
-                ):
-                    wanted[c].append((int(slot), int(tracks.det_index[c, slot])))
-        flat = [(c, slot, d) for c, items in enumerate(wanted) for slot, d in items]
+        without a gallery. (The default mode batches this across steps instead: :meth:`queue_faces` now,
+        :meth:`name_faces` when the batch is embedded.)"""
+        wanted, flat = self.wanted_faces(
+            step_index, tracks, identities, camera_valid, detector_ran, on_recognition is not None
+        )
         if not flat:
             return 0
         # one crop per wanted face, padded to a bucket: cost follows the faces, not cameras x widest camera
         width = bucket_size(len(flat), EMBED_BUCKETS)
-        cams = np.zeros((width,), np.int32)
-        lmk = np.zeros((width, 1, 5, 2), np.float32)
-        valid = np.zeros((width, 1), bool)
-        for j, (c, _, d) in enumerate(flat[:width]):
-            cams[j], lmk[j, 0], valid[j, 0] = c, detections.landmarks[c, d], True
         t0 = time.perf_counter()
-        emb = self._embed_gathered(frames_device, cams, lmk, valid)[:, 0]
+        emb = self._embed_gathered(frames_device, *self._gathered(flat, detections, width))[:, 0]
         self.timings["embed_s"] += time.perf_counter() - t0
-        if hook is not None:
-            hook(
+        if on_recognition is not None:
+            on_recognition(
                 step_index,
                 [(c, int(tracks.ids[c, slot]), d) for c, slot, d in flat],
                 emb[: len(flat)],
                 detections,
             )
-        if self.gallery is None:  # embedded for the store only: seen, no name
-            for c, slot, _ in flat:
-                identities.add(c, int(tracks.ids[c, slot]), UNKNOWN, -1.0, False)
-            return len(flat)
-        result = self.gallery.match(emb[: len(flat)], self.threshold)
-        for (c, slot, _), name, sim, known in zip(
-            flat, result.names, result.similarity, result.known
-        ):
-            identities.add(c, int(tracks.ids[c, slot]), name, float(sim), bool(known))
-        if self.idnet is not None:
+        self.name_faces(flat, tracks, emb[: len(flat)], identities)
+        if self.gallery is not None and self.idnet is not None:
             self._add_appearance(
                 frames_device,
                 wanted,
@@ -298,6 +311,69 @@ class Engine:
                 identities,
             )
         return len(flat)
+
+    def name_faces(self, flat, tracks, embeddings: np.ndarray, identities: TrackIdentities) -> None:
+        """The identity evidence of embedded faces ``flat`` [(camera, slot, detection index)]: matched against the
+        gallery, or seen with no name when there is none (embedded for the store only)."""
+        if self.gallery is None:
+            for c, slot, _ in flat:
+                identities.add(c, int(tracks.ids[c, slot]), UNKNOWN, -1.0, False)
+            return
+        result = self.gallery.match(embeddings, self.threshold)
+        for (c, slot, _), name, sim, known in zip(
+            flat, result.names, result.similarity, result.known
+        ):
+            identities.add(c, int(tracks.ids[c, slot]), name, float(sim), bool(known))
+
+    # ---- the default mode: embeddings batched across steps ---------------------------------------------------
+    def batches_embeddings(self, sink) -> bool:
+        """Whether the job embeds its faces in batches across steps (:class:`jaxface.job.embedding_queue.
+        EmbeddingQueue`) rather than at each step: only where nothing needs a face's embedding before its rows are
+        written, so the outputs are those of the per-step path. Not with the onnxruntime backend, the identity
+        network (its per-step whole-frame pass and lost-track memory), ``retry_unknown`` (what is recognised next
+        depends on the names) or a sink that cannot take a step's recognitions in two halves (the track store's
+        ``add_faces`` / ``add_embeddings`` / ``frame``; ``--online`` and ``--video`` keep the per-step path)."""
+        return (
+            getattr(self, "ort", None) is None
+            and self.idnet is None
+            and not self.config.retry_unknown
+            and bool(getattr(sink, "defers_recognitions", False))
+        )
+
+    def align_for_network(self, frames_device, flat, detections):
+        """The recogniser's inputs of ``flat``'s faces (device arrays (W, h, w, 3), (W,); W a bucket >= the faces),
+        aligned now from this step's frames, on the device the embeddings run on."""
+        width = bucket_size(len(flat), EMBED_BUCKETS)
+        cams, lmk, valid = self._gathered(flat, detections, width)
+        device = self._embedding_device()
+        if device is not None:
+            frames_device = jax.device_put(frames_device, device)
+        return align_for_network(
+            frames_device,
+            jnp.asarray(cams),
+            jnp.asarray(lmk),
+            jnp.asarray(valid),
+            config=self.recognizer.config,
+        )
+
+    def embed_network_inputs(self, inputs: np.ndarray, ok: np.ndarray, count: int) -> np.ndarray:
+        """Embeddings (N, D) of ``EMBED_BATCH`` rows of :meth:`align_for_network`'s inputs, the first ``count``
+        computed."""
+        params = self.recognizer.params
+        device = self._embedding_device()
+        if device is not None:
+            params = self._recognizer_params_on(device)
+            inputs, ok = jax.device_put(inputs, device), jax.device_put(ok, device)
+        return np.asarray(
+            embed_network_inputs(
+                params,
+                inputs,
+                ok,
+                jnp.int32(count),
+                config=self.recognizer.config,
+                chunk_size=self.recognizer.chunk_size,
+            )
+        )
 
     def _add_appearance(self, frames_device, wanted, width, detections, tracks, identities) -> None:
         """Identity-network embeddings of the same faces (one whole-frame pass per camera, read out per box)."""

@@ -35,6 +35,13 @@ class TrackIdentities:
             list
         )  # camera -> [(name, unit appearance, step lost)]
         self.step = 0
+        # tracks whose recognition is queued (the default mode's batched embeddings): seen, evidence to come
+        self._expected: set[tuple[int, int]] = set()
+
+    def expect(self, camera: int, track_id: int) -> None:
+        """A recognition of the track is on its way (embedded later in a batch): :meth:`has` is True from now,
+        as it would be after :meth:`add`, so the next steps choose the same faces as the per-step path."""
+        self._expected.add((camera, track_id))
 
     def add_appearance(self, camera: int, track_id: int, embedding: np.ndarray) -> None:
         """Accumulate an identity-network embedding; an unnamed track is linked to the most similar recently lost
@@ -52,6 +59,7 @@ class TrackIdentities:
         ev.linked = (best[1], best[0]) if best[0] >= self.link_threshold else None
 
     def add(self, camera: int, track_id: int, name: str, similarity: float, known: bool) -> None:
+        self._expected.discard((camera, track_id))
         ev = self.tracks.setdefault((camera, track_id), TrackVotes())
         ev.recognitions += 1
         ev.last_similarity = float(similarity)
@@ -72,7 +80,7 @@ class TrackIdentities:
         return name, ev.votes[name] / ev.counts[name]
 
     def has(self, camera: int, track_id: int) -> bool:
-        return (camera, track_id) in self.tracks
+        return (camera, track_id) in self.tracks or (camera, track_id) in self._expected
 
     def is_known(self, camera: int, track_id: int) -> bool:
         ev = self.tracks.get((camera, track_id))

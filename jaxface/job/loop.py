@@ -8,7 +8,7 @@ import sys
 import threading
 import time
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -27,6 +27,7 @@ from jaxface.job.cameras import (
     warn_memory,
 )
 from jaxface.job.checkpoint import job_fingerprint, pipeline_metadata
+from jaxface.job.embedding_queue import EmbeddingQueue
 from jaxface.job.progress import Progress
 from jaxface.job.sinks import Sink
 from jaxface.rundir import (
@@ -134,6 +135,9 @@ class _GroupIdentities:
     def has(self, camera, *args, **kwargs):
         return self._inner.has(self._cams[camera], *args, **kwargs)
 
+    def expect(self, camera, *args, **kwargs):
+        return self._inner.expect(self._cams[camera], *args, **kwargs)
+
     def is_known(self, camera, *args, **kwargs):
         return self._inner.is_known(self._cams[camera], *args, **kwargs)
 
@@ -145,13 +149,15 @@ class _GroupIdentities:
 
 
 def _group_callbacks(sink, cams: list[int], num: int):
-    """The sink's ``add_recognitions`` and ``add_tentative`` (None where it has none) for one camera group's
-    recognise/rows_for_step: they get job camera indices and job-wide arrays, as with one batch of all cameras."""
+    """The sink's ``add_recognitions``, ``add_tentative`` and ``add_faces`` (None where it has none) for one camera
+    group's recognise / rows_for_step / queued faces: they get job camera indices and job-wide arrays, as with one
+    batch of all cameras."""
     rec = getattr(sink, "add_recognitions", None)
     tent = getattr(sink, "add_tentative", None)
+    faces = getattr(sink, "add_faces", None)
     if cams == list(range(num)):
-        return rec, tent
-    group_rec = group_tent = None
+        return rec, tent, faces
+    group_rec = group_tent = group_faces = None
     if rec is not None:
 
         def group_rec(step, keys, emb, dets):
@@ -167,7 +173,27 @@ def _group_callbacks(sink, cams: list[int], num: int):
                 full[cams[k]] = r
             return tent(step, full)
 
-    return group_rec, group_tent
+    if faces is not None:
+
+        def group_faces(step, keys, dets):
+            return faces(
+                step, [(cams[c], t, d) for c, t, d in keys], scatter_cameras(dets, cams, num)
+            )
+
+    return group_rec, group_tent, group_faces
+
+
+class _HeldStep(NamedTuple):
+    """One group's step in the default mode, waiting for its faces' embeddings (:meth:`_Loop.flush`): what the
+    per-step path would have finished at once."""
+
+    step: int
+    group: int
+    tracks: object  # host TrackOutputs
+    detections: object  # host FaceDetections
+    flat: list  # [(camera, slot, detection index)] of the faces queued, in queue order
+    numbers: np.ndarray
+    valid: np.ndarray
 
 
 def _job_meta(pipe, inputs, names, fps, cams: Cameras) -> dict:
@@ -234,6 +260,12 @@ class _Loop:
         # the sink's optional add_recognitions / add_tentative (the track store's), per group in job cameras
         self.callbacks = [_group_callbacks(sink, g_cams, num) for _, g_cams in groups]
         self.committed = list(self.states)  # the states after the last step processed to the end
+        # the default mode: faces aligned at their step, embedded in batches; the steps wait here until then
+        self.queue = EmbeddingQueue(pipe) if pipe.batches_embeddings(sink) else None
+        self.held: list[_HeldStep] = []
+        self.held_embeddings: np.ndarray | None = (
+            None  # taken from the queue, not yet used by every held step
+        )
         self.readers = [
             CameraReader(s, start=self.start, transform=self._resizer(c))
             for c, s in enumerate(cams.sources)
@@ -324,13 +356,17 @@ class _Loop:
     # ---- recognise and write ----
     def recognise_and_write(self, step, fetched, numbers, valid, raw, detector_ran) -> None:
         """Per launched group: the faces that need recognition embedded and matched, the rows of every camera
-        with a frame written to the sink."""
+        with a frame written to the sink. In the default mode (``self.queue``) the faces are aligned and queued
+        and the rest waits for :meth:`flush`."""
+        if self.queue is not None:
+            self.hold(step, fetched, numbers, valid, raw, detector_ran)
+            return
         pipe, cams = self.pipe, self.cams
         self.identities.step = step
         for g, frames_device, tracks, dets in fetched:
             g_cams = cams.groups[g][1]
             group_valid = valid[g_cams]
-            on_rec, on_tent = self.callbacks[g]
+            on_rec, on_tent, _ = self.callbacks[g]
             self.recognised += pipe.recognise(
                 frames_device,
                 step,
@@ -341,21 +377,102 @@ class _Loop:
                 detector_ran,
                 on_recognition=on_rec,
             )
-            rows = pipe.rows_for_step(
-                tracks,
-                dets,
-                self.views[g],
-                numbers[g_cams],
-                group_valid,
-                cams.scale_back[g_cams],
-                on_tentative=on_tent,
-            )
+            self.write_rows(g, step, tracks, dets, numbers, valid, raw)
+
+    def write_rows(self, g, step, tracks, dets, numbers, valid, raw) -> None:
+        """One group's rows of one step to the sink (``raw``: the frames, None in the default mode's flush)."""
+        cams = self.cams
+        g_cams = cams.groups[g][1]
+        rows = self.pipe.rows_for_step(
+            tracks,
+            dets,
+            self.views[g],
+            numbers[g_cams],
+            valid[g_cams],
+            cams.scale_back[g_cams],
+            on_tentative=self.callbacks[g][1],
+        )
+        for k, c in enumerate(g_cams):
+            if valid[c]:
+                frame = None if raw is None else raw[c]
+                self.sink.write(c, rows[k], frame, 1.0 / float(cams.scale_back[c][0]))
+
+    def hold(self, step, fetched, numbers, valid, raw, detector_ran) -> None:
+        """The default mode's step: choose the faces as the per-step path does, align and queue them, record their
+        boxes and quality and cut their thumbnails now (the frames are not kept), and hold the rest of the step
+        (names, recognitions, rows) until the batch is embedded."""
+        pipe, cams = self.pipe, self.cams
+        for g, frames_device, tracks, dets in fetched:
+            g_cams = cams.groups[g][1]
+            group_valid = valid[g_cams]
+            view = self.views[g]
+            _, flat = pipe.wanted_faces(step, tracks, view, group_valid, detector_ran, True)
+            if flat:
+                self.queue.add(frames_device, flat, dets)
+                self.recognised += len(flat)
+                for c, slot, _ in flat:
+                    view.expect(c, int(tracks.ids[c, slot]))
+                on_faces = self.callbacks[g][2]
+                if on_faces is not None:
+                    on_faces(step, [(c, int(tracks.ids[c, slot]), d) for c, slot, d in flat], dets)
+            frame_hook = getattr(self.sink, "frame", None)
             for k, c in enumerate(g_cams):
-                if valid[c]:
-                    self.sink.write(c, rows[k], raw[c], 1.0 / float(cams.scale_back[c][0]))
+                if valid[c] and frame_hook is not None:
+                    reported = bool((tracks.reported[k] & tracks.alive[k]).any())
+                    frame_hook(c, raw[c], int(numbers[c]) if reported else None)
+            self.held.append(_HeldStep(step, g, tracks, dets, flat, numbers.copy(), valid.copy()))
+        if self.queue.full():
+            self.flush()
+
+    def flush(self) -> None:
+        """Embed the queued faces and finish the held steps in order: recognitions to the store, names to the
+        identities, rows to the sink; as the per-step path would have at each step."""
+        if self.queue is None or not self.held:
+            return
+        if self.held_embeddings is None:
+            self.held_embeddings = self.queue.take()
+        while self.held:
+            held = self.held[0]
+            n = len(held.flat)
+            emb, rest = self.held_embeddings[:n], self.held_embeddings[n:]
+            self.identities.step = held.step
+            if n:
+                add = getattr(self.sink, "add_embeddings", None)
+                if add is not None:
+                    add(held.step, emb)
+                self.pipe.name_faces(held.flat, held.tracks, emb, self.views[held.group])
+            self.held_embeddings = rest
+            self.held.pop(0)
+            self.write_rows(
+                held.group, held.step, held.tracks, held.detections, held.numbers, held.valid, None
+            )
+        self.held_embeddings = None
 
     def run(self, guard) -> tuple[str, bool]:
-        """Every step until the cameras end, ``max_frames`` or an interrupt; returns (status, clean stop)."""
+        """Every step until the cameras end, ``max_frames`` or an interrupt; returns (status, clean stop). The
+        held steps of the default mode are finished before it returns, also when a step raised (best effort)."""
+        try:
+            result = self._steps(guard)
+        except BaseException:
+            self._flush_after_failure()
+            raise
+        self.flush()
+        return result
+
+    def _flush_after_failure(self) -> None:
+        if not self.held:
+            return
+        first, last = self.held[0].step, self.held[-1].step
+        try:
+            self.flush()
+        except Exception as exc:  # the job's own error is reported by the caller
+            print(
+                f"warning: the rows of steps {first + 1}-{last + 1} could not be finished "
+                f"({type(exc).__name__}: {exc}); --resume restarts from the last checkpoint",
+                file=sys.stderr,
+            )
+
+    def _steps(self, guard) -> tuple[str, bool]:
         pipe, sink, max_frames = self.pipe, self.sink, self.max_frames
         status, clean_stop = "complete", False
         if self.fresh:
@@ -398,6 +515,7 @@ class _Loop:
             rate = self.camera_frames / max(time.perf_counter() - self.t_start, 1e-9)
             self.bar.update(self.step_index, f"{rate:.1f} camera-frames/s")
             if self.step_index % getattr(sink, "checkpoint_every", 10**12) == 0:
+                self.flush()
                 sink.checkpoint(
                     self.step_index,
                     merge_states(self.committed, self.cams.groups, self.num),

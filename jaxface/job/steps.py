@@ -2,6 +2,8 @@
 
 from typing import NamedTuple
 
+import jax.numpy as jnp
+
 import tracking
 from jaxface.detector import (
     FaceDetections,
@@ -9,8 +11,9 @@ from jaxface.detector import (
     detections_from_heads,
 )
 from jaxface.exported import cached_jit
+from jaxface.models.mobilefacenet import l2_normalize, preprocess
 from jaxface.ops.align import align_faces, template_for
-from jaxface.recognizer import embed_faces
+from jaxface.recognizer import _network, embed_faces
 
 
 class StepOutputs(NamedTuple):
@@ -123,3 +126,27 @@ def _embed_gathered(rec_params, frames_uint8, cams, landmarks5, valid, *, config
         chunk_size=chunk_size,
         compute_prefix=True,  # the wanted faces come first: the padding of the bucket costs nothing
     )
+
+
+@cached_jit(static_argnames=("config",))
+def align_for_network(frames_uint8, cams, landmarks5, valid, *, config):
+    """The recogniser's inputs of N faces, each from its camera's frame, aligned and preprocessed as
+    :func:`jaxface.recognizer.embed_faces` does: (N, h, w, 3) float32 and the mask (N,). The batched embedding of
+    the default mode (:class:`jaxface.job.embedding_queue.EmbeddingQueue`) aligns a step's faces with this at their
+    step and embeds many steps' together with :func:`embed_network_inputs`. A face's inputs do not depend on the
+    other faces of the call nor on its bucket (``tests/job/test_embedding_queue.py``)."""
+    crop_hw = tuple(config.input_size)
+    crops, _, ok = align_faces(
+        frames_uint8[cams], landmarks5, valid, crop_hw=crop_hw, template=template_for(crop_hw)
+    )
+    n = crops.shape[0] * crops.shape[1]
+    return preprocess(crops.reshape(n, *crop_hw, 3), config), ok.reshape(n)
+
+
+@cached_jit(static_argnames=("config", "chunk_size"))
+def embed_network_inputs(rec_params, inputs, ok, count, *, config, chunk_size):
+    """L2-normalised embeddings (N, D) of :func:`align_for_network`'s inputs; only the chunks holding rows
+    ``[0, count)`` are computed (``count`` traced), zero rows where ``ok`` is False. Called with one fixed N
+    (``EMBED_BATCH``), so a face's embedding never depends on how many faces came with it."""
+    emb = l2_normalize(_network(rec_params, inputs, config, chunk_size, count))
+    return jnp.where(ok[:, None], emb, 0.0)

@@ -9,6 +9,7 @@ import shutil
 import sqlite3
 import sys
 import time
+from collections import deque
 from pathlib import Path
 
 import numpy as np
@@ -54,6 +55,8 @@ class StoreSink:
         self._best: dict[
             tuple[str, int], list[float]
         ] = {}  # (camera, track) -> best qualities so far
+        # (step, rows) of each add_faces call whose embeddings have not come yet, oldest first
+        self._awaiting: deque[tuple[int, list]] = deque()
         self.enabled = True
         self.tentative = True  # record the boxes of not yet reported tracks (see add_tentative)
         self.store_s = (
@@ -190,9 +193,24 @@ class StoreSink:
             "started": str(meta.get("started", "")),
         }
 
+    @property
+    def defers_recognitions(self) -> bool:
+        """Whether the job may hand this sink a step's recognitions in two halves (:meth:`add_faces` at the step,
+        :meth:`add_embeddings` later) and its rows after that without the frame (thumbnails come from
+        :meth:`frame` at the step): the default mode, without ``--online`` and without ``--video`` (which draws the
+        rows on the frames)."""
+        return not self.online and not getattr(self.inner, "video", False)
+
     def add_recognitions(self, step, keys, embeddings, detections) -> None:
         """The pipeline's hook: ``keys`` [(camera index, track id, detection index)], ``embeddings`` (N, D),
         ``detections`` the step's host detections (processed pixels)."""
+        self.add_faces(step, keys, detections)
+        self.add_embeddings(step, embeddings)
+
+    def add_faces(self, step, keys, detections) -> None:
+        """The first half of :meth:`add_recognitions`, at the step: each face's box, landmarks and quality, and the
+        thumbnails it earns (cut by :meth:`frame` or :meth:`write` from this step's frame); the rows wait for
+        :meth:`add_embeddings` of the same step."""
         if self.db is None:
             return
         t0 = time.perf_counter()
@@ -204,7 +222,7 @@ class StoreSink:
             if len(keys)
             else []
         )
-        for (c, tid, d), emb, frontal in zip(keys, embeddings, fronts):
+        for (c, tid, d), frontal in zip(keys, fronts):
             box = np.asarray(detections.boxes[c, d], np.float64)
             lmk = np.asarray(detections.landmarks[c, d], np.float64)
             score = float(detections.scores[c, d])
@@ -228,7 +246,6 @@ class StoreSink:
                     in_lmk.tobytes(),
                     frontal,
                     quality,
-                    np.asarray(emb, "<f4").tobytes(),
                 )
             )
             best = self._best.setdefault((self.names[c], int(tid)), [])
@@ -237,17 +254,45 @@ class StoreSink:
                 best.sort(reverse=True)
                 del best[THUMBNAILS_PER_TRACK:]
                 self._pending.setdefault(c, []).append((int(tid), int(step), frame, quality, box))
+        self._awaiting.append((int(step), rows))
+        self.store_s += time.perf_counter() - t0
+
+    def add_embeddings(self, step, embeddings) -> None:
+        """The second half of :meth:`add_recognitions`: the embeddings (N, D) of the faces of the oldest
+        :meth:`add_faces` call not completed yet (of ``step``), in the same order; their rows go to the store."""
+        if self.db is None:
+            return
+        if not self._awaiting:
+            raise ValueError(
+                f"step {step}: embeddings of {len(embeddings)} faces, but no faces await them"
+            )
+        at, rows = self._awaiting.popleft()
+        if at != int(step) or len(rows) != len(embeddings):
+            raise ValueError(
+                f"step {step}: {len(embeddings)} embeddings, but the oldest faces awaiting theirs are "
+                f"{len(rows)} of step {at}"
+            )
+        if not rows:
+            return
+        t0 = time.perf_counter()
         self.db.executemany(
-            "INSERT INTO recognitions VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)", rows
+            "INSERT INTO recognitions VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+            [(*r, np.asarray(e, "<f4").tobytes()) for r, e in zip(rows, embeddings)],
         )
         self.store_s += time.perf_counter() - t0
 
     def write(self, c: int, rows, frame=None, scale: float = 1.0):
         self.inner.write(c, rows, frame, scale)
         # the job writes a camera's rows right after the step's recognitions: the crops come from this frame
+        self.frame(c, frame, rows[0].frame if rows else None)
+
+    def frame(self, c: int, frame, rows_frame: int | None = None) -> None:
+        """Cut the thumbnails that camera ``c``'s faces of this step earned (:meth:`add_faces`) from its frame.
+        ``rows_frame``: the frame number of the camera's rows at this step (None when it has none); the thumbnails
+        are skipped when that is not the frame those faces were seen on (a runner that reorders)."""
         pending = self._pending.pop(c, None)
-        if pending and rows and any(r.frame != pending[0][2] for r in rows):
-            pending = None  # not the frame those faces were seen on (a runner that reorders): no thumbnail
+        if pending and rows_frame is not None and rows_frame != pending[0][2]:
+            pending = None
         if pending and frame is not None and self.db is not None:
             t0 = time.perf_counter()
             self.db.executemany(

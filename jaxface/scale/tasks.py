@@ -23,7 +23,7 @@ CSV, its track store, its ``DONE.json`` with that segment's fingerprint), so tha
 import json
 import math
 import shutil
-from collections import defaultdict
+from collections import defaultdict, deque
 from dataclasses import asdict, dataclass, replace
 
 import numpy as np
@@ -155,6 +155,8 @@ class TaskSink:
         self.frames: list[int] = [0] * len(self.segments)
         self.began = [False] * len(self.segments)
         self.meta: dict = {}
+        # per add_faces call not completed yet, oldest first: job camera -> its faces' positions
+        self._picks: deque[dict[int, list[int]]] = deque()
 
     @property
     def errors(self) -> list:
@@ -213,17 +215,32 @@ class TaskSink:
 
     def add_recognitions(self, step, keys, embeddings, detections) -> None:
         """The Sink method: each camera's recognitions go to its own store, in its own camera index 0."""
+        self.add_faces(step, keys, detections)
+        self.add_embeddings(step, embeddings)
+
+    @property
+    def defers_recognitions(self) -> bool:
+        """The StoreSink property: true when every camera's store takes recognitions in two halves."""
+        return all(getattr(s, "defers_recognitions", False) for s in self.stores)
+
+    def add_faces(self, step, keys, detections) -> None:
+        """The StoreSink method, per camera (its own camera index 0); the embeddings follow in the same order."""
         by_camera: dict[int, list[int]] = defaultdict(list)
         for n, (c, _t, _d) in enumerate(keys):
             by_camera[c].append(n)
-        emb = np.asarray(embeddings)
         for c, picks in by_camera.items():
-            self.opened[c].add_recognitions(
-                step,
-                [(0, keys[n][1], keys[n][2]) for n in picks],
-                emb[picks],
-                _camera_slice(detections, c),
+            self.opened[c].add_faces(
+                step, [(0, keys[n][1], keys[n][2]) for n in picks], _camera_slice(detections, c)
             )
+        self._picks.append(by_camera)
+
+    def add_embeddings(self, step, embeddings) -> None:
+        emb = np.asarray(embeddings)
+        for c, picks in self._picks.popleft().items():
+            self.opened[c].add_embeddings(step, emb[picks])
+
+    def frame(self, c: int, frame, rows_frame=None) -> None:
+        self.opened[c].frame(0, frame, rows_frame)
 
     def add_tentative(self, step, rows) -> None:
         """The Sink method: each camera's tentative boxes go to its own store."""

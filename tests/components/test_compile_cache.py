@@ -344,7 +344,8 @@ def test_track_second_run_reads_the_saved_programs_and_writes_the_same_rows(tmp_
     first = track("a")
     assert first["status"] == 0 and first["exported"]["written"] >= 2
     names = {p.name.split("-")[0] for p in (cache / "exported").glob("*.jaxexp")}
-    assert {"detect_track_step", "_embed_gathered"} <= names
+    # the default mode aligns at each step and embeds in batches (jaxface.job.embedding_queue)
+    assert {"detect_track_step", "align_for_network", "embed_network_inputs"} <= names
     second = track("b")
     assert second["status"] == 0 and second["exported"]["exported"] == 0
     assert second["exported"]["loaded"] >= 2 and second["writes"] == 0
