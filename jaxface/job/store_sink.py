@@ -40,10 +40,12 @@ class StoreSink:
     where the batch pass replaced them and returns ``(undo, done)`` (or None when there was nothing to put back):
     ``undo()`` when the resume is refused, ``done()`` when it goes on (:func:`jaxface.batch.restore_online`)."""
 
-    def __init__(self, inner, pipe, online: bool = False, swap_back=None):
+    def __init__(self, inner, pipe, online: bool = False, swap_back=None, per_step=None):
         self.inner = inner
         self.pipe = pipe
         self.online = online
+        # recognitions at each step (the engine's per-step path): --online's, unless the caller says otherwise
+        self.per_step = online if per_step is None else bool(per_step)
         self.swap_back = swap_back
         self.batch_ready = False
         self.out_dir = Path(inner.out_dir)
@@ -198,8 +200,8 @@ class StoreSink:
         """Whether the job may hand this sink a step's recognitions in two halves (:meth:`add_faces` at the step,
         :meth:`add_embeddings` later) and its rows after that without the frame (thumbnails come from
         :meth:`frame` at the step): the default mode, without ``--online`` and without ``--video`` (which draws the
-        rows on the frames)."""
-        return not self.online and not getattr(self.inner, "video", False)
+        rows on the frames); a segment's store (recording only) batches too."""
+        return not self.per_step and not getattr(self.inner, "video", False)
 
     def add_recognitions(self, step, keys, embeddings, detections) -> None:
         """The pipeline's hook: ``keys`` [(camera index, track id, detection index)], ``embeddings`` (N, D),
@@ -351,6 +353,6 @@ class StoreSink:
             pass
 
 
-def attach_store(pipe, sink, online: bool = False, swap_back=None) -> StoreSink:
+def attach_store(pipe, sink, online: bool = False, swap_back=None, per_step=None) -> StoreSink:
     """The job's DirectorySink with a track store beside it (what ``run_to_directory`` uses by default)."""
-    return StoreSink(sink, pipe, online=online, swap_back=swap_back)
+    return StoreSink(sink, pipe, online=online, swap_back=swap_back, per_step=per_step)

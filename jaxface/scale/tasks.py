@@ -352,7 +352,10 @@ def run_task(
             shutil.rmtree(folder)
         folder.mkdir(parents=True)
         store = attach_store(
-            pipe, DirectorySink(folder, checkpoint_every=10**9, force=True), online=True
+            pipe,
+            DirectorySink(folder, checkpoint_every=10**9, force=True),
+            online=True,
+            per_step=False,  # embeddings batched as a plain run's
         )
         store.enabled = (
             False  # names and groups are decided once, over the merged run (merge_segments)
