@@ -16,6 +16,9 @@ EMBED_BUCKETS = (8, 32, 128)
 # batches of this many rows (the network runs only the chunks holding faces), so the network runs at its batched
 # speed and a face's embedding never depends on its companions
 EMBED_BATCH = 128
+# ... or once this many steps wait for their embeddings (rows reach the disk at most this many steps late, and
+# footage with few faces holds little)
+EMBED_HOLD_STEPS = 64
 # Capacity bounds of the compiled step. NMS compares the 4 x max_faces best candidates pairwise, so its memory grows
 # with max_faces squared: XLA's temporary buffers per camera (memory_analysis of detect_track_step, max_tracks 64)
 # measured 7 MB at max_faces 32 / 256, 37 MB at 1024 and 147 MB at 2048 on 640x360 frames, 68 MB at 1024 and

@@ -27,6 +27,7 @@ from jaxface.job.cameras import (
     warn_memory,
 )
 from jaxface.job.checkpoint import job_fingerprint, pipeline_metadata
+from jaxface.job.config import EMBED_HOLD_STEPS
 from jaxface.job.embedding_queue import EmbeddingQueue
 from jaxface.job.progress import Progress
 from jaxface.job.sinks import Sink
@@ -421,7 +422,7 @@ class _Loop:
                     reported = bool((tracks.reported[k] & tracks.alive[k]).any())
                     frame_hook(c, raw[c], int(numbers[c]) if reported else None)
             self.held.append(_HeldStep(step, g, tracks, dets, flat, numbers.copy(), valid.copy()))
-        if self.queue.full():
+        if self.queue.full() or len(self.held) >= EMBED_HOLD_STEPS * len(self.cams.groups):
             self.flush()
 
     def flush(self) -> None:

@@ -4,7 +4,8 @@ Output folder layout (documented in docs/outputs.md; the names are jaxface.rundi
 
 * ``<camera>.csv``: MOTChallenge rows ``frame,track_id,left,top,width,height,score,-1,-1,-1,identity,similarity``
   (no header; score -1 where the box is a Kalman prediction on a frame without detection), appended and flushed as the
-  job runs;
+  job runs (in the default mode in bursts: the steps waiting for their batched embeddings, at most
+  ``EMBED_HOLD_STEPS``, are written together; every checkpoint writes them first);
 * ``summary.json``: per identity the cameras, frame counts and time ranges where it appeared, per camera its frames
   and errors, and the run metadata (weights, thresholds, versions, timings), with ``status`` complete / interrupted /
   failed;
@@ -32,6 +33,10 @@ in this order (``MemorySink`` keeps rows in memory, ``DirectorySink`` writes the
 * optional (:class:`RecordingSink`): ``add_recognitions(step, keys, embeddings, detections)`` after every step's
   recognitions (then faces are embedded even without a gallery) and ``add_tentative(step, rows)`` with the boxes of
   the tracks not reported yet; run_job passes them to the pipeline explicitly, in job camera indices.
+* optional (the track store's, with ``defers_recognitions`` true): the default mode's batched embeddings
+  (:mod:`jaxface.job.embedding_queue`) give a step's recognitions in two halves, ``add_faces(step, keys, detections)``
+  at the step and ``add_embeddings(step, embeddings)`` when its batch is embedded, and ``frame(c, frame, rows_frame)``
+  at the step for the thumbnails; the step's ``write`` then comes later, without the frame.
 """
 
 import hashlib

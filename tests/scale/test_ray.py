@@ -315,7 +315,7 @@ def test_segments_on_two_workers_equal_the_in_process_segments_and_memory_stays_
 
 
 def _run_killing_a_worker(pipe_kwargs, pipe, cams, out: Path, camera: str):
-    """The Ray run with the worker that runs ``camera`` SIGKILLed once it has written rows; (report, killed)."""
+    """The Ray run with the worker that runs ``camera`` SIGKILLed once it has begun the segment; (report, killed)."""
     killed: dict = {}
     stop = threading.Event()
     watcher = threading.Thread(target=_watch_and_kill, args=(out, camera, killed, stop))
@@ -329,7 +329,8 @@ def _run_killing_a_worker(pipe_kwargs, pipe, cams, out: Path, camera: str):
 
 
 def _watch_and_kill(out: Path, camera: str, killed: dict, stop: threading.Event):
-    """SIGKILL the worker that runs ``camera``'s segment as soon as it has written rows of it."""
+    """SIGKILL the worker that runs ``camera``'s segment as soon as it has begun it (its CSV exists: the
+    default mode writes rows in batches, so a short segment's rows may all come at its end)."""
     folder = out / RAY_STATE_DIR / "workers"
     while not stop.is_set():
         for f in folder.glob("*.json") if folder.is_dir() else []:
@@ -344,7 +345,7 @@ def _watch_and_kill(out: Path, camera: str, killed: dict, stop: threading.Event)
                 continue
             seg_dir = out / ".jaxface_segments" / camera / f"{seg['index']:05d}"
             csv = seg_dir / f"{camera}.csv"
-            if csv.is_file() and csv.stat().st_size > 0 and not (seg_dir / "DONE.json").exists():
+            if csv.is_file() and not (seg_dir / "DONE.json").exists():
                 killed.update(pid=st["pid"], rows=csv.read_text().count("\n"))
                 os.kill(st["pid"], signal.SIGKILL)
                 return
@@ -396,7 +397,7 @@ def test_a_bad_segment_is_reported_and_the_rest_processed(
 def test_driver_interrupted_then_resumed_gives_the_same_outputs(
     cams, weights_dir, reference, tmp_path
 ):
-    """SIGINT to the driver while its one task (both whole cameras, batched) is writing rows: exit 130, nothing
+    """SIGINT to the driver while its one task (both whole cameras, batched) runs: exit 130, nothing
     merged; --resume runs what is not done (the task in flight may still finish in its worker)."""
     out = tmp_path / "out"
     # one worker: both cameras are one task (jaxface.scale.tasks.plan_tasks)
@@ -411,8 +412,9 @@ def test_driver_interrupted_then_resumed_gives_the_same_outputs(
     try:
         deadline = time.time() + 400
         while time.time() < deadline and proc.poll() is None:
-            # rows of the task on disk: it is mid-way
-            if any(p.stat().st_size > 0 for p in (out / ".jaxface_segments").glob("*/*/*.csv")):
+            # the task's segment folders begun (their CSVs exist): it is mid-way (the default mode writes
+            # rows in batches, so these short cameras' rows may all come at the end)
+            if any((out / ".jaxface_segments").glob("*/*/*.csv")):
                 break
             time.sleep(0.05)
         assert proc.poll() is None, proc.communicate()
