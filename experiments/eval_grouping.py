@@ -1007,7 +1007,11 @@ def multi_split(truth: dict, people: set) -> dict:
 
 def grouping_variants() -> dict:
     """The grouping variants compared on the evaluation: name -> decide() keyword arguments (in the order that
-    breaks ties when choosing: the grouping before first, then the stricter settings)."""
+    breaks ties when choosing: the grouping before first, then the stricter settings). Besides decide()'s own
+    arguments a variant may hold the experiment's hooks (:func:`_apply_variant`): ``cut`` (another grouping cut),
+    ``image_quality`` ((contrast, sharpness) of :func:`image_quality_factor`), ``similarity`` (a function
+    (tracks, similarity) -> similarity) and ``cluster`` (HDBSCAN's settings, :func:`hdbscan_cluster`; only when
+    scikit-learn is installed)."""
     from jaxface.batch.grouping import GroupingRule
 
     before = GroupingRule(weak_evidence=0.0)
@@ -1031,26 +1035,268 @@ def grouping_variants() -> dict:
                         weak_evidence=w, strong_margin=0.2, link_margin=lm, link_floor=fl
                     )
                 }
+    # several templates per track: the mean of its k best faces, or the best of p sub-means (its faces in p runs of
+    # steps), each track pair compared by its most similar pair of sub-means (max of means)
+    for k in (1, 3, 5):
+        out[f"{k} best faces' mean as template"] = {"similarity": _best_k_similarity(k)}
+    for p in (2, 3):
+        for cut in (0.44, 0.5, 0.56):
+            out[f"max of {p} sub-means, cut {cut}"] = {
+                "similarity": _sub_means_similarity(p),
+                "cut": cut,
+            }
+    # the run's own tracks as a cohort: each track's mean similarity to the others taken out (centring), or the
+    # run's first principal directions of the templates removed (what poor faces share)
+    for cut in (0.44, 0.48):
+        out[f"run-centred similarity, cut {cut}"] = {"similarity": _centred_similarity, "cut": cut}
+    for k in (1, 2):
+        for cut in (0.4, 0.5):
+            out[f"{k} principal directions removed, cut {cut}"] = {
+                "similarity": _principal_removed_similarity(k),
+                "cut": cut,
+            }
+    # a face quality that sees contrast and blur: each track's qualities times its best thumbnail's factor
+    for c0 in (20.0, 30.0, 40.0):
+        for r0 in (0.0, 0.15, 0.2):
+            name = f"image quality: contrast / {c0:g}" + (f" x sharpness / {r0:g}" if r0 else "")
+            out[name] = {"image_quality": (c0, r0)}
+            out[name + ", weak < 1"] = {
+                "image_quality": (c0, r0),
+                "grouping": GroupingRule(weak_evidence=1.0),
+            }
+    if _have_sklearn():
+        for mcs in (2, 3):
+            for ms in (1, 2, 3):
+                for eps in (0.0, 0.3, 0.56):
+                    out[f"HDBSCAN min_cluster_size {mcs} min_samples {ms} epsilon {eps}"] = {
+                        "cluster": {
+                            "min_cluster_size": mcs,
+                            "min_samples": ms,
+                            "cluster_selection_epsilon": eps,
+                        }
+                    }
     out["default (GroupingRule())"] = {"grouping": GroupingRule()}
     return out
 
 
-def score_variants(evidence, csv_tracks, order, truth, parts: dict, threshold: float) -> list[dict]:
-    """Every variant of :func:`grouping_variants` scored on each part (name -> (truth, people))."""
-    rows = []
-    for name, kwargs in grouping_variants().items():
-        t0 = time.perf_counter()
-        d = batch.decide(
-            evidence,
-            csv_tracks,
-            None,
-            1.0,
-            threshold,
-            order,
-            min_group_quality=batch.MIN_GROUP_QUALITY,
-            **kwargs,
+def _have_sklearn() -> bool:
+    try:
+        import sklearn.cluster  # noqa: F401 - optional: only this experiment's HDBSCAN variants use it
+    except ImportError:
+        return False
+    return True
+
+
+def _hdbscan_note() -> str:
+    if not _have_sklearn():
+        return (
+            "not measured: scikit-learn is not installed (HDBSCAN is sklearn.cluster.HDBSCAN; "
+            "pip install scikit-learn, an optional extra of this experiment only)"
         )
+    import sklearn
+
+    return f"sklearn.cluster.HDBSCAN of scikit-learn {sklearn.__version__}"
+
+
+def _best_k_similarity(k: int):
+    def similarity(tracks, _sim):
+        t = []
+        for e in tracks:
+            emb, q = e.unit_embeddings(), np.asarray(e.quality, np.float64)
+            order = np.argsort(-q, kind="stable")[:k]
+            w = q[order] if q[order].sum() > 0 else np.ones(len(order))
+            m = (w[:, None] * emb[order]).sum(0)
+            t.append(m / max(np.linalg.norm(m), 1e-12))
+        t = np.stack(t)
+        return t @ t.T
+
+    return similarity
+
+
+def _sub_means_similarity(parts: int):
+    def similarity(tracks, _sim):
+        subs = []
+        for e in tracks:
+            emb, q = e.unit_embeddings(), np.asarray(e.quality, np.float64) + 1e-9
+            rows = []
+            for chunk in np.array_split(np.arange(len(emb)), min(parts, len(emb))):
+                m = (q[chunk, None] * emb[chunk]).sum(0)
+                rows.append(m / max(np.linalg.norm(m), 1e-12))
+            subs.append(np.stack(rows))
+        n = len(subs)
+        out = np.ones((n, n))
+        for i in range(n):
+            for j in range(i + 1, n):
+                out[i, j] = out[j, i] = float((subs[i] @ subs[j].T).max())
+        return out
+
+    return similarity
+
+
+def _centred_similarity(tracks, sim):
+    sim = np.asarray(sim, np.float64)
+    if len(sim) < 3:
+        return sim
+    m = sim.copy()
+    np.fill_diagonal(m, np.nan)
+    mu = np.nanmean(m, 1)
+    return sim - 0.5 * (mu[:, None] + mu[None, :]) + float(np.nanmean(mu))
+
+
+def _principal_removed_similarity(k: int):
+    def similarity(tracks, sim):
+        t = np.stack([e.template() for e in tracks])
+        if len(t) < 10:
+            return sim
+        x = t - t.mean(0)
+        p = np.linalg.svd(x, full_matrices=False)[2][:k]
+        y = x - (x @ p.T) @ p
+        y /= np.maximum(np.linalg.norm(y, axis=1, keepdims=True), 1e-12)
+        return y @ y.T
+
+    return similarity
+
+
+def thumbnail_contrast_sharpness(jpeg: bytes) -> tuple[float, float] | None:
+    """(contrast, sharpness) of a stored thumbnail's face (its central 80 x 80 of 112 x 112, as
+    batch.thumbnail_exposure reads it): the standard deviation of its grey levels, and the standard deviation of
+    its Laplacian over that contrast (blur lowers it, whatever the exposure); None when it does not decode."""
+    import cv2
+
+    grey = cv2.imdecode(np.frombuffer(jpeg, np.uint8), cv2.IMREAD_GRAYSCALE)
+    if grey is None or grey.size == 0:
+        return None
+    h, w = grey.shape
+    face = grey[round(h / 7) : h - round(h / 7), round(w / 7) : w - round(w / 7)].astype(np.float32)
+    sd = float(face.std())
+    lap = float(np.sqrt(cv2.Laplacian(face, cv2.CV_32F).var()))
+    return sd, lap / max(sd, 1e-6)
+
+
+def image_quality_factor(stats: list, contrast: float, sharpness: float) -> float:
+    """A track's image-quality factor in [0, 1] from its thumbnails' (contrast, sharpness): the best thumbnail's
+    min(1, contrast / ``contrast``) x min(1, sharpness / ``sharpness``) (``sharpness`` 0: contrast only); 1 when
+    the track has no thumbnail (unknown)."""
+    if not stats:
+        return 1.0
+    return max(
+        min(1.0, c / contrast) * (min(1.0, s / sharpness) if sharpness else 1.0) for c, s in stats
+    )
+
+
+def thumbnail_stats(run_dir: Path) -> dict:
+    """(camera, track id) -> [(contrast, sharpness)] of its stored thumbnails."""
+    db = open_store(run_dir)
+    out = defaultdict(list)
+    for cam, tid, jpeg in db.execute("SELECT camera, track_id, jpeg FROM thumbnails"):
+        cs = thumbnail_contrast_sharpness(jpeg)
+        if cs is not None:
+            out[(cam, int(tid))].append(cs)
+    db.close()
+    return dict(out)
+
+
+def hdbscan_cluster(settings: dict):
+    """A stand-in for batch.naming.cluster_tracks: scikit-learn's HDBSCAN on the tracks' cosine distance
+    (precomputed), a cannot-link pair at the largest distance (2); every noise track is a group of its own.
+    HDBSCAN has no cut: the grouping cut is not used. Cannot-link is not guaranteed (density may chain two tracks
+    seen together into one cluster); the merges count what that costs."""
+    from sklearn.cluster import HDBSCAN
+
+    from jaxface.batch.grouping import cluster_tracks
+
+    def cluster(
+        tracks, cannot_link, threshold, rule=None, similarity=None, weighted_templates=True
+    ):
+        sim = np.asarray(similarity, np.float64)
+        if len(sim) < 3:
+            return cluster_tracks(tracks, cannot_link, threshold, rule, similarity)
+        dist = np.clip(1.0 - sim, 0.0, 2.0)
+        for i, j in cannot_link:
+            dist[i, j] = dist[j, i] = 2.0
+        np.fill_diagonal(dist, 0.0)
+        labels = HDBSCAN(metric="precomputed", copy=True, **settings).fit(dist).labels_.copy()
+        top = int(labels.max()) + 1
+        for i in np.flatnonzero(labels < 0):
+            labels[i] = top
+            top += 1
+        return np.unique(labels, return_inverse=True)[1].astype(np.int64), {}
+
+    return cluster
+
+
+def _apply_variant(kwargs: dict, evidence: dict, run_dir: Path | None, threshold: float, stats):
+    """decide()'s arguments, evidence, cut and patches of one variant (its experiment hooks applied)."""
+    import copy
+    import unittest.mock
+
+    from jaxface.batch import naming
+
+    kwargs = dict(kwargs)
+    cut = kwargs.pop("cut", threshold)
+    patches = []
+    iq = kwargs.pop("image_quality", None)
+    if iq is not None:
+        scaled = {}
+        for k, e in evidence.items():
+            f = image_quality_factor(stats.get(k, []), *iq)
+            e2 = copy.copy(e)
+            e2.quality = [q * f for q in e.quality]
+            scaled[k] = e2
+        evidence = scaled
+    fn = kwargs.pop("similarity", None)
+    if fn is not None:
+        plain = naming.track_similarity
+        patches.append(
+            unittest.mock.patch.object(
+                naming,
+                "track_similarity",
+                lambda tracks, *a, **k: fn(tracks, plain(tracks, *a, **k)),
+            )
+        )
+    settings = kwargs.pop("cluster", None)
+    if settings is not None:
+        patches.append(
+            unittest.mock.patch.object(naming, "cluster_tracks", hdbscan_cluster(settings))
+        )
+    return kwargs, evidence, cut, patches
+
+
+def score_variants(
+    evidence, csv_tracks, order, truth, parts: dict, threshold: float, run_dir: Path | None = None
+) -> list[dict]:
+    """Every variant of :func:`grouping_variants` scored on each part (name -> (truth, people)); ``run_dir``:
+    the run folder (for the thumbnails the image-quality variants read)."""
+    import contextlib
+
+    rows = []
+    stats = thumbnail_stats(run_dir) if run_dir is not None else {}
+    for name, variant in grouping_variants().items():
+        kwargs, ev, cut, patches = _apply_variant(variant, evidence, run_dir, threshold, stats)
+        t0 = time.perf_counter()
+        try:
+            with contextlib.ExitStack() as stack:
+                for p in patches:
+                    stack.enter_context(p)
+                d = batch.decide(
+                    ev,
+                    csv_tracks,
+                    None,
+                    1.0,
+                    cut,
+                    order,
+                    min_group_quality=batch.MIN_GROUP_QUALITY,
+                    **kwargs,
+                )
+        except (
+            TypeError,
+            ValueError,
+        ) as exc:  # scikit-learn 1.9.1's HDBSCAN fails on some epsilons
+            rows.append({"variant": name, "error": f"{type(exc).__name__}: {exc}"})
+            continue
         row = {"variant": name, "decide_s": round(time.perf_counter() - t0, 4)}
+        if cut != threshold:
+            row["cut"] = cut
         pred = {
             k: (v.identity if v.identity != batch.UNKNOWN else f"unknown:{k[0]}:{k[1]}")
             for k, v in d.items()
@@ -1065,14 +1311,27 @@ def score_variants(evidence, csv_tracks, order, truth, parts: dict, threshold: f
 
 def choose(rows: list[dict], on: str, todays: dict | None = None) -> dict:
     """The variant chosen on part ``on``: fewest merges of two people there, then fewest on today's cases
-    (``todays``: variant -> its scores there; the issue's no-regression rule), then the highest face-level BCubed
-    F, then track-level F; ties: the earlier variant."""
+    (``todays``: variant -> its scores there), then no regression there (tracks and faces BCubed F at least the
+    grouping before's, rows[0]: the issue's no-regression rule), then the highest face-level BCubed F, then
+    track-level F; ties: the earlier variant. A variant that failed (an ``error`` row) is never chosen."""
     todays = todays or {}
+    before = todays.get(rows[0]["variant"], {})
+
+    def regressed(name):
+        t = todays.get(name)
+        if not t or not before:
+            return False
+        return any(
+            t[level]["bcubed_f"] < before[level]["bcubed_f"]
+            for level in ("track_level", "face_level")
+        )
+
     return max(
-        enumerate(rows),
+        ((i, r) for i, r in enumerate(rows) if "error" not in r),
         key=lambda ir: (
             -ir[1][on]["merges_of_two_people"],
             -todays.get(ir[1]["variant"], {}).get("merges_of_two_people", 0),
+            not regressed(ir[1]["variant"]),
             ir[1][on]["face_level"]["bcubed_f"],
             ir[1][on]["track_level"]["bcubed_f"],
             -ir[0],
@@ -1099,7 +1358,7 @@ def evaluate_multi(weights, tmp: Path, rec: str, base_dirs: list | None = None) 
     for h, half in enumerate(halves):
         parts[f"half{h}"] = (multi_split(truth, half), sorted(half))
     cut = THRESHOLDS_FROM_PHOTOS.get(rec, float(store_meta(open_store(run_dir))["group_threshold"]))
-    rows = score_variants(evidence, csv_tracks, order, truth, parts, cut)
+    rows = score_variants(evidence, csv_tracks, order, truth, parts, cut, run_dir)
     counts = Counter(
         "hamilton (no truth)"
         if v is None
@@ -1115,6 +1374,7 @@ def evaluate_multi(weights, tmp: Path, rec: str, base_dirs: list | None = None) 
         "tracks": dict(counts),
         "people": people,
         "halves": [sorted(h) for h in halves],
+        "hdbscan": _hdbscan_note(),
         "variants": rows,
     }
     base = []
@@ -1126,10 +1386,10 @@ def evaluate_multi(weights, tmp: Path, rec: str, base_dirs: list | None = None) 
         bs = json.loads((bdir / "summary.json").read_text())
         bct = batch.read_csv_tracks(bdir, bs["cameras"])
         bpeople = sorted({p for _, p, _ in bcams})
-        brows = score_variants(bev, bct, list(bs["cameras"]), bt, {"all": (bt, bpeople)}, cut)
+        brows = score_variants(bev, bct, list(bs["cameras"]), bt, {"all": (bt, bpeople)}, cut, bdir)
         base.append({"run": bdir.name, "variants": brows})
     out["todays_cases"] = base
-    todays = {r["variant"]: r["all"] for b in base for r in b["variants"]}
+    todays = {r["variant"]: r["all"] for b in base for r in b["variants"] if "error" not in r}
     folds = []
     for h in (0, 1):
         c = choose(rows, f"half{h}", todays)
@@ -1152,12 +1412,21 @@ def print_multi(out: dict) -> None:
     print(
         f"\n== people seen in several recordings, {out['recognizer']}, cut {out['cut']}: {out['tracks']}"
     )
-    base = {r["variant"]: r["all"] for b in out["todays_cases"] for r in b["variants"]}
+    print(f"HDBSCAN: {out['hdbscan']}")
+    base = {
+        r["variant"]: r["all"]
+        for b in out["todays_cases"]
+        for r in b["variants"]
+        if "error" not in r
+    }
     print(
         "variant: all people faces F (P/R) tracks F, merges | half0 faces F, merges | half1 faces F, merges"
         " | today's cases tracks F / faces F, merges"
     )
     for r in out["variants"]:
+        if "error" in r:
+            print(f"  {r['variant'][:52]:52s} {r['error']}")
+            continue
         a, h0, h1 = r["all"], r["half0"], r["half1"]
         b = base.get(r["variant"])
         bs = (
