@@ -1525,6 +1525,9 @@ def main(argv=None) -> int:
             "command": "python -m experiments.eval_grouping --multi",
             "jax": jax.__version__,
             "backend": jax.default_backend(),
+            "load_average": [round(x, 2) for x in os.getloadavg()],
+            "cpus": os.cpu_count(),
+            "hdbscan": _hdbscan_note(),
             "runs": results,
         }
         args.out.with_name("eval_grouping_multi.json").write_text(json.dumps(result, indent=1))
