@@ -1502,11 +1502,9 @@ def main(argv=None) -> int:
         with tempfile.TemporaryDirectory() as tmp:
             tmp = Path(args.keep) if args.keep else Path(tmp)
             tmp.mkdir(parents=True, exist_ok=True)
-            base_dirs = []
-            cams = []
-            if (tmp / "cams").is_dir():  # today's cases kept by an earlier call with the same DIR
-                cams = make_cameras(Path(tempfile.mkdtemp()))
-                cams = [((tmp / "cams").resolve() / c[0].name, *c[1:]) for c in cams]
+            # today's cases kept by an earlier call (eval_grouping --keep DIR2): DIR/run_<recogniser>, a folder
+            # or a link to DIR2/run_<recogniser>, scored with the cameras next to it (DIR2/cams)
+            plan = None
             results = []
             for rec in [r for r in args.recognizers.split(",") if r]:
                 if not _converted(args.weights, rec):
@@ -1514,12 +1512,12 @@ def main(argv=None) -> int:
                         f"note: recogniser {rec!r} is not converted in the weights folder; skipped"
                     )
                     continue
-                run_dir = tmp / f"run_{rec}"
-                base_dirs = (
-                    [(run_dir.resolve(), cams)]
-                    if cams and (run_dir / "summary.json").is_file()
-                    else []
-                )
+                run_dir = (tmp / f"run_{rec}").resolve()
+                base_dirs = []
+                if (run_dir / "summary.json").is_file() and (run_dir.parent / "cams").is_dir():
+                    plan = plan or make_cameras(Path(tempfile.mkdtemp()))
+                    cams = [((run_dir.parent / "cams").resolve() / c[0].name, *c[1:]) for c in plan]
+                    base_dirs = [(run_dir, cams)]
                 results.append(evaluate_multi(args.weights, tmp, rec, base_dirs))
         result = {
             "command": "python -m experiments.eval_grouping --multi",
