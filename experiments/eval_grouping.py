@@ -1009,7 +1009,8 @@ def grouping_variants() -> dict:
     """The grouping variants compared on the evaluation: name -> decide() keyword arguments (in the order that
     breaks ties when choosing: the grouping before first, then the stricter settings). Besides decide()'s own
     arguments a variant may hold the experiment's hooks (:func:`_apply_variant`): ``cut`` (another grouping cut),
-    ``image_quality`` ((contrast, sharpness) of :func:`image_quality_factor`), ``similarity`` (a function
+    ``image_quality`` ((contrast, sharpness) of :func:`image_quality_factor`), ``contrast_floor`` (a track whose
+    thumbnails all have a lower contrast has no usable face), ``similarity`` (a function
     (tracks, similarity) -> similarity) and ``cluster`` (HDBSCAN's settings, :func:`hdbscan_cluster`; only when
     scikit-learn is installed)."""
     from jaxface.batch.grouping import GroupingRule
@@ -1064,6 +1065,10 @@ def grouping_variants() -> dict:
                 "image_quality": (c0, r0),
                 "grouping": GroupingRule(weak_evidence=1.0),
             }
+    # a floor on contrast instead: a track whose thumbnails' faces all have a grey-level standard deviation under C
+    # (nearly uniform: a face in the dark) has no usable face, as one under the quality floor
+    for c in (5.0, 10.0, 15.0, 20.0):
+        out[f"thumbnail contrast floor {c:g}"] = {"contrast_floor": c}
     if _have_sklearn():
         for mcs in (2, 3):
             for ms in (1, 2, 3):
@@ -1244,6 +1249,15 @@ def _apply_variant(kwargs: dict, evidence: dict, run_dir: Path | None, threshold
             e2.quality = [q * f for q in e.quality]
             scaled[k] = e2
         evidence = scaled
+    floor = kwargs.pop("contrast_floor", None)
+    if floor is not None:
+        kept = {}
+        for k, e in evidence.items():
+            e2 = copy.copy(e)
+            if stats.get(k) and max(c for c, _ in stats[k]) < floor:
+                e2.quality = [0.0] * len(e.quality)
+            kept[k] = e2
+        evidence = kept
     fn = kwargs.pop("similarity", None)
     if fn is not None:
         plain = naming.track_similarity
