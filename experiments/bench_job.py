@@ -13,6 +13,15 @@ host devices (the camera axis sharded over them, jaxface.camera_sharding).
 
 The upstream figure: the upstream torch pipeline took 47.7 s for 4 cameras of this clip on this machine kind (one
 camera after another, ~11.9 s per camera; issue 13's measurement), so its time for C cameras is taken as 11.9 s x C.
+(Issue 23 timed it again on its machine of this kind at 103.1-108.6 s for the same 4 cameras; machines of one kind
+differ, so compare trees side by side with ``--trees`` rather than with either figure.)
+
+``--mixed`` runs, instead, three cameras of three sizes (the clip's first 100 frames resized to 1920x1080, 640x360
+and 320x240, made here) together and each alone, interleaved: a run of several canvas groups should cost no more
+than its cameras' own runs minus the starts it saves (``mixed_vs_separate``).
+
+Each row also splits the wall time: ``start_s`` (the whole process minus the job's ``elapsed_s``: imports, weights,
+probe, programs, the batch pass), ``detect_track_s``, ``embed_s`` and ``store_s`` of the median run.
 """
 
 import argparse
@@ -85,6 +94,11 @@ def main(argv=None) -> int:
     ap.add_argument(
         "--no-warm", action="store_true", help="no untimed warm-up runs (the cache is warm already)"
     )
+    ap.add_argument(
+        "--mixed",
+        action="store_true",
+        help="three cameras of three sizes together and each alone (instead of --cameras)",
+    )
     args = ap.parse_args(argv)
 
     work = Path(tempfile.mkdtemp(prefix="bench_job_"))
@@ -103,11 +117,21 @@ def main(argv=None) -> int:
             capture_output=True,
         )
     cams = []
-    for c in range(max(args.cameras)):
-        d = work / "cams" / f"cam{c}"
-        d.mkdir(parents=True)
-        shutil.copyfile(clip, d / clip.name)
-        cams.append(str(d / clip.name))
+    if args.mixed:
+        cams = _mixed_cameras(clip, work / "mixed")
+        # the variants' "cameras": 0 = all three together, 1..3 = one of them alone
+        args.cameras = [0, 1, 2, 3]
+    else:
+        for c in range(max(args.cameras)):
+            d = work / "cams" / f"cam{c}"
+            d.mkdir(parents=True)
+            shutil.copyfile(clip, d / clip.name)
+            cams.append(str(d / clip.name))
+
+    def inputs(n):
+        if args.mixed:
+            return cams if n == 0 else [cams[n - 1]]
+        return cams[:n]
 
     trees = [str(Path(t).resolve()) for t in args.trees] if args.trees else [None]
     variants = [
@@ -121,7 +145,7 @@ def main(argv=None) -> int:
 
     def command(n, k, out_dir, tree, backend):
         head = ["jaxface"] if tree is None else [sys.executable, "-m", "jaxface"]
-        cmd = [*head, "track", *cams[:n], "--gallery", gallery, "--out", str(out_dir)]
+        cmd = [*head, "track", *inputs(n), "--gallery", gallery, "--out", str(out_dir)]
         cmd += ["--force", "--quiet", "--detect-every", str(k)]
         if args.max_frames:
             cmd += ["--max-frames", str(args.max_frames)]
@@ -177,9 +201,10 @@ def main(argv=None) -> int:
         # the upstream figure is for the whole clip (275 frames); a --max-frames run compares with its share
         upstream = UPSTREAM_S_PER_CAMERA * n * min(args.max_frames or CLIP_FRAMES, CLIP_FRAMES)
         upstream /= CLIP_FRAMES
+        elapsed = _find(mid, "elapsed_s")
         rows.append(
             {
-                "cameras": n,
+                "cameras": n if not args.mixed else ("all 3" if n == 0 else Path(cams[n - 1]).stem),
                 "detect_every": k,
                 "host_devices": dev,
                 "devices_used": _find(mid, "devices"),
@@ -187,9 +212,14 @@ def main(argv=None) -> int:
                 "backend": backend or _find(mid, "backend"),
                 "wall_s": walls,
                 "median_wall_s": round(med, 2),
-                "upstream_s": round(upstream, 1),
-                "speedup_vs_upstream": round(upstream / med, 2),
+                "upstream_s": None if args.mixed else round(upstream, 1),
+                "speedup_vs_upstream": None if args.mixed else round(upstream / med, 2),
                 "timings_s": timings,
+                "elapsed_s": elapsed,
+                "start_s": None
+                if elapsed is None
+                else round(sorted(walls)[len(walls) // 2] - elapsed, 2),
+                "store_s": _find(mid, "store_s"),
                 "first_step_s": _find(mid, "first_step_s"),
                 "faces_embedded": _find(mid, "faces_embedded"),
                 "camera_frames": _find(mid, "camera_frames"),
@@ -212,6 +242,9 @@ def main(argv=None) -> int:
             f"| {row['upstream_s']} | {row['speedup_vs_upstream']}x | {t.get('detect_track_s')} "
             f"| {t.get('embed_s')} |"
         )
+    mixed = _mixed_summary(rows) if args.mixed else None
+    if mixed:
+        print(json.dumps(mixed, indent=1))
     payload = {
         "machine": machine(),
         "load_avg_1m": loads,
@@ -219,10 +252,69 @@ def main(argv=None) -> int:
         "upstream": {"4_cameras_s": UPSTREAM_4_CAMERAS_S, "per_camera_s": UPSTREAM_S_PER_CAMERA},
         "rows": rows,
         "csvs_identical_across_devices": same,
+        **({"mixed_vs_separate": mixed} if mixed else {}),
     }
     print(f"wrote {write_results(args.out, payload)}", file=sys.stderr)
     shutil.rmtree(work, ignore_errors=True)
     return 0
+
+
+def _mixed_cameras(clip: Path, folder: Path) -> list[str]:
+    """The clip's first 100 frames at 1920x1080, 640x360 and 320x240 (mp4 files made here)."""
+    import cv2
+
+    folder.mkdir(parents=True)
+    cap = cv2.VideoCapture(str(clip))
+    frames = []
+    while len(frames) < 100:
+        ok, frame = cap.read()
+        if not ok:
+            break
+        frames.append(frame)
+    cap.release()
+    out = []
+    for name, (w, h) in (("big", (1920, 1080)), ("mid", (640, 360)), ("small", (320, 240))):
+        path = folder / f"{name}.mp4"
+        writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), 25.0, (w, h))
+        for frame in frames:
+            writer.write(cv2.resize(frame, (w, h), interpolation=cv2.INTER_LINEAR))
+        writer.release()
+        out.append(str(path))
+    return out
+
+
+def _mixed_summary(rows) -> dict:
+    """Per tree, --detect-every, host devices and backend: the mixed run's median wall time against the sum of its
+    cameras' own runs, and against that sum minus the starts the mixed run saves (the two smallest of the alone
+    runs' ``start_s``: one start is paid anyway)."""
+    out = {}
+    keys = sorted(
+        {
+            (r["tree"] or "installed", r["detect_every"], r["host_devices"], r["backend"])
+            for r in rows
+        }
+    )
+    for tree, k, dev, backend in keys:
+        mine = [
+            r
+            for r in rows
+            if ((r["tree"] or "installed"), r["detect_every"], r["host_devices"], r["backend"])
+            == (tree, k, dev, backend)
+        ]
+        together = next(r for r in mine if r["cameras"] == "all 3")
+        alone = [r for r in mine if r["cameras"] != "all 3"]
+        total = sum(r["median_wall_s"] for r in alone)
+        saved = sum(sorted(r["start_s"] or 0.0 for r in alone)[:-1])
+        out[f"{tree}, detect every {k}, devices {dev}, {backend}"] = {
+            "mixed_s": together["median_wall_s"],
+            "separate_sum_s": round(total, 2),
+            "separate_minus_saved_starts_s": round(total - saved, 2),
+            "mixed_over_separate": round(together["median_wall_s"] / total, 3),
+            "mixed_over_separate_minus_starts": round(
+                together["median_wall_s"] / (total - saved), 3
+            ),
+        }
+    return out
 
 
 def _find(obj, key):
