@@ -20,6 +20,11 @@ differ, so compare trees side by side with ``--trees`` rather than with either f
 and 320x240, made here) together and each alone, interleaved: a run of several canvas groups should cost no more
 than its cameras' own runs minus the starts it saves (``mixed_vs_separate``).
 
+``--parts`` measures, in this process on the job's own devices, what the job's parts cost at the networks' own
+speed over the same frames: the detector network alone and the job's detect + SORT step (sharded over the host
+devices as the job does) for every step of C cameras, and the recogniser on batches of ``EMBED_BATCH`` aligned faces
+(as many faces as the median job embedded); ``parts`` in the results compares them with the job's ``elapsed_s``.
+
 Each row also splits the wall time: ``start_s`` (the whole process minus the job's ``elapsed_s``: imports, weights,
 probe, programs, the batch pass), ``detect_track_s``, ``embed_s`` and ``store_s`` of the median run.
 """
@@ -93,6 +98,11 @@ def main(argv=None) -> int:
     ap.add_argument("--cache", default=None, help="compilation cache folder (default: a new one)")
     ap.add_argument(
         "--no-warm", action="store_true", help="no untimed warm-up runs (the cache is warm already)"
+    )
+    ap.add_argument(
+        "--parts",
+        action="store_true",
+        help="also time the networks alone on the job's devices (the first --cameras value, the installed tree)",
     )
     ap.add_argument(
         "--mixed",
@@ -243,6 +253,11 @@ def main(argv=None) -> int:
             f"| {t.get('embed_s')} |"
         )
     mixed = _mixed_summary(rows) if args.mixed else None
+    parts = None
+    if args.parts and not args.mixed:
+        row = next(r for r in rows if r["tree"] is None or r["tree"] == trees[0])
+        parts = _parts(clip, row, int(row["devices_used"] or 1), args.max_frames or CLIP_FRAMES)
+        print(json.dumps(parts, indent=1))
     if mixed:
         print(json.dumps(mixed, indent=1))
     payload = {
@@ -253,10 +268,109 @@ def main(argv=None) -> int:
         "rows": rows,
         "csvs_identical_across_devices": same,
         **({"mixed_vs_separate": mixed} if mixed else {}),
+        **({"parts": parts} if parts else {}),
     }
     print(f"wrote {write_results(args.out, payload)}", file=sys.stderr)
     shutil.rmtree(work, ignore_errors=True)
     return 0
+
+
+def _parts(clip: Path, row: dict, devices: int, frames: int, rounds: int = 3) -> dict:
+    """The networks' own speed on the job's devices (module docstring, ``--parts``), against ``row``'s job."""
+    os.environ["JAX_NUM_CPU_DEVICES"] = str(devices)
+    import cv2
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    from jaxface.detector import letterbox
+    from jaxface.job.config import EMBED_BATCH
+    from jaxface.models.retinaface import RetinaFace
+    from jaxface.pipeline import FacePipeline
+
+    n = int(row["cameras"])
+    pipe = FacePipeline(None)
+    cap = cv2.VideoCapture(str(clip))
+    decoded = []
+    while len(decoded) < frames:
+        ok, frame = cap.read()
+        if not ok:
+            break
+        decoded.append(frame)
+    cap.release()
+    mean, mc = pipe.detector.model_config.mean_bgr, pipe.detector.model_config
+    canvases = [letterbox([f] * n, f.shape[:2], mean) for f in decoded]
+    valid = jnp.asarray(np.ones(n, bool))
+    shard = pipe._camera_sharding(n)
+    params = pipe.detector.params if shard is None else shard.params(pipe.detector.params)
+
+    @jax.jit
+    def heads(params, frames, hw):
+        x = frames.astype(jnp.float32) - jnp.asarray(mc.mean_bgr, jnp.float32)
+        return RetinaFace(mc).apply({"params": params}, x, valid_hw=hw)[0]
+
+    def network():
+        out = []
+        for canvas, sizes in canvases:
+            fd, hw = pipe.frames_to_device(canvas), jnp.asarray(sizes)
+            if shard is not None:
+                fd, hw, _ = shard.frames(fd, hw, valid)
+            out.append(heads(params, fd, hw))
+        jax.block_until_ready(out)
+
+    def detect_sort():  # as the job's loop: placed, stepped, fetched
+        state = pipe.init_state(n)
+        for canvas, sizes in canvases:
+            state, o = pipe._detect_track(
+                pipe.frames_to_device(canvas), jnp.asarray(sizes), valid, state
+            )
+            jax.device_get((o.tracks, o.detections))
+
+    faces = int(row["faces_embedded"] or EMBED_BATCH)
+    det = pipe.detector.detect([decoded[0]])[0]
+    flat = [(0, 0, j % max(len(det), 1)) for j in range(EMBED_BATCH)]
+
+    class _Dets:  # the first frame's faces, repeated to a batch
+        landmarks = np.asarray(det.landmarks)[None]
+
+    x, ok = jax.device_get(pipe.align_for_network(jnp.asarray(decoded[0][None]), flat, _Dets))
+
+    def embed():
+        for start in range(0, faces, EMBED_BATCH):
+            pipe.embed_network_inputs(x, ok, min(EMBED_BATCH, faces - start))
+
+    timings = {}
+    for name, fn in (
+        ("detector_network_s", network),
+        ("detect_sort_s", detect_sort),
+        ("embed_s", embed),
+    ):
+        fn()  # compile
+        timings[name] = []
+    for _ in range(rounds):  # interleaved rounds
+        for name, fn in (
+            ("detector_network_s", network),
+            ("detect_sort_s", detect_sort),
+            ("embed_s", embed),
+        ):
+            t0 = time.perf_counter()
+            fn()
+            timings[name].append(time.perf_counter() - t0)
+    med = {k: round(statistics.median(v), 3) for k, v in timings.items()}
+    job = row.get("elapsed_s")
+    own = med["detector_network_s"] + med["embed_s"]
+    return {
+        "cameras": n,
+        "steps": len(canvases),
+        "devices": devices,
+        "faces": faces,
+        "medians_s": med,
+        "rounds_s": {k: [round(t, 3) for t in v] for k, v in timings.items()},
+        "detect_sort_over_network": round(med["detect_sort_s"] / med["detector_network_s"], 3),
+        "recogniser_faces_per_s": round(faces / med["embed_s"], 1),
+        "job_elapsed_s": job,
+        "job_over_networks_alone": None if not job else round(job / own, 3),
+    }
 
 
 def _mixed_cameras(clip: Path, folder: Path) -> list[str]:
