@@ -115,3 +115,23 @@ def job_outputs(out) -> dict:
         "csv": {p.name: p.read_bytes() for p in sorted(out.glob("*.csv"))},
         **{k: summary.get(k) for k in ("identities", "groups", "errors", "cameras")},
     }
+
+
+def csv_track_rows(out, camera: str):
+    """A run's ``<camera>.csv`` as (``tracking.stitch.TrackRows``, identity per row), for comparing two runs' tracks."""
+    import csv
+    from pathlib import Path
+
+    import numpy as np
+
+    from tracking.stitch import TrackRows
+
+    frames, ids, boxes, names = [], [], [], []
+    with open(Path(out) / f"{camera}.csv", encoding="utf-8") as f:
+        for fields in csv.reader(f):
+            left, top, w, h = (float(v) for v in fields[2:6])
+            frames.append(int(fields[0]))
+            ids.append(int(fields[1]))
+            boxes.append((left, top, left + w, top + h))
+            names.append(fields[10])
+    return TrackRows.of(frames, ids, np.asarray(boxes).reshape(-1, 4)), names

@@ -12,11 +12,11 @@ import json
 import shutil
 from pathlib import Path
 
-import numpy as np
 import pytest
+from conftest import csv_track_rows
 
 from jaxface import batch
-from tracking.stitch import TrackRows, compare_tracks
+from tracking.stitch import compare_tracks
 
 SEGMENT_FRAMES, OVERLAP = 16, 5
 
@@ -63,16 +63,7 @@ def group_runs(weights_dir, tmp_path_factory):
     }
 
 
-def _rows(out: Path, cam: str):
-    frames, ids, boxes, names = [], [], [], []
-    with open(out / f"{cam}.csv", encoding="utf-8") as f:
-        for fields in csv.reader(f):
-            left, top, w, h = (float(v) for v in fields[2:6])
-            frames.append(int(fields[0]))
-            ids.append(int(fields[1]))
-            boxes.append((left, top, left + w, top + h))
-            names.append(fields[10])
-    return TrackRows.of(frames, ids, np.asarray(boxes).reshape(-1, 4)), names
+_rows = csv_track_rows
 
 
 def _labels(out: Path) -> dict:

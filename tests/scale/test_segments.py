@@ -2,7 +2,6 @@
 cameras on real footage (ids consistent per camera, rows differing only where explained, a corrupt frame inside a
 segment, a segment that did not complete)."""
 
-import csv
 import json
 import shutil
 import sqlite3
@@ -11,6 +10,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
+from conftest import csv_track_rows
 
 from jaxface.rundir import JobError, OutputError, ResumeError
 from jaxface.scale.segments import (
@@ -24,7 +24,7 @@ from jaxface.scale.segments import (
     segment_dir,
 )
 from jaxface.video import open_source
-from tracking.stitch import TrackRows, compare_tracks
+from tracking.stitch import compare_tracks
 
 
 def _folder(path: Path, n: int, size=(24, 32)) -> Path:
@@ -146,16 +146,7 @@ def _enrol(pipe, path, items):
     return path
 
 
-def _rows(out: Path, cam: str):
-    frames, ids, boxes, names = [], [], [], []
-    with open(out / f"{cam}.csv", encoding="utf-8") as f:
-        for fields in csv.reader(f):
-            left, top, w, h = (float(v) for v in fields[2:6])
-            frames.append(int(fields[0]))
-            ids.append(int(fields[1]))
-            boxes.append((left, top, left + w, top + h))
-            names.append(fields[10])
-    return TrackRows.of(frames, ids, np.asarray(boxes).reshape(-1, 4)), names
+_rows = csv_track_rows
 
 
 @pytest.fixture(scope="module")
