@@ -154,8 +154,31 @@ def stream_bucket(num_streams: int) -> int:
     return _round_up(num_streams, _STREAM_BUCKET)
 
 
-def _track_batch(config, sequences, num_frames):
-    """Run the batch in chunks of frames.
+def _run_chunk(state, boxes_xyxy, scores, valid, *, config):
+    """``tracking.run_sequence_with_state`` of one chunk (its jitted ``lax.scan``), ``config`` static by name."""
+    from tracking import sort
+
+    return sort._run(config, state, boxes_xyxy, scores, valid)
+
+
+def _chunk_program(cached: bool):
+    """The chunk's program: kept between processes (``jaxface.exported.cached_jit``: traced once, then read back
+    from ``<compilation cache>/exported/``, as the job's programs are) when the compilation cache is on, else the
+    tracker's own jit."""
+    if cached:
+        from jaxface.exported import cached_jit
+
+        return cached_jit(_run_chunk, static_argnames=("config",))
+    import tracking
+
+    def run(state, boxes_xyxy, scores, valid, *, config):
+        return tracking.run_sequence_with_state(config, boxes_xyxy, scores, valid, state)
+
+    return run
+
+
+def _track_batch(config, sequences, num_frames, cached: bool = False):
+    """Run the batch in chunks of frames (``cached``: the chunk's program kept between processes).
 
     Returns per-stream (frames, ids, boxes_xyxy) of the reported rows
     plus per-stream dropped / invalid counts."""
@@ -172,14 +195,13 @@ def _track_batch(config, sequences, num_frames):
             np.pad(a, [(0, 0), (0, extra)] + [(0, 0)] * (a.ndim - 2))
             for a in (boxes, scores, valid)
         )
-    # one small compiled program (cached like the rest) instead of a handful of eager ones
-    state = jax.jit(tracking.init_state, static_argnums=(0, 1))(config, len(sequences) + extra)
+    # built on the host and placed with one transfer: no program to compile
+    state = tracking.init_state(config, len(sequences) + extra)
+    run = _chunk_program(cached)
     rows = [[] for _ in sequences]
     for index in range(num_chunks):
         frames = slice(index * chunk, (index + 1) * chunk)
-        state, outputs = tracking.run_sequence_with_state(
-            config, boxes[frames], scores[frames], valid[frames], state
-        )
+        state, outputs = run(state, boxes[frames], scores[frames], valid[frames], config=config)
         reported, ids, track_boxes = jax.device_get(
             (outputs.reported, outputs.ids, outputs.boxes_xyxy)
         )
@@ -331,7 +353,9 @@ def _main(argv: Sequence[str] | None) -> int:
 
             precision = jax.enable_x64(True)
         with precision:
-            results, dropped, invalid = _track_batch(config, sequences, num_frames)
+            results, dropped, invalid = _track_batch(
+                config, sequences, num_frames, cached=cache_dir is not None
+            )
         elapsed = time.perf_counter() - start
         timings["track_s"] = round(elapsed, 4)
         write_start = time.perf_counter()

@@ -175,14 +175,23 @@ def test_tracker_second_run_is_served_from_the_cache(tmp_path, det_files):
     assert first["status"] == 0
     assert first["hits"] == 0 and first["writes"] > 0
     assert len(entries) == first["writes"] == first["ours"]["writes"]
+    # the chunk's traced program is saved too (jaxface.exported), as the job's are
+    assert first["exported"]["exported"] == first["exported"]["written"] == 1
+    saved = sorted((cache / "exported").glob("*.jaxexp"))
+    assert [p.name.split("-")[0] for p in saved] == ["_run_chunk"]
     # 4 streams instead of 3 fall in the same bucket (4): the same programs, all from the cache
     second = _run(tmp_path, "tracking", [*det_files, "--out", tmp_path / "out2"], cache)
     assert second["status"] == 0
     assert second["writes"] == 0 and second["hits"] == first["writes"]
-    assert _entries(cache) == entries
+    assert second["exported"]["loaded"] == 1 and second["exported"]["exported"] == 0
+    assert _entries(cache) == entries and sorted((cache / "exported").glob("*.jaxexp")) == saved
     out1, out2 = _outputs(tmp_path / "out1"), _outputs(tmp_path / "out2")
     assert set(out2) == {f"cam{i}.txt" for i in range(4)}
     assert all(out2[name] == text for name, text in out1.items())
+    # the saved program gives the rows of the tracker's own jit (cache off)
+    plain = _run(tmp_path, "tracking", [*det_files, "--out", tmp_path / "out3", "--no-cache"], None)
+    assert plain["exported"]["loaded"] == plain["exported"]["exported"] == 0
+    assert _outputs(tmp_path / "out3") == out2
 
 
 def test_no_cache_flag_and_env_off_write_nothing(tmp_path, det_files):
@@ -230,7 +239,7 @@ def test_damaged_entries_warn_are_recompiled_and_replaced(tmp_path, det_files):
     args = [*det_files[:2], "--out"]
     first = _run(tmp_path, "tracking", [*args, tmp_path / "out1"], cache)
     entries = _entries(cache)
-    assert len(entries) == first["writes"] >= 2
+    assert len(entries) == first["writes"] >= 1
     rng = np.random.default_rng(0)
     payload = rng.bytes(300)
     damages = [
@@ -240,15 +249,19 @@ def test_damaged_entries_warn_are_recompiled_and_replaced(tmp_path, det_files):
         # a valid frame around a payload that is not an executable: JAX itself must reject it
         lambda data: compile_cache._MAGIC + compile_cache._digest(payload) + payload,
     ]
-    for round_ in range(2):
+    for round_ in range(len(damages)):  # every kind of damage met by some entry
+        kinds = set()
         for index, entry in enumerate(entries):
-            damage = damages[(2 * round_ + index) % len(damages)]
-            entry.write_bytes(damage(entry.read_bytes()))
+            kinds.add((round_ + index) % len(damages))
+            entry.write_bytes(damages[(round_ + index) % len(damages)](entry.read_bytes()))
         report = _run(tmp_path, "tracking", [*args, tmp_path / f"out{round_ + 2}"], cache)
         assert report["status"] == 0
-        assert "warning: jaxface: compilation cache entry" in report["stderr"]
-        assert "is damaged" in report["stderr"]
-        assert report["ours"]["damaged"] >= 1
+        if kinds - {len(damages) - 1}:  # damage our checksum sees
+            assert "warning: jaxface: compilation cache entry" in report["stderr"]
+            assert "is damaged" in report["stderr"]
+            assert report["ours"]["damaged"] >= 1
+        if len(damages) - 1 in kinds:  # an intact entry of ours that JAX refuses
+            assert "Error reading persistent compilation cache entry" in report["stderr"]
         assert report["writes"] == len(entries)  # every damaged entry compiled again, replaced
         assert _outputs(tmp_path / f"out{round_ + 2}") == _outputs(tmp_path / "out1")
     healed = _run(tmp_path, "tracking", [*args, tmp_path / "out9"], cache)
