@@ -1,6 +1,6 @@
 """Whole-process time of every command: cache off, cold cache (empty folder) and warm cache.
 
-    python -m experiments.bench_startup [--repeats 3] [--weights DIR] [--only tracker88,detect]
+    python -m experiments.bench_startup [--repeats 3] [--weights DIR] [--only tracker88,track1]
 
 Each command runs as its users run it (``python -m tracking ...``, ``python -m jaxface ...``), in a
 fresh process, with the persistent compilation cache turned off (``JAXFACE_CACHE=off``), on with
@@ -8,8 +8,10 @@ an empty folder (cold: compiles and writes the cache) and on with the folder the
 (warm). Every repeat runs the three modes back to back on a new folder; medians over repeats of the
 wall time and of the CPU time (user + sys of the child, less sensitive to other jobs on a shared
 machine). ``tracker88`` also runs the project's numpy SORT loop (experiments/sort_numpy_loop.py) on
-the same 88 streams in the same repeat, and reports the tracker's own phase timings. Results go to
-experiments/results/bench_startup.json.
+the same 88 streams in the same repeat, and reports the tracker's own phase timings. ``track1`` is a one-frame
+``jaxface track`` timed from starting the process to the end of its job's first step (experiments._first_step),
+also warm without the prefetch record of the last run (``warm_no_prefetch``: jaxface.exported.prefetch_programs).
+Results go to experiments/results/bench_startup.json.
 """
 
 import argparse
@@ -28,6 +30,8 @@ from experiments._common import MALLOC_ENV, ROOT, machine, median, write_results
 REFERENCE_SORT_11_S = (
     5.8  # the reference SORT on the 11 MOT15 sequences (issue 13, its author's figure)
 )
+# the reference SORT over the same 88 streams, whole process, timed on this machine kind (issue 23; target: warm >= 10x)
+REFERENCE_SORT_88_S = 68.1
 
 
 def _shared(*parts):
@@ -39,8 +43,14 @@ def _shared(*parts):
     return Path(path)
 
 
-def _timed(argv, env, cwd=ROOT):
+def _timed(argv, env, cwd=ROOT, first_step_file: "Path | None" = None):
+    """(wall s, cpu s) of one process; with ``first_step_file`` (a command run through experiments._first_step)
+    also the seconds from starting it to the end of its job's first step."""
+    if first_step_file is not None:
+        env = {**env, "JAXFACE_FIRST_STEP_FILE": str(first_step_file)}
+        first_step_file.unlink(missing_ok=True)
     before = resource.getrusage(resource.RUSAGE_CHILDREN)
+    launched = time.time()
     start = time.perf_counter()
     done = subprocess.run(argv, cwd=cwd, env=env, capture_output=True, text=True)
     wall = time.perf_counter() - start
@@ -50,7 +60,9 @@ def _timed(argv, env, cwd=ROOT):
         raise RuntimeError(
             f"{' '.join(map(str, argv))[:300]} failed ({done.returncode}):\n{done.stderr[-2000:]}"
         )
-    return wall, cpu
+    if first_step_file is None:
+        return wall, cpu
+    return wall, cpu, float(first_step_file.read_text()) - launched
 
 
 def _setup(work: Path, weights: "Path | None"):
@@ -131,7 +143,20 @@ def _commands(inputs):
             [py, "-m", "jaxface", "track", inputs["clip"], *w]
             + ["--gallery", inputs["gallery"], "--out", out / "t", "--max-frames", "30", "--quiet"]
         ),
+        # the start to the job's first step (issue 23: <= 1.5 s warm), through experiments._first_step
+        "track1": lambda out: (
+            [py, "-m", "experiments._first_step", "track", inputs["clip"], *w]
+            + ["--gallery", inputs["gallery"], "--out", out / "t", "--max-frames", "1", "--quiet"]
+        ),
     }
+
+
+# commands timed to their first step too (run through experiments._first_step)
+FIRST_STEP = {"track1"}
+# modes of every command; the FIRST_STEP commands also run warm without the prefetch record
+# (jaxface.exported.prefetch_programs), to show what prefetching gives in the same repeat
+MODES = ("off", "cold", "warm")
+NO_PREFETCH = "warm_no_prefetch"
 
 
 def main(argv=None) -> int:
@@ -151,7 +176,10 @@ def main(argv=None) -> int:
         names = args.only.split(",") if args.only else list(commands)
         env = {**os.environ, **MALLOC_ENV}
         env.pop("JAX_COMPILATION_CACHE_DIR", None)
-        results = {name: {"off": [], "cold": [], "warm": []} for name in names}
+        results = {
+            name: {m: [] for m in MODES + ((NO_PREFETCH,) if name in FIRST_STEP else ())}
+            for name in names
+        }
         if "tracker88" in results:
             results["tracker88"]["numpy"] = []
         help_runs = {"python -m tracking --help": [], "python -m jaxface --help": []}
@@ -169,23 +197,33 @@ def main(argv=None) -> int:
                 walls.append(_timed(argv_help, env)[0])
             for name in names:
                 cache = work / f"cache_{name}_{repeat}"
-                for mode in ("off", "cold", "warm"):
+                for mode in results[name]:
                     run_index += 1
                     out = work / f"out{run_index}"
                     out.mkdir()
                     mode_env = {**env, "JAXFACE_CACHE": "off" if mode == "off" else str(cache)}
+                    if mode == NO_PREFETCH:  # the warm cache without the last run's record
+                        for record_file in cache.glob("exported/last-run-*.json"):
+                            record_file.unlink()
+                    first_step = work / "first_step" if name in FIRST_STEP else None
                     try:
-                        wall, cpu = _timed(commands[name](out), mode_env)
+                        timed = _timed(commands[name](out), mode_env, first_step_file=first_step)
                     except RuntimeError as error:  # reported, the other runs go on
                         print(f"[{repeat}] {name} {mode} FAILED: {error}", file=sys.stderr)
                         failures.append({"command": name, "mode": mode, "error": str(error)})
                         break
+                    wall, cpu = timed[:2]
                     record = {"wall_s": round(wall, 3), "cpu_s": round(cpu, 3)}
+                    if first_step is not None:
+                        record["first_step_s"] = round(timed[2], 3)
                     if mode == "cold":
                         entries = list(cache.glob("*.xla"))
                         record["entries"] = len(entries)
                         record["cache_mb"] = round(sum(e.stat().st_size for e in entries) / 1e6, 2)
-                    if mode == "warm":  # entries the warm run had to write: programs that changed
+                    if mode in (
+                        "warm",
+                        NO_PREFETCH,
+                    ):  # entries it had to write: programs that changed
                         cold_entries = results[name]["cold"][-1]["entries"]
                         record["misses"] = len(list(cache.glob("*.xla"))) - cold_entries
                     if name == "tracker88":
@@ -195,7 +233,12 @@ def main(argv=None) -> int:
                     results[name][mode].append(record)
                     print(
                         f"[{repeat}] {name:10s} {mode:5s} {wall:7.2f} s wall {cpu:6.2f} s cpu"
-                        + (f" ({record['misses']} misses)" if mode == "warm" else "")
+                        + (f" ({record['misses']} misses)" if "misses" in record else "")
+                        + (
+                            f", first step at {record['first_step_s']:.2f} s"
+                            if "first_step_s" in record
+                            else ""
+                        )
                     )
                 if name == "tracker88":
                     out = work / f"numpy{repeat}"
@@ -224,8 +267,11 @@ def main(argv=None) -> int:
             if mode == "cold":
                 row[mode]["entries"] = runs[-1]["entries"]
                 row[mode]["cache_mb"] = runs[-1]["cache_mb"]
-            if mode == "warm":
+            if mode in ("warm", NO_PREFETCH):
                 row[mode]["misses_per_run"] = [r["misses"] for r in runs]
+            if all("first_step_s" in r for r in runs):
+                row[mode]["first_step_s"] = median([r["first_step_s"] for r in runs])
+                row[mode]["first_step_runs_s"] = [r["first_step_s"] for r in runs]
             if name == "tracker88" and mode != "numpy":
                 phases = [r["phases"] for r in runs]
                 row[mode]["phases_s"] = {
@@ -243,6 +289,11 @@ def main(argv=None) -> int:
             "reference_11_sequences_s": REFERENCE_SORT_11_S,
             "reference_scaled_to_88_streams_s": 8 * REFERENCE_SORT_11_S,
             "warm_speedup_vs_reference_scaled": round(8 * REFERENCE_SORT_11_S / warm, 2),
+            "reference_88_streams_measured_s": REFERENCE_SORT_88_S,
+            "cold_speedup_vs_reference_measured": round(
+                REFERENCE_SORT_88_S / summary["tracker88"]["cold"]["wall_s"], 2
+            ),
+            "warm_speedup_vs_reference_measured": round(REFERENCE_SORT_88_S / warm, 2),
             "warm_speedup_vs_numpy_loop": round(summary["tracker88"]["numpy"]["wall_s"] / warm, 2),
         }
     payload = {
@@ -274,6 +325,14 @@ def main(argv=None) -> int:
             {k: v for k, v in payload.items() if k in ("help", "load_avg_start", "load_avg_end")}
         )
     )
+    for name, row in summary.items():
+        steps = {
+            m: v["first_step_s"]
+            for m, v in row.items()
+            if isinstance(v, dict) and "first_step_s" in v
+        }
+        if steps:
+            print(f"{name}: start to the first step (median s): {json.dumps(steps)}")
     if "vs_reference_sort" in summary.get("tracker88", {}):
         print(json.dumps(summary["tracker88"], indent=1))
     print(f"wrote {path}")
