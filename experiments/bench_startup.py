@@ -197,7 +197,7 @@ def main(argv=None) -> int:
                 walls.append(_timed(argv_help, env)[0])
             for name in names:
                 cache = work / f"cache_{name}_{repeat}"
-                for mode in results[name]:
+                for mode in MODES + ((NO_PREFETCH,) if name in FIRST_STEP else ()):
                     run_index += 1
                     out = work / f"out{run_index}"
                     out.mkdir()
