@@ -9,8 +9,7 @@ an empty folder (cold: compiles and writes the cache) and on with the folder the
 wall time and of the CPU time (user + sys of the child, less sensitive to other jobs on a shared
 machine). ``tracker88`` also runs the project's numpy SORT loop (experiments/sort_numpy_loop.py) on
 the same 88 streams in the same repeat, and reports the tracker's own phase timings. ``track1`` is a one-frame
-``jaxface track`` timed from starting the process to the end of its job's first step (experiments._first_step),
-also warm without the prefetch record of the last run (``warm_no_prefetch``: jaxface.exported.prefetch_programs).
+``jaxface track`` timed from starting the process to the end of its job's first step (experiments._first_step).
 Results go to experiments/results/bench_startup.json.
 """
 
@@ -153,10 +152,8 @@ def _commands(inputs):
 
 # commands timed to their first step too (run through experiments._first_step)
 FIRST_STEP = {"track1"}
-# modes of every command; the FIRST_STEP commands also run warm without the prefetch record
-# (jaxface.exported.prefetch_programs), to show what prefetching gives in the same repeat
+# modes of every command
 MODES = ("off", "cold", "warm")
-NO_PREFETCH = "warm_no_prefetch"
 
 
 def main(argv=None) -> int:
@@ -176,10 +173,7 @@ def main(argv=None) -> int:
         names = args.only.split(",") if args.only else list(commands)
         env = {**os.environ, **MALLOC_ENV}
         env.pop("JAX_COMPILATION_CACHE_DIR", None)
-        results = {
-            name: {m: [] for m in MODES + ((NO_PREFETCH,) if name in FIRST_STEP else ())}
-            for name in names
-        }
+        results = {name: {m: [] for m in MODES} for name in names}
         if "tracker88" in results:
             results["tracker88"]["numpy"] = []
         help_runs = {"python -m tracking --help": [], "python -m jaxface --help": []}
@@ -197,14 +191,11 @@ def main(argv=None) -> int:
                 walls.append(_timed(argv_help, env)[0])
             for name in names:
                 cache = work / f"cache_{name}_{repeat}"
-                for mode in MODES + ((NO_PREFETCH,) if name in FIRST_STEP else ()):
+                for mode in MODES:
                     run_index += 1
                     out = work / f"out{run_index}"
                     out.mkdir()
                     mode_env = {**env, "JAXFACE_CACHE": "off" if mode == "off" else str(cache)}
-                    if mode == NO_PREFETCH:  # the warm cache without the last run's record
-                        for record_file in cache.glob("exported/last-run-*.json"):
-                            record_file.unlink()
                     first_step = work / "first_step" if name in FIRST_STEP else None
                     try:
                         timed = _timed(commands[name](out), mode_env, first_step_file=first_step)
@@ -220,10 +211,7 @@ def main(argv=None) -> int:
                         entries = list(cache.glob("*.xla"))
                         record["entries"] = len(entries)
                         record["cache_mb"] = round(sum(e.stat().st_size for e in entries) / 1e6, 2)
-                    if mode in (
-                        "warm",
-                        NO_PREFETCH,
-                    ):  # entries it had to write: programs that changed
+                    if mode == "warm":  # entries it had to write: programs that changed
                         cold_entries = results[name]["cold"][-1]["entries"]
                         record["misses"] = len(list(cache.glob("*.xla"))) - cold_entries
                     if name == "tracker88":
@@ -267,7 +255,7 @@ def main(argv=None) -> int:
             if mode == "cold":
                 row[mode]["entries"] = runs[-1]["entries"]
                 row[mode]["cache_mb"] = runs[-1]["cache_mb"]
-            if mode in ("warm", NO_PREFETCH):
+            if mode == "warm":
                 row[mode]["misses_per_run"] = [r["misses"] for r in runs]
             if all("first_step_s" in r for r in runs):
                 row[mode]["first_step_s"] = median([r["first_step_s"] for r in runs])
