@@ -43,6 +43,7 @@ import time
 from collections import Counter, defaultdict
 from fractions import Fraction
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 
@@ -241,17 +242,37 @@ VARIANT_FLOORS = [0.0, 0.05, 0.1, 0.2, 0.3]
 DEFAULT_VARIANT = ("mean", "average", batch.MIN_GROUP_QUALITY)
 
 
+class _Run(NamedTuple):
+    """What the evaluations read of a kept run folder."""
+
+    evidence: dict
+    meta: dict
+    summary: dict
+    csv_tracks: dict
+    order: list
+
+
+def _load_run(out_dir: Path) -> _Run:
+    """A run folder's stored evidence and meta, its summary, its CSV tracks and its camera order."""
+    db = open_store(out_dir)
+    evidence, meta = batch.load_evidence(db), store_meta(db)
+    db.close()
+    summary = json.loads((out_dir / "summary.json").read_text())
+    return _Run(
+        evidence,
+        meta,
+        summary,
+        batch.read_csv_tracks(out_dir, summary["cameras"]),
+        list(summary["cameras"]),
+    )
+
+
 def variants(out_dir: Path, cams, threshold: float) -> dict:
     """Every grouping variant (template x linkage x quality floor) at ``threshold``, scored on all people and on
     the two halves of a fixed split; on each half the best variant is chosen (track-level BCubed F; ties: the
     default, then the order of the grid) and reported on the other half next to the default."""
     truth = truths(out_dir, cams)
-    db = open_store(out_dir)
-    evidence = batch.load_evidence(db)
-    db.close()
-    summary = json.loads((out_dir / "summary.json").read_text())
-    csv_tracks = batch.read_csv_tracks(out_dir, summary["cameras"])
-    order = list(summary["cameras"])
+    evidence, _, summary, csv_tracks, order = _load_run(out_dir)
     people = sorted({p for _, p, _ in cams})
     halves = [set(people[0::2]), set(people[1::2])]
     grid = [DEFAULT_VARIANT] + [
@@ -316,13 +337,7 @@ def variants(out_dir: Path, cams, threshold: float) -> dict:
 
 def evaluate(out_dir: Path, cams, default: float | None = None) -> dict:
     truth = truths(out_dir, cams)
-    db = open_store(out_dir)
-    evidence = batch.load_evidence(db)
-    meta = store_meta(db)
-    db.close()
-    summary = json.loads((out_dir / "summary.json").read_text())
-    csv_tracks = batch.read_csv_tracks(out_dir, summary["cameras"])
-    order = list(summary["cameras"])
+    evidence, meta, summary, csv_tracks, order = _load_run(out_dir)
     people = sorted({p for _, p, _ in cams})
     default = float(meta["group_threshold"]) if default is None else default
     sweep = []
@@ -448,12 +463,7 @@ def naming_partial(
     from jaxface.gallery import Gallery
 
     truth = truths(out_dir, cams)
-    db = open_store(out_dir)
-    evidence = batch.load_evidence(db)
-    db.close()
-    summary = json.loads((out_dir / "summary.json").read_text())
-    csv_tracks = batch.read_csv_tracks(out_dir, summary["cameras"])
-    order = list(summary["cameras"])
+    evidence, _, summary, csv_tracks, order = _load_run(out_dir)
     people = sorted({p for _, p, _ in cams})
     out = []
     for h, half in enumerate([set(people[0::2]), set(people[1::2])]):
@@ -653,12 +663,7 @@ def names_eval(weights, tmp: Path, scales, thresholds) -> dict:
             (run_dir / "report.json").write_text(json.dumps(report, default=str))
         wall = report["wall_s"]
         written = csv_labels(run_dir)
-        db = open_store(run_dir)
-        evidence = batch.load_evidence(db)
-        db.close()
-        summary = json.loads((run_dir / "summary.json").read_text())
-        csv_tracks = batch.read_csv_tracks(run_dir, summary["cameras"])
-        order = list(summary["cameras"])
+        evidence, _, summary, csv_tracks, order = _load_run(run_dir)
         entry = {
             "scale": scale,
             "wall_s": round(wall, 1),
@@ -1359,12 +1364,7 @@ def evaluate_multi(weights, tmp: Path, rec: str, base_dirs: list | None = None) 
     folders of :func:`evaluate_recognizer`, with their cameras) for regressions."""
     cams, run_dir, report = multi_job(weights, tmp, rec)
     truth = multi_truths(run_dir, cams)
-    db = open_store(run_dir)
-    evidence = batch.load_evidence(db)
-    db.close()
-    summary = json.loads((run_dir / "summary.json").read_text())
-    csv_tracks = batch.read_csv_tracks(run_dir, summary["cameras"])
-    order = list(summary["cameras"])
+    evidence, _, summary, csv_tracks, order = _load_run(run_dir)
     people = sorted({v for v in truth.values() if v and ":" not in v})
     halves = [set(people[0::2]), set(people[1::2])]
     scored = multi_split(truth, set(people))
@@ -1394,13 +1394,11 @@ def evaluate_multi(weights, tmp: Path, rec: str, base_dirs: list | None = None) 
     base = []
     for bdir, bcams in base_dirs or []:
         bt = truths(bdir, bcams)
-        db = open_store(bdir)
-        bev = batch.load_evidence(db)
-        db.close()
-        bs = json.loads((bdir / "summary.json").read_text())
-        bct = batch.read_csv_tracks(bdir, bs["cameras"])
+        b = _load_run(bdir)
         bpeople = sorted({p for _, p, _ in bcams})
-        brows = score_variants(bev, bct, list(bs["cameras"]), bt, {"all": (bt, bpeople)}, cut, bdir)
+        brows = score_variants(
+            b.evidence, b.csv_tracks, b.order, bt, {"all": (bt, bpeople)}, cut, bdir
+        )
         base.append({"run": bdir.name, "variants": brows})
     out["todays_cases"] = base
     todays = {r["variant"]: r["all"] for b in base for r in b["variants"] if "error" not in r}
