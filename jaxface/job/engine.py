@@ -176,13 +176,7 @@ class Engine:
         """Embeddings of N faces, face j taken from camera ``cams[j]``: (N, 1, D)."""
         if getattr(self, "ort", None) is not None:
             return self._embed_gathered_ort(frames_device, cams, landmarks, valid)
-        params = self.recognizer.params
-        device = self._embedding_device()
-        if device is not None:  # a device of its own: runs while the next step's detection runs
-            params, frames_device = (
-                self._recognizer_params_on(device),
-                jax.device_put(frames_device, device),
-            )
+        params, (frames_device,) = self._on_embedding_device(frames_device)
         return np.asarray(
             _embed_gathered(
                 params,
@@ -203,6 +197,14 @@ class Engine:
             return None
         devices = jax.local_devices()
         return devices[-1] if len(devices) > 1 else None
+
+    def _on_embedding_device(self, *arrays):
+        """The recogniser's params and ``arrays`` where the job's embeddings run (:meth:`_embedding_device`: a
+        device of its own, so they run while the next step's detection runs; else where they are)."""
+        device = self._embedding_device()
+        if device is None:
+            return self.recognizer.params, arrays
+        return self._recognizer_params_on(device), tuple(jax.device_put(a, device) for a in arrays)
 
     def _recognizer_params_on(self, device):
         cache = self.__dict__.setdefault("_recognizer_params_by_device", {})
@@ -281,8 +283,9 @@ class Engine:
         """Embed and match the faces whose tracks need recognition on this step; returns how many were embedded.
         ``on_recognition(step, [(camera, track id, detection index)], embeddings (N, D), host detections)``: the
         sink's :meth:`~jaxface.job.sinks.Sink.add_recognitions` (the track store's); with it, faces are embedded even
-        without a gallery. (The default mode batches this across steps instead: :meth:`queue_faces` now,
-        :meth:`name_faces` when the batch is embedded.)"""
+        without a gallery. (The default mode batches this across steps instead, ``jaxface.job.loop._Loop.hold`` and
+        ``flush``: :meth:`wanted_faces` and :meth:`align_for_network` at the step, :meth:`name_faces` when the batch
+        is embedded.)"""
         wanted, flat = self.wanted_faces(
             step_index, tracks, identities, camera_valid, detector_ran, on_recognition is not None
         )
@@ -345,9 +348,7 @@ class Engine:
         aligned now from this step's frames, on the device the embeddings run on."""
         width = bucket_size(len(flat), EMBED_BUCKETS)
         cams, lmk, valid = self._gathered(flat, detections, width)
-        device = self._embedding_device()
-        if device is not None:
-            frames_device = jax.device_put(frames_device, device)
+        _, (frames_device,) = self._on_embedding_device(frames_device)
         return align_for_network(
             frames_device,
             jnp.asarray(cams),
@@ -359,11 +360,7 @@ class Engine:
     def embed_network_inputs(self, inputs: np.ndarray, ok: np.ndarray, count: int) -> np.ndarray:
         """Embeddings (N, D) of ``EMBED_BATCH`` rows of :meth:`align_for_network`'s inputs, the first ``count``
         computed."""
-        params = self.recognizer.params
-        device = self._embedding_device()
-        if device is not None:
-            params = self._recognizer_params_on(device)
-            inputs, ok = jax.device_put(inputs, device), jax.device_put(ok, device)
+        params, (inputs, ok) = self._on_embedding_device(inputs, ok)
         return np.asarray(
             embed_network_inputs(
                 params,

@@ -159,12 +159,14 @@ def _group_callbacks(sink, cams: list[int], num: int):
     if cams == list(range(num)):
         return rec, tent, faces
     group_rec = group_tent = group_faces = None
+
+    def job_keys(keys):  # group camera k is job camera cams[k]
+        return [(cams[c], t, d) for c, t, d in keys]
+
     if rec is not None:
 
         def group_rec(step, keys, emb, dets):
-            return rec(
-                step, [(cams[c], t, d) for c, t, d in keys], emb, scatter_cameras(dets, cams, num)
-            )
+            return rec(step, job_keys(keys), emb, scatter_cameras(dets, cams, num))
 
     if tent is not None:
 
@@ -177,9 +179,7 @@ def _group_callbacks(sink, cams: list[int], num: int):
     if faces is not None:
 
         def group_faces(step, keys, dets):
-            return faces(
-                step, [(cams[c], t, d) for c, t, d in keys], scatter_cameras(dets, cams, num)
-            )
+            return faces(step, job_keys(keys), scatter_cameras(dets, cams, num))
 
     return group_rec, group_tent, group_faces
 
@@ -413,15 +413,16 @@ class _Loop:
                 self.recognised += len(flat)
                 for c, slot, _ in flat:
                     view.expect(c, int(tracks.ids[c, slot]))
-                on_faces = self.callbacks[g][2]
-                if on_faces is not None:
-                    on_faces(step, [(c, int(tracks.ids[c, slot]), d) for c, slot, d in flat], dets)
-            frame_hook = getattr(self.sink, "frame", None)
+                # the sink defers recognitions (Engine.batches_embeddings), so it has add_faces and frame
+                self.callbacks[g][2](
+                    step, [(c, int(tracks.ids[c, slot]), d) for c, slot, d in flat], dets
+                )
             for k, c in enumerate(g_cams):
-                if valid[c] and frame_hook is not None:
+                if valid[c]:  # the frame of the camera's rows, if it has any, as write() would pass
                     reported = bool((tracks.reported[k] & tracks.alive[k]).any())
-                    frame_hook(c, raw[c], int(numbers[c]) if reported else None)
-            self.held.append(_HeldStep(step, g, tracks, dets, flat, numbers.copy(), valid.copy()))
+                    self.sink.frame(c, raw[c], int(numbers[c]) if reported else None)
+            # numbers and valid are this step's own arrays (read() makes new ones every step)
+            self.held.append(_HeldStep(step, g, tracks, dets, flat, numbers, valid))
         if self.queue.full() or len(self.held) >= EMBED_HOLD_STEPS * len(self.cams.groups):
             self.flush()
 
@@ -438,9 +439,7 @@ class _Loop:
             emb, rest = self.held_embeddings[:n], self.held_embeddings[n:]
             self.identities.step = held.step
             if n:
-                add = getattr(self.sink, "add_embeddings", None)
-                if add is not None:
-                    add(held.step, emb)
+                self.sink.add_embeddings(held.step, emb)
                 self.pipe.name_faces(held.flat, held.tracks, emb, self.views[held.group])
             self.held_embeddings = rest
             self.held.pop(0)

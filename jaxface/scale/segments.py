@@ -385,9 +385,8 @@ def run_segment(
     except SourceError:
         item = seg.source  # run_job reports why it cannot be opened, in the segment's summary
     sink = DirectorySink(folder, checkpoint_every=10**9, force=True)
-    store = attach_store(
-        pipe, sink, online=True, per_step=False
-    )  # embeddings batched as a plain run's
+    # embeddings batched as a plain run's (per_step=False)
+    store = attach_store(pipe, sink, online=True, per_step=False)
     store.enabled = False  # names and groups are decided once, over the merged run (merge_segments)
     pinned, saved = _camera_scale(pipe, seg, fps), pipe.config
     # every segment of a camera at the scale one run of the camera would choose
