@@ -39,6 +39,7 @@ import sys
 import tempfile
 import time
 from pathlib import Path
+from types import SimpleNamespace
 
 from experiments._common import machine, write_results
 
@@ -330,10 +331,10 @@ def _parts(clip: Path, row: dict, devices: int, frames: int, rounds: int = 3) ->
     det = pipe.detector.detect([decoded[0]])[0]
     flat = [(0, 0, j % max(len(det), 1)) for j in range(EMBED_BATCH)]
 
-    class _Dets:  # the first frame's faces, repeated to a batch
-        landmarks = np.asarray(det.landmarks)[None]
-
-    x, ok = jax.device_get(pipe.align_for_network(jnp.asarray(decoded[0][None]), flat, _Dets))
+    first = SimpleNamespace(
+        landmarks=np.asarray(det.landmarks)[None]
+    )  # the first frame's faces, as one camera
+    x, ok = jax.device_get(pipe.align_for_network(jnp.asarray(decoded[0][None]), flat, first))
 
     def embed():
         for start in range(0, faces, EMBED_BATCH):
